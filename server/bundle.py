@@ -1,0 +1,372 @@
+"""The model bundle format (DESIGN.md §3): the ONLY reader and writer of it, and the runnable ORT policy.
+
+A bundle is a directory ``<models_dir>/<name>/<version>/`` holding ``model.json`` (format_version 1, the
+fields of the team conventions) and the ONNX graphs ``obs_encoder.onnx`` and ``noise_pred.onnx`` plus any
+external-data files, every one of them listed with its sha256 under ``model.json["files"]``.
+
+Importable with onnxruntime + numpy only (training.export uses :func:`write_bundle` and runs
+:class:`OrtPolicy` for its parity check); no web stack, no torch.
+"""
+from __future__ import annotations
+
+import datetime as _dt
+import hashlib
+import json
+import math
+import os
+import re
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+from server import sampler
+
+FORMAT_VERSION = 1
+MODEL_JSON = "model.json"
+OBS_ENCODER = "obs_encoder.onnx"
+NOISE_PRED = "noise_pred.onnx"
+OBS_DTYPES = ("float32", "uint8")
+_NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]{0,127}$")
+_SHA_RE = re.compile(r"^[0-9a-f]{64}$")
+
+
+class BundleError(ValueError):
+    """A bundle that cannot be served; the message names the bundle and what is wrong."""
+
+
+def sha256_file(path: os.PathLike | str) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+# --------------------------------------------------------------------------------------------- validation
+
+
+def _field(d: Mapping, key: str, where: str) -> Any:
+    if not isinstance(d, Mapping):
+        raise BundleError(f"{where} must be an object, got {type(d).__name__}")
+    if key not in d:
+        raise BundleError(f"missing field {where}.{key}" if where != "model.json" else f"missing field {key!r}")
+    return d[key]
+
+
+def _int(d: Mapping, key: str, where: str, lo: int = 1) -> int:
+    v = _field(d, key, where)
+    if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+        raise BundleError(f"field {where}.{key} must be an integer >= {lo}, got {v!r}")
+    return v
+
+
+def _str(d: Mapping, key: str, where: str) -> str:
+    v = _field(d, key, where)
+    if not isinstance(v, str) or not v:
+        raise BundleError(f"field {where}.{key} must be a non-empty string, got {v!r}")
+    return v
+
+
+def _floats(v: Any, n: int, what: str, nonzero: bool = False) -> list[float]:
+    if (
+        not isinstance(v, list)
+        or len(v) != n
+        or not all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in v)
+    ):
+        raise BundleError(f"{what} must be a list of {n} finite numbers, got {v!r:.120}")
+    if nonzero and any(x == 0 for x in v):
+        raise BundleError(f"{what} must not contain 0")
+    return [float(x) for x in v]
+
+
+def validate_meta(meta: Mapping, *, require_files: bool = True) -> None:
+    """Raise :class:`BundleError` naming the first problem of a model.json dict."""
+    w = "model.json"
+    fv = _field(meta, "format_version", w)
+    if fv != FORMAT_VERSION:
+        raise BundleError(f"unknown format_version {fv!r}; this server reads format_version {FORMAT_VERSION}")
+    for key in ("name", "version"):
+        v = _str(meta, key, w)
+        if not _NAME_RE.match(v):
+            raise BundleError(f"field {key} {v!r} must match {_NAME_RE.pattern}")
+    algo = _field(meta, "algo", w)
+    if algo not in ("dp", "dpag"):
+        raise BundleError(f"field algo must be 'dp' or 'dpag', got {algo!r}")
+    _str(meta, "created", w)
+    spec = _field(meta, "obs_spec", w)
+    if not isinstance(spec, Mapping) or not spec:
+        raise BundleError("field obs_spec must be a non-empty object")
+    for key, s in spec.items():
+        ws = f"obs_spec[{key!r}]"
+        if not isinstance(key, str) or not key:
+            raise BundleError(f"obs_spec keys must be non-empty strings, got {key!r}")
+        shape = _field(s, "shape", ws)
+        if not isinstance(shape, list) or not all(type(x) is int and x > 0 for x in shape):
+            raise BundleError(f"field {ws}.shape must be a list of positive integers, got {shape!r}")
+        dtype = _field(s, "dtype", ws)
+        if dtype not in OBS_DTYPES:
+            raise BundleError(f"field {ws}.dtype must be one of {OBS_DTYPES}, got {dtype!r}")
+        if not isinstance(_field(s, "image", ws), bool):
+            raise BundleError(f"field {ws}.image must be true or false")
+    a = _int(meta, "action_dim", w)
+    h = _int(meta, "horizon", w)
+    _int(meta, "n_obs_steps", w)
+    n_act = _int(meta, "n_action_steps", w)
+    if n_act > h:
+        raise BundleError(f"n_action_steps {n_act} exceeds horizon {h}")
+    sch = _field(meta, "scheduler", w)
+    for key, want in (("type", "ddpm"), ("beta_schedule", "squaredcos_cap_v2"), ("prediction_type", "epsilon")):
+        got = _field(sch, key, "scheduler")
+        if got != want:
+            raise BundleError(f"field scheduler.{key} must be {want!r} (the only one this server implements), got {got!r}")
+    k = _int(sch, "num_train_timesteps", "scheduler")
+    if not isinstance(_field(sch, "clip_sample", "scheduler"), bool):
+        raise BundleError("field scheduler.clip_sample must be true or false")
+    cr = _field(sch, "clip_sample_range", "scheduler")
+    if isinstance(cr, bool) or not isinstance(cr, (int, float)) or not (cr > 0 and math.isfinite(cr)):
+        raise BundleError(f"field scheduler.clip_sample_range must be a positive number, got {cr!r}")
+    inf = _field(meta, "inference", w)
+    d = _int(inf, "default_steps", "inference")
+    m = _int(inf, "max_steps", "inference")
+    if not d <= m <= k:
+        raise BundleError(f"need inference.default_steps ({d}) <= max_steps ({m}) <= num_train_timesteps ({k})")
+    norm = _field(meta, "normalizer", w)
+    act = _field(norm, "action", "normalizer")
+    _floats(_field(act, "scale", "normalizer.action"), a, "normalizer.action.scale", nonzero=True)
+    _floats(_field(act, "offset", "normalizer.action"), a, "normalizer.action.offset")
+    if not isinstance(_field(meta, "training", w), Mapping):
+        raise BundleError("field training must be an object")
+    if require_files:
+        files = _field(meta, "files", w)
+        if not isinstance(files, Mapping):
+            raise BundleError("field files must be an object")
+        for fname in (OBS_ENCODER, NOISE_PRED):
+            if fname not in files:
+                raise BundleError(f"field files lists no {fname}")
+        for fname, entry in files.items():
+            _check_file_name(fname)
+            sha = _field(entry, "sha256", f"files[{fname!r}]")
+            if not isinstance(sha, str) or not _SHA_RE.match(sha):
+                raise BundleError(f"field files[{fname!r}].sha256 must be 64 lowercase hex digits, got {sha!r:.80}")
+
+
+def _check_file_name(fname: Any) -> None:
+    if not isinstance(fname, str) or fname == MODEL_JSON or not _NAME_RE.match(fname):
+        raise BundleError(f"bad bundle file name {fname!r}: a plain file name other than {MODEL_JSON} is required")
+
+
+# ------------------------------------------------------------------------------------------ read / write
+
+
+@dataclass(frozen=True)
+class Bundle:
+    """A verified bundle: its directory and its parsed model.json."""
+
+    path: Path
+    meta: dict
+
+    @property
+    def name(self) -> str:
+        return self.meta["name"]
+
+    @property
+    def version(self) -> str:
+        return self.meta["version"]
+
+    @property
+    def obs_spec(self) -> dict:
+        return self.meta["obs_spec"]
+
+    @property
+    def horizon(self) -> int:
+        return self.meta["horizon"]
+
+    @property
+    def action_dim(self) -> int:
+        return self.meta["action_dim"]
+
+    @property
+    def n_obs_steps(self) -> int:
+        return self.meta["n_obs_steps"]
+
+    @property
+    def n_action_steps(self) -> int:
+        return self.meta["n_action_steps"]
+
+    @property
+    def num_train_timesteps(self) -> int:
+        return self.meta["scheduler"]["num_train_timesteps"]
+
+    @property
+    def default_steps(self) -> int:
+        return self.meta["inference"]["default_steps"]
+
+    @property
+    def max_steps(self) -> int:
+        return self.meta["inference"]["max_steps"]
+
+    def public_info(self) -> dict:
+        """What GET /v1/models/{name} shows: model.json without the file hashes, plus the request shapes."""
+        info = {k: v for k, v in self.meta.items() if k != "files"}
+        info["request_shapes"] = {k: [self.n_obs_steps, *s["shape"]] for k, s in self.obs_spec.items()}
+        return info
+
+
+def read_bundle(bundle_dir: os.PathLike | str) -> Bundle:
+    """Parse and verify a bundle directory; raise :class:`BundleError` naming the problem."""
+    path = Path(bundle_dir)
+    mj = path / MODEL_JSON
+    if not path.is_dir():
+        raise BundleError(f"{path}: not a directory")
+    if not mj.is_file():
+        raise BundleError(f"{path}: missing file {MODEL_JSON}")
+    try:
+        meta = json.loads(mj.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise BundleError(f"{path}: {MODEL_JSON} is not valid JSON: {e}") from None
+    try:
+        validate_meta(meta)
+    except BundleError as e:
+        raise BundleError(f"{path}: {e}") from None
+    for fname, entry in meta["files"].items():
+        fp = path / fname
+        if not fp.is_file():
+            raise BundleError(f"{path}: missing file {fname} (listed in {MODEL_JSON})")
+        got = sha256_file(fp)
+        if got != entry["sha256"]:
+            raise BundleError(f"{path}: wrong sha256 of {fname}: model.json says {entry['sha256']}, file has {got}")
+    unlisted = sorted(p.name for p in path.iterdir() if p.is_file() and p.name != MODEL_JSON and p.name not in meta["files"])
+    if unlisted:
+        raise BundleError(f"{path}: files not listed (so not verified) in {MODEL_JSON}: {', '.join(unlisted)}")
+    return Bundle(path=path, meta=meta)
+
+
+def write_bundle(out_dir: os.PathLike | str, meta: Mapping, files: Mapping[str, bytes | os.PathLike | str]) -> Path:
+    """Write a bundle: ``files`` maps file name -> bytes, or -> path of a file to copy (a path already inside
+    ``out_dir`` under that name stays where it is).  The sha256 of every file goes into ``meta["files"]``;
+    ``format_version`` and ``created`` are filled in when absent.  The result is read back with
+    :func:`read_bundle` before returning, so a bundle this writes is one the server loads.
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    meta = json.loads(json.dumps(dict(meta)))  # deep copy, and proof it is JSON
+    meta.setdefault("format_version", FORMAT_VERSION)
+    meta.setdefault("created", _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"))
+    meta.pop("files", None)
+    validate_meta(meta, require_files=False)
+    for fname in (OBS_ENCODER, NOISE_PRED):
+        if fname not in files:
+            raise BundleError(f"write_bundle: files has no {fname}")
+    hashes = {}
+    for fname, src in files.items():
+        _check_file_name(fname)
+        dst = out / fname
+        if isinstance(src, (bytes, bytearray, memoryview)):
+            dst.write_bytes(bytes(src))
+        else:
+            src = Path(src)
+            if not src.is_file():
+                raise BundleError(f"write_bundle: source file for {fname} does not exist: {src}")
+            if not (dst.exists() and os.path.samefile(src, dst)):
+                shutil.copyfile(src, dst)
+        hashes[fname] = {"sha256": sha256_file(dst)}
+    meta["files"] = hashes
+    tmp = out / (MODEL_JSON + ".tmp")
+    tmp.write_text(json.dumps(meta, indent=2, sort_keys=False) + "\n", encoding="utf-8")
+    os.replace(tmp, out / MODEL_JSON)
+    read_bundle(out)
+    return out
+
+
+# ------------------------------------------------------------------------------------------------ policy
+
+
+def default_intra_op_threads() -> int:
+    """Half the cores, at least 1, at most 4: leaves room for the event loop and Zenoh on small machines."""
+    return max(1, min(4, (os.cpu_count() or 2) // 2))
+
+
+class OrtPolicy:
+    """A bundle made runnable on onnxruntime: observations + noise -> unnormalised action chunks.
+
+    ``predict(obs, noise, num_steps)``: ``obs`` maps every obs key to (B, n_obs_steps, *shape) (cast to the
+    spec dtype), ``noise`` is float32 (B, n_noise, horizon, action_dim) with n_noise = K for DDPM
+    (num_steps == K) else 1 (see :func:`server.sampler.draw_noise`); returns float32 (B, horizon, action_dim)
+    in the env's units.  Thread-safe (onnxruntime sessions are).
+    """
+
+    def __init__(
+        self,
+        bundle: Bundle | os.PathLike | str,
+        *,
+        intra_op_threads: int | None = None,
+        inter_op_threads: int = 1,
+    ):
+        import onnxruntime as ort
+
+        self.bundle = bundle if isinstance(bundle, Bundle) else read_bundle(bundle)
+        b = self.bundle
+        so = ort.SessionOptions()
+        so.intra_op_num_threads = int(intra_op_threads or default_intra_op_threads())
+        so.inter_op_num_threads = int(inter_op_threads)
+        so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        so.log_severity_level = 3
+        providers = ["CPUExecutionProvider"]
+        try:
+            self._enc = ort.InferenceSession(str(b.path / OBS_ENCODER), sess_options=so, providers=providers)
+            self._eps = ort.InferenceSession(str(b.path / NOISE_PRED), sess_options=so, providers=providers)
+        except Exception as e:  # onnxruntime raises its own exception types for bad graphs
+            raise BundleError(f"{b.path}: onnxruntime cannot load the graphs: {e}") from None
+        self._check_io()
+        sch = b.meta["scheduler"]
+        self.ac = sampler.alphas_cumprod(sch["num_train_timesteps"])
+        self.clip_sample = sch["clip_sample"]
+        self.clip_range = float(sch["clip_sample_range"])
+        act = b.meta["normalizer"]["action"]
+        self.scale = np.asarray(act["scale"], dtype=np.float32)
+        self.offset = np.asarray(act["offset"], dtype=np.float32)
+        self._dtypes = {k: np.dtype(s["dtype"]) for k, s in b.obs_spec.items()}
+
+    def _check_io(self) -> None:
+        p = self.bundle.path
+        enc_in = {i.name for i in self._enc.get_inputs()}
+        if enc_in != set(self.bundle.obs_spec):
+            raise BundleError(f"{p}: {OBS_ENCODER} inputs {sorted(enc_in)} differ from obs_spec keys {sorted(self.bundle.obs_spec)}")
+        if "global_cond" not in {o.name for o in self._enc.get_outputs()}:
+            raise BundleError(f"{p}: {OBS_ENCODER} has no output named global_cond")
+        eps_in = {i.name for i in self._eps.get_inputs()}
+        if eps_in != {"sample", "timestep", "global_cond"}:
+            raise BundleError(f"{p}: {NOISE_PRED} inputs must be sample, timestep, global_cond; got {sorted(eps_in)}")
+        if "eps" not in {o.name for o in self._eps.get_outputs()}:
+            raise BundleError(f"{p}: {NOISE_PRED} has no output named eps")
+
+    def noise(self, seeds: list[int], num_steps: int) -> np.ndarray:
+        """Stacked per-seed noise, float32 (len(seeds), n_noise, horizon, action_dim)."""
+        b = self.bundle
+        return np.stack([sampler.draw_noise(s, b.horizon, b.action_dim, num_steps, b.num_train_timesteps) for s in seeds])
+
+    def encode(self, obs: Mapping[str, np.ndarray]) -> np.ndarray:
+        missing = set(self._dtypes) - set(obs)
+        if missing:
+            raise ValueError(f"observation keys missing: {sorted(missing)}")
+        feeds = {k: np.ascontiguousarray(obs[k], dtype=dt) for k, dt in self._dtypes.items()}
+        return self._enc.run(["global_cond"], feeds)[0]
+
+    def predict(self, obs: Mapping[str, np.ndarray], noise: np.ndarray, num_steps: int) -> np.ndarray:
+        cond = self.encode(obs)
+        noise = np.asarray(noise, dtype=np.float32)
+        if noise.shape[0] != cond.shape[0] or noise.shape[2:] != (self.bundle.horizon, self.bundle.action_dim):
+            raise ValueError(
+                f"noise shape {noise.shape} does not fit batch {cond.shape[0]}, horizon {self.bundle.horizon}, "
+                f"action_dim {self.bundle.action_dim}"
+            )
+
+        def eps_fn(x: np.ndarray, t: np.ndarray) -> np.ndarray:
+            return self._eps.run(["eps"], {"sample": x, "timestep": t, "global_cond": cond})[0]
+
+        x = sampler.sample(eps_fn, noise, num_steps, self.ac, self.clip_sample, self.clip_range)
+        return ((x - self.offset) / self.scale).astype(np.float32, copy=False)

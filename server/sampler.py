@@ -1,0 +1,122 @@
+"""Numpy diffusion sampler: the noise schedule, per-seed noise and DDPM / DDIM sampling.
+
+Exactly the sampler contract of the team conventions (the torch twin in training/ must agree to ~1e-6):
+coefficients are float64 python floats (``math``, never ``np.float64``, so that float32 arrays stay
+float32 under NEP 50), arrays are float32, and the timestep is fed to the network as int64.
+
+Noise for one request with seed ``s``: ``rng = np.random.default_rng(s)``; row 0 is ``x_T``; for DDPM
+rows ``1..K-1`` are ``z_{K-1} .. z_1`` in that order.  So a request's answer depends on its seed only,
+never on which batch it was computed in.
+"""
+from __future__ import annotations
+
+import math
+from typing import Callable
+
+import numpy as np
+
+EpsFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
+"""eps_fn(sample float32 (B, H, A), timestep int64 (B,)) -> eps float32 (B, H, A)"""
+
+
+def alphas_cumprod(num_train_timesteps: int) -> np.ndarray:
+    """squaredcos_cap_v2 cumulative alphas, float64, shape (K,)."""
+    k = int(num_train_timesteps)
+    if k < 1:
+        raise ValueError(f"num_train_timesteps must be >= 1, got {num_train_timesteps}")
+
+    def alpha_bar(t: float) -> float:
+        return math.cos((t + 0.008) / 1.008 * math.pi / 2) ** 2
+
+    betas = np.array([min(1 - alpha_bar((i + 1) / k) / alpha_bar(i / k), 0.999) for i in range(k)], dtype=np.float64)
+    return np.cumprod(1.0 - betas)
+
+
+def is_ddpm(num_steps: int, num_train_timesteps: int) -> bool:
+    return int(num_steps) == int(num_train_timesteps)
+
+
+def n_noise(num_steps: int, num_train_timesteps: int) -> int:
+    """Rows of noise one request needs: K for DDPM (x_T and z_{K-1}..z_1), 1 for DDIM (x_T)."""
+    check_steps(num_steps, num_train_timesteps)
+    return int(num_train_timesteps) if is_ddpm(num_steps, num_train_timesteps) else 1
+
+
+def check_steps(num_steps: int, num_train_timesteps: int) -> None:
+    if isinstance(num_steps, bool) or not isinstance(num_steps, (int, np.integer)):
+        raise ValueError(f"num_steps must be an integer, got {type(num_steps).__name__}")
+    if not 1 <= int(num_steps) <= int(num_train_timesteps):
+        raise ValueError(f"num_steps must be in [1, {num_train_timesteps}], got {num_steps}")
+
+
+def draw_noise(seed: int, horizon: int, action_dim: int, num_steps: int, num_train_timesteps: int) -> np.ndarray:
+    """The noise of one request: float32 (n_noise, horizon, action_dim), reproducible from ``seed``."""
+    rng = np.random.default_rng(seed)
+    rows = n_noise(num_steps, num_train_timesteps)
+    out = np.empty((rows, horizon, action_dim), dtype=np.float32)
+    for j in range(rows):
+        out[j] = rng.standard_normal((horizon, action_dim), dtype=np.float32)
+    return out
+
+
+def timesteps(num_steps: int, num_train_timesteps: int) -> list[int]:
+    """The timesteps visited, first to last."""
+    check_steps(num_steps, num_train_timesteps)
+    k = int(num_train_timesteps)
+    if is_ddpm(num_steps, k):
+        return list(range(k - 1, -1, -1))
+    step = k // int(num_steps)
+    return [i * step for i in range(int(num_steps))][::-1]
+
+
+def sample(
+    eps_fn: EpsFn,
+    noise: np.ndarray,
+    num_steps: int,
+    ac: np.ndarray,
+    clip_sample: bool = True,
+    clip_range: float = 1.0,
+) -> np.ndarray:
+    """Run the reverse process; ``noise`` is float32 (B, n_noise, H, A); returns normalised x_0 float32 (B, H, A).
+
+    ``ac`` is :func:`alphas_cumprod` of the scheduler; ``num_steps == len(ac)`` is DDPM, fewer is DDIM (eta 0).
+    """
+    k = len(ac)
+    check_steps(num_steps, k)
+    noise = np.asarray(noise, dtype=np.float32)
+    want = n_noise(num_steps, k)
+    if noise.ndim != 4 or noise.shape[1] != want:
+        raise ValueError(f"noise must be (B, {want}, horizon, action_dim) for num_steps={num_steps}, got {noise.shape}")
+    b = noise.shape[0]
+    x = noise[:, 0].copy()
+    lo, hi = -float(clip_range), float(clip_range)
+
+    def clip(v: np.ndarray) -> np.ndarray:
+        return np.clip(v, lo, hi) if clip_sample else v
+
+    if is_ddpm(num_steps, k):
+        for t in range(k - 1, -1, -1):
+            eps = np.asarray(eps_fn(x, np.full((b,), t, dtype=np.int64)), dtype=np.float32)
+            a_t = float(ac[t])
+            a_prev = float(ac[t - 1]) if t > 0 else 1.0
+            b_t = 1.0 - a_t
+            b_prev = 1.0 - a_prev
+            cur_a = a_t / a_prev
+            cur_b = 1.0 - cur_a
+            x0 = clip((x - math.sqrt(b_t) * eps) / math.sqrt(a_t))
+            mean = (math.sqrt(a_prev) * cur_b / b_t) * x0 + (math.sqrt(cur_a) * b_prev / b_t) * x
+            if t > 0:
+                x = mean + math.sqrt(max(b_prev / b_t * cur_b, 1e-20)) * noise[:, k - t]
+            else:
+                x = mean
+    else:
+        step = k // int(num_steps)
+        for t in timesteps(num_steps, k):
+            eps = np.asarray(eps_fn(x, np.full((b,), t, dtype=np.int64)), dtype=np.float32)
+            prev = t - step
+            a_t = float(ac[t])
+            a_prev = float(ac[prev]) if prev >= 0 else 1.0
+            x0 = clip((x - math.sqrt(1.0 - a_t) * eps) / math.sqrt(a_t))
+            eps = (x - math.sqrt(a_t) * x0) / math.sqrt(1.0 - a_t)
+            x = math.sqrt(a_prev) * x0 + math.sqrt(1.0 - a_prev) * eps
+    return x.astype(np.float32, copy=False)
