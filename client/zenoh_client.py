@@ -1,0 +1,245 @@
+"""ZenohPolicyClient: the policy server over Zenoh (DESIGN §6), same interface as ``PolicyClient``.
+
+Two modes:
+
+* query (default): ``predict`` sends the msgpack request as a query to ``<prefix>/models/<model>/predict``
+  and decodes the reply (the msgpack response, or the error body as an error reply);
+* streaming (``robot_id=...``): ``predict`` publishes the request on ``<prefix>/robots/<robot_id>/obs`` and
+  waits for the message with the same ``request_id`` on ``<prefix>/robots/<robot_id>/actions``.
+
+Nothing is resent once sent. Before sending, the client checks that a server matches the key (Zenoh's
+matching status): while none does, it waits (bounded by ``timeout_s``) and then raises
+``PolicyUnavailable`` — nothing was sent, so waiting for a server to (re)appear is safe.
+
+zenoh is imported here only (``pip install dpag[zenoh]``); ``import client`` works without it.
+Sessions are peers with multicast scouting off by default: give explicit ``connect`` endpoints
+(e.g. ``["tcp/127.0.0.1:7447"]``) or a full Zenoh ``config`` (a path to a JSON5 file or a ``zenoh.Config``).
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from typing import Any
+
+import numpy as np
+
+from . import wire
+from .errors import PolicyServerError, PolicyTimeout, PolicyUnavailable, error_from_body
+from .http_client import build_request, parse_response
+from .stats import LatencyStats, Timing
+
+_POLL_S = 0.01
+
+
+def _import_zenoh():
+    try:
+        import zenoh
+    except ImportError as e:  # pragma: no cover - depends on the install
+        raise ImportError("ZenohPolicyClient needs eclipse-zenoh: pip install 'dpag[zenoh]'") from e
+    return zenoh
+
+
+def make_config(connect=None, listen=None, mode: str = "peer", multicast_scouting: bool = False, config=None):
+    """A ``zenoh.Config``: ``config`` (path or Config) if given, else mode + endpoints with scouting as asked."""
+    zenoh = _import_zenoh()
+    if config is not None:
+        cfg = config if isinstance(config, zenoh.Config) else zenoh.Config.from_file(str(config))
+    else:
+        cfg = zenoh.Config()
+        cfg.insert_json5("mode", json.dumps(mode))
+    if config is None or connect is not None:
+        cfg.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast_scouting)))
+    if connect is not None:
+        cfg.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    if listen is not None:
+        cfg.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    return cfg
+
+
+class ZenohPolicyClient:
+    """``predict(obs) -> np.ndarray (horizon, action_dim)`` over Zenoh.
+
+    model: the served model's name (the key ``<prefix>/models/<model>/predict``; required in query mode).
+    robot_id: streaming mode over ``<prefix>/robots/<robot_id>/{obs,actions}``.
+    connect / mode / multicast_scouting / config: how the Zenoh session is opened (see ``make_config``);
+    or pass an open ``session`` to share (it is then not closed by ``close()``).
+    timeout_s: deadline of one call (waiting for a server included).
+    """
+
+    def __init__(self, model: str | None = None, *, prefix: str = "dpag", robot_id: str | None = None,
+                 connect: list[str] | None = None, mode: str = "peer", multicast_scouting: bool = False,
+                 config=None, session=None, timeout_s: float = 5.0, stats_window: int = 1000):
+        if not timeout_s > 0:
+            raise ValueError(f"timeout_s must be > 0, got {timeout_s}")
+        if robot_id is None and not model:
+            raise ValueError("ZenohPolicyClient needs model=<name> (query mode) or robot_id=<id> (streaming mode)")
+        for name, v in (("prefix", prefix), ("model", model), ("robot_id", robot_id)):
+            if v is not None and (not v or any(c in v for c in "*$?#") or (name != "prefix" and "/" in v)):
+                raise ValueError(f"{name} {v!r} is not a valid key-expression chunk")
+        self.model = model
+        self.prefix = prefix.strip("/")
+        self.robot_id = robot_id
+        self.timeout_s = float(timeout_s)
+        self.stats = LatencyStats(stats_window)
+        self.last_timing: Timing | None = None
+        self.last_response: dict | None = None
+        self._zenoh = _import_zenoh()
+        self._own_session = session is None
+        self._session = session if session is not None else self._zenoh.open(
+            make_config(connect=connect, mode=mode, multicast_scouting=multicast_scouting, config=config))
+        self._lock = threading.Lock()
+        self._querier = None
+        self._publisher = None
+        self._subscriber = None
+        self._replies: dict[str, Any] = {}
+        self._waiting: set[str] = set()
+        self._cv = threading.Condition()
+        try:
+            if robot_id is None:
+                self.key = f"{self.prefix}/models/{model}/predict"
+                self._querier = self._session.declare_querier(self.key, timeout=self.timeout_s)
+            else:
+                self.key = f"{self.prefix}/robots/{robot_id}/obs"
+                self.actions_key = f"{self.prefix}/robots/{robot_id}/actions"
+                self._subscriber = self._session.declare_subscriber(self.actions_key, self._on_actions)
+                self._publisher = self._session.declare_publisher(self.key)
+        except Exception:
+            self.close()
+            raise
+
+    # ------------------------------------------------------------------ public API
+    def predict(self, obs: dict, *, seed: int | None = None, num_inference_steps: int | None = None,
+                obs_timestamp: float | None = None, request_id: str | None = None) -> np.ndarray:
+        req = build_request(obs, seed=seed, num_inference_steps=num_inference_steps,
+                            obs_timestamp=obs_timestamp, request_id=request_id)
+        payload = wire.packb(req)
+        deadline = time.monotonic() + self.timeout_s
+        with self._lock:
+            self._wait_for_server(deadline)
+            t0 = time.perf_counter()
+            if self._querier is not None:
+                reply = self._query(payload)
+            else:
+                reply = self._stream(payload, req["request_id"], deadline)
+            rtt = time.perf_counter() - t0
+        actions = parse_response(reply, req["request_id"])
+        self.last_response = reply
+        self.last_timing = Timing.from_reply(rtt, reply.get("timing"))
+        self.stats.record(self.last_timing)
+        return actions
+
+    def info(self) -> dict:
+        """What Zenoh knows: the key used, whether a server matches it, live server replicas, last reply's model."""
+        last = self.last_response or {}
+        return {"transport": "zenoh", "key": self.key, "model": last.get("model", self.model),
+                "version": last.get("version"), "servers": self._servers()}
+
+    def health(self) -> dict:
+        """``{"live": any server replica alive, "ready": a server matches our key, "servers": [...]}``."""
+        servers = self._servers()
+        return {"live": bool(servers), "ready": self._matching(), "servers": servers}
+
+    def close(self) -> None:
+        for ent in (self._querier, self._publisher, self._subscriber):
+            if ent is not None:
+                try:
+                    ent.undeclare()
+                except Exception:  # noqa: BLE001 - already closed with the session
+                    pass
+        self._querier = self._publisher = self._subscriber = None
+        if self._own_session and self._session is not None:
+            self._session.close()
+        self._session = None
+
+    def __enter__(self) -> "ZenohPolicyClient":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ internals
+    def _matching(self) -> bool:
+        ent = self._querier if self._querier is not None else self._publisher
+        return ent is not None and bool(ent.matching_status.matching)
+
+    def _servers(self) -> list[str]:
+        out = []
+        for r in self._session.liveliness().get(f"{self.prefix}/servers/*", timeout=min(self.timeout_s, 1.0)):
+            if r.ok is not None:
+                out.append(str(r.ok.key_expr).rsplit("/", 1)[-1])
+        return sorted(out)
+
+    def _wait_for_server(self, deadline: float) -> None:
+        while not self._matching():
+            if time.monotonic() + _POLL_S >= deadline:
+                raise PolicyUnavailable(f"no Zenoh server answers on {self.key} (nothing was sent)",
+                                        code="unreachable")
+            time.sleep(_POLL_S)
+
+    def _query(self, payload: bytes) -> Any:
+        ok = err = None
+        for r in self._querier.get(payload=payload):
+            if r.ok is not None:
+                ok = r.ok.payload.to_bytes()
+                break
+            err = r.err.payload.to_bytes()
+        if ok is not None:
+            return _unpack(ok)
+        if err is None:
+            raise PolicyUnavailable(f"no reply on {self.key}: the server went away; not resent",
+                                    code="connection_lost")
+        try:
+            body = wire.unpackb(err)
+        except wire.WireError:
+            text = err.decode("utf-8", "replace")
+            if "timeout" in text.lower():
+                raise PolicyTimeout(f"no reply on {self.key} within {self.timeout_s:.3f} s; not resent",
+                                    code="client_timeout") from None
+            raise PolicyServerError(f"error reply on {self.key}: {text[:200]}", code="bad_response") from None
+        raise error_from_body(None, body)
+
+    def _stream(self, payload: bytes, request_id: str, deadline: float) -> Any:
+        with self._cv:
+            self._waiting.add(request_id)
+        try:
+            self._publisher.put(payload)
+            with self._cv:
+                while request_id not in self._replies:
+                    left = deadline - time.monotonic()
+                    if left <= 0:
+                        raise PolicyTimeout(f"no actions on {self.actions_key} for request {request_id} within "
+                                            f"{self.timeout_s:.3f} s; not resent", code="client_timeout")
+                    self._cv.wait(left)
+                reply = self._replies.pop(request_id)
+        finally:
+            with self._cv:
+                self._waiting.discard(request_id)
+                self._replies.pop(request_id, None)
+        if isinstance(reply, dict) and "error" in reply:
+            raise error_from_body(None, reply)
+        return reply
+
+    def _on_actions(self, sample) -> None:
+        try:
+            msg = wire.unpackb(sample.payload.to_bytes())
+        except wire.WireError:
+            return  # not a message of ours: ignore (another publisher on the key)
+        if not isinstance(msg, dict):
+            return
+        rid = msg.get("request_id")
+        if rid is None and isinstance(msg.get("error"), dict):
+            rid = (msg["error"].get("detail") or {}).get("request_id") if isinstance(
+                msg["error"].get("detail"), dict) else None
+        with self._cv:
+            if rid in self._waiting:
+                self._replies[rid] = msg
+                self._cv.notify_all()
+
+
+def _unpack(data: bytes) -> Any:
+    try:
+        return wire.unpackb(data)
+    except wire.WireError as e:
+        raise PolicyServerError(f"undecodable Zenoh reply: {e}", code="bad_response") from None
