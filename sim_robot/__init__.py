@@ -1,0 +1,26 @@
+"""Simulated UR5 (MuJoCo) with the DP-AG paper's real-robot tasks, their scripted experts and metrics.
+
+    import sim_robot
+    env = sim_robot.make("candy_push", images=False)
+    obs, info = env.reset(seed=0)
+    obs, reward, terminated, truncated, info = env.step(env.action_low)   # info["metrics"] at the end
+"""
+from __future__ import annotations
+
+from .base import UR5Env
+from .candy_push import CandyPushDynamicEnv, CandyPushEnv
+
+TASKS: dict[str, type[UR5Env]] = {
+    "candy_push": CandyPushEnv,
+    "candy_push_dynamic": CandyPushDynamicEnv,
+}
+
+
+def make(task: str, images: bool = False, **kwargs) -> UR5Env:
+    """Build a task env by name: images, image_size, control_hz, physics_hz, record_hz, time_limit."""
+    if task not in TASKS:
+        raise ValueError(f"unknown task {task!r}; available: {sorted(TASKS)}")
+    return TASKS[task](images=images, **kwargs)
+
+
+__all__ = ["TASKS", "UR5Env", "make"]

@@ -1,0 +1,104 @@
+"""The robot loop: run an episode against any chunk policy (`predict(obs) -> (horizon, action_dim)`).
+
+`Episode` does one control tick at a time and keeps the observation history a policy sees, so a
+tick-based controller (e.g. client.ActionChunker's `act(obs)` once per tick) reuses it directly:
+
+    ep = Episode(env, seed=0, n_obs_steps=2)
+    while not ep.done:
+        ep.tick(some_policy_action(ep.obs_stack()))
+    ep.metrics
+
+`run_episode` is the chunked loop (Diffusion Policy style): ask the policy for a chunk, execute its
+first `n_action_steps` actions, ask again.
+"""
+from __future__ import annotations
+
+from collections import deque
+
+import numpy as np
+
+from .base import UR5Env
+
+
+class Episode:
+    def __init__(self, env: UR5Env, seed: int | None = None, n_obs_steps: int = 2, record_frames: bool = False,
+                 frame_size: tuple[int, int] = (240, 320), frame_camera: str = "scene"):
+        if n_obs_steps < 1:
+            raise ValueError(f"n_obs_steps must be >= 1, got {n_obs_steps}")
+        self.env = env
+        self.n_obs_steps = n_obs_steps
+        self.record_frames = record_frames
+        self.frame_size = frame_size
+        self.frame_camera = frame_camera
+        self.obs, self.info = env.reset(seed=seed)
+        # Pad by repeating the first observation at the episode start (Diffusion Policy's convention).
+        self.history: deque = deque([self.obs] * n_obs_steps, maxlen=n_obs_steps)
+        self.frames: list[np.ndarray] = []
+        self.steps = 0
+        self.total_reward = 0.0
+        self.done = False
+        self.terminated = self.truncated = False
+        if record_frames:
+            self.frames.append(env.render(frame_camera, frame_size))
+
+    def obs_stack(self) -> dict[str, np.ndarray]:
+        """key -> (n_obs_steps, *shape), oldest first."""
+        return {k: np.stack([o[k] for o in self.history]) for k in self.obs}
+
+    def tick(self, action) -> bool:
+        """Execute one action (one control period). Returns True when the episode has ended."""
+        if self.done:
+            raise RuntimeError("the episode has ended; start a new Episode")
+        self.obs, reward, self.terminated, self.truncated, self.info = self.env.step(action)
+        self.history.append(self.obs)
+        self.steps += 1
+        self.total_reward += float(reward)
+        self.done = self.terminated or self.truncated
+        if self.record_frames:
+            self.frames.append(self.env.render(self.frame_camera, self.frame_size))
+        return self.done
+
+    @property
+    def metrics(self) -> dict:
+        if not self.done:
+            raise RuntimeError("metrics are available once the episode has ended")
+        return dict(self.info["metrics"])
+
+
+def run_episode(env: UR5Env, policy, seed: int | None = None, n_obs_steps: int = 2, n_action_steps: int = 8,
+                record_frames: bool = False, frame_size: tuple[int, int] = (240, 320)) -> dict:
+    """Run one episode with a chunk policy; returns its metrics (plus "frames" when record_frames)."""
+    if n_action_steps < 1:
+        raise ValueError(f"n_action_steps must be >= 1, got {n_action_steps}")
+    if hasattr(policy, "reset"):
+        policy.reset()
+    ep = Episode(env, seed=seed, n_obs_steps=n_obs_steps, record_frames=record_frames, frame_size=frame_size)
+    while not ep.done:
+        chunk = np.asarray(policy.predict(ep.obs_stack()))
+        if chunk.ndim != 2 or chunk.shape[1] != env.action_dim or len(chunk) < 1:
+            raise ValueError(f"policy.predict must return (horizon, {env.action_dim}), got shape {chunk.shape}")
+        for a in chunk[:n_action_steps]:
+            if ep.tick(a):
+                break
+    out = ep.metrics
+    out["steps"] = ep.steps
+    if record_frames:
+        out["frames"] = ep.frames
+    return out
+
+
+class ExpertPolicy:
+    """A task's scripted expert behind the chunk-policy interface (horizon 1: it is a feedback
+    controller, so run it with n_action_steps=1). It reads the latest observation of the stack."""
+
+    def __init__(self, env: UR5Env, seed: int | None = None):
+        self.env = env
+        self.seed = seed
+        self.expert = env.make_expert(seed)
+
+    def reset(self) -> None:
+        self.expert = self.env.make_expert(self.seed)
+
+    def predict(self, obs: dict) -> np.ndarray:
+        latest = {k: np.asarray(v)[-1] for k, v in obs.items()}
+        return np.asarray(self.expert.act(latest), dtype=np.float32)[None]

@@ -1,0 +1,334 @@
+"""Closed-loop UR5 episodes against a policy server, through client.ActionChunker and a policy client.
+
+    python -m sim_robot.run --server http://127.0.0.1:8000 --task candy_push --episodes 5 [--transport zenoh]
+                            [--model NAME] [--render out.mp4] [--pace wall|sync]
+
+Time. With ``--pace wall`` (the default) the loop runs at ``control_hz`` of wall-clock time, as a robot
+does: each tick asks the chunker for an action (never waiting longer than part of a tick), steps the
+simulation by one control period (1 / control_hz of simulated time; a few ms of compute), then sleeps to
+the next tick's deadline. Simulated time therefore advances 1:1 with wall time and server latency costs
+ticks exactly as on a real robot: actions that went stale in flight are dropped, and a late or unreachable
+server makes the arm hold its last target until fresh chunks come back. A tick whose work overran its
+period is counted (``overruns``) and the schedule restarts from that moment (no burst of catch-up ticks).
+With ``--pace sync`` simulated time stops while a chunk is computed (Diffusion Policy's evaluation loop,
+``sim_robot.rollout.run_episode``): the policy's quality without latency effects.
+
+The model's metadata (obs spec, n_obs_steps, n_action_steps) comes from the server over HTTP
+(``--server``) for either transport; with ``--transport zenoh`` predictions go over Zenoh
+(``--zenoh-connect``, default ``tcp/127.0.0.1:7447``).
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+import sim_robot
+from client import ActionChunker, LatencyStats, PolicyClient, PolicyError, ZenohPolicyClient
+from sim_robot.rollout import Episode, run_episode
+
+
+@dataclass
+class ModelMeta:
+    name: str
+    obs_spec: dict
+    n_obs_steps: int
+    n_action_steps: int
+    horizon: int
+    action_dim: int
+
+
+def model_meta(info: dict, model: str | None = None) -> ModelMeta:
+    """The fields of ``GET /v1/models/{name}`` (or of the default/only entry of ``GET /v1/models``) we need."""
+    m = info
+    if "models" in info:
+        models = info["models"]
+        if not models:
+            raise ValueError("the server serves no model")
+        if model is not None:
+            matches = [x for x in models if x.get("name") == model]
+            if not matches:
+                raise ValueError(f"the server does not serve model {model!r}; it serves "
+                                 f"{sorted(x.get('name') for x in models)}")
+            m = matches[0]
+        else:
+            default = info.get("default") or info.get("default_model")
+            m = next((x for x in models if x.get("name") == default), models[0])
+    try:
+        return ModelMeta(name=str(m["name"]), obs_spec=dict(m["obs_spec"]), n_obs_steps=int(m["n_obs_steps"]),
+                         n_action_steps=int(m["n_action_steps"]), horizon=int(m["horizon"]),
+                         action_dim=int(m["action_dim"]))
+    except KeyError as e:
+        raise ValueError(f"model metadata from the server lacks {e.args[0]!r}: {sorted(m)}") from None
+
+
+def check_spec(env_spec: dict, model_spec: dict, action_dim_env: int, action_dim_model: int) -> None:
+    """Raise ValueError naming every difference between what the env gives and what the model expects."""
+    problems = []
+    for k, s in model_spec.items():
+        if k not in env_spec:
+            problems.append(f"model needs obs {k!r}, the env has {sorted(env_spec)}")
+        elif list(env_spec[k]["shape"]) != list(s["shape"]) or env_spec[k]["dtype"] != s["dtype"]:
+            problems.append(f"obs {k!r}: model expects {s['shape']} {s['dtype']}, env gives "
+                            f"{env_spec[k]['shape']} {env_spec[k]['dtype']}")
+    if action_dim_env != action_dim_model:
+        problems.append(f"action_dim: model {action_dim_model}, env {action_dim_env}")
+    if problems:
+        raise ValueError("model and task do not fit: " + "; ".join(problems))
+
+
+@dataclass
+class LoopResult:
+    metrics: dict
+    ticks: int
+    overruns: int
+    tick_s: list[float] = field(default_factory=list)     # wall time from one tick start to the next
+    act_s: list[float] = field(default_factory=list)      # time inside chunker.act
+    sources: list[str] = field(default_factory=list)      # "chunk" | "ensemble" | "hold" per tick
+    chunker: dict = field(default_factory=dict)
+    latency: dict = field(default_factory=dict)
+    frames: list = field(default_factory=list)
+
+
+def run_wall_episode(env, chunker: ActionChunker, seed: int | None = None, *, record_frames: bool = False,
+                     on_tick: Callable[[int, Episode, ActionChunker], None] | None = None,
+                     latency: LatencyStats | None = None, policy_stats: LatencyStats | None = None) -> LoopResult:
+    """One wall-clock-paced episode (see the module docstring). ``on_tick(k, episode, chunker)`` runs after
+    each tick's step (tests use it to stop/start the server mid-episode). ``policy_stats`` is the client's
+    LatencyStats: the timings recorded during this episode are copied into ``latency``."""
+    ep = Episode(env, seed=seed, n_obs_steps=1, record_frames=record_frames)
+    chunker.reset()
+    n_before = policy_stats.count if policy_stats is not None else 0
+    chunker.warmup(ep.obs)   # the robot does not start moving before a first chunk
+    period = chunker.period_s
+    res = LoopResult(metrics={}, ticks=0, overruns=0)
+    start = time.perf_counter()
+    next_deadline = start
+    last_tick = None
+    k = 0
+    while not ep.done:
+        t_tick = time.perf_counter()
+        if last_tick is not None:
+            res.tick_s.append(t_tick - last_tick)
+        last_tick = t_tick
+        action = chunker.act(ep.obs)
+        res.act_s.append(chunker.last_step.act_s)
+        res.sources.append(chunker.last_step.source)
+        ep.tick(action)
+        if on_tick is not None:
+            on_tick(k, ep, chunker)
+        k += 1
+        next_deadline += period
+        now = time.perf_counter()
+        if now > next_deadline:
+            res.overruns += 1
+            next_deadline = now
+        else:
+            time.sleep(next_deadline - now)
+    res.ticks = k
+    res.metrics = ep.metrics
+    res.chunker = chunker.stats()
+    res.frames = ep.frames
+    if policy_stats is not None:
+        new = policy_stats.timings()[-(policy_stats.count - n_before):] if policy_stats.count > n_before else []
+        ep_stats = LatencyStats(max(len(new), 1))
+        for t in new:
+            ep_stats.record(t)
+            if latency is not None:
+                latency.record(t)
+        res.latency = ep_stats.summary()
+    return res
+
+
+def _pct(v, q):
+    return float(np.percentile(v, q)) if len(v) else float("nan")
+
+
+def format_rows(rows: list[dict]) -> str:
+    cols = [("episode", "{:d}"), ("seed", "{:d}"), ("success", "{}"), ("avg_jerk", "{:.3f}"), ("iou", "{:.3f}"),
+            ("time_to_complete", "{:.2f}"), ("ticks", "{:d}"), ("fresh_%", "{:.1f}"), ("holds", "{:d}"),
+            ("stale_actions", "{:d}"), ("overruns", "{:d}"), ("tick_p50_ms", "{:.1f}"), ("tick_p99_ms", "{:.1f}"),
+            ("rtt_p50_ms", "{:.1f}"), ("rtt_p99_ms", "{:.1f}"), ("infer_p50_ms", "{:.1f}"),
+            ("infer_p99_ms", "{:.1f}")]
+    cols = [(c, f) for c, f in cols if any(c in r for r in rows)]
+    cells = [[c for c, _ in cols]]
+    for r in rows:
+        line = []
+        for c, f in cols:
+            v = r.get(c)
+            if v is None or (isinstance(v, float) and math.isnan(v)):
+                line.append("-")
+            else:
+                line.append(f.format(v))
+        cells.append(line)
+    widths = [max(len(row[i]) for row in cells) for i in range(len(cols))]
+    return "\n".join("  ".join(x.rjust(w) for x, w in zip(row, widths)) for row in cells)
+
+
+def episode_row(i: int, seed: int, metrics: dict, loop: LoopResult | None = None, latency: dict | None = None):
+    row = {"episode": i, "seed": seed, "success": bool(metrics["success"]), "avg_jerk": metrics.get("avg_jerk"),
+           "iou": metrics.get("iou", float("nan")), "time_to_complete": metrics.get("time_to_complete")}
+    if loop is not None:
+        row.update(ticks=loop.ticks, overruns=loop.overruns, holds=loop.chunker["holds"],
+                   stale_actions=loop.chunker["actions_dropped_stale"],
+                   **{"fresh_%": 100.0 * loop.chunker["fresh_fraction"],
+                      "tick_p50_ms": 1e3 * _pct(loop.tick_s, 50), "tick_p99_ms": 1e3 * _pct(loop.tick_s, 99)})
+    lat = latency if latency is not None else (loop.latency if loop is not None else {})
+    if lat:
+        row.update(rtt_p50_ms=lat["round_trip_ms"]["p50"], rtt_p99_ms=lat["round_trip_ms"]["p99"],
+                   infer_p50_ms=lat["inference_ms"]["p50"], infer_p99_ms=lat["inference_ms"]["p99"])
+    return row
+
+
+def summary_row(rows: list[dict], latency: LatencyStats) -> dict:
+    def mean(k):
+        v = [r[k] for r in rows if r.get(k) is not None and not (isinstance(r[k], float) and math.isnan(r[k]))]
+        return float(np.mean(v)) if v else float("nan")
+
+    out = {"success_rate_%": 100.0 * mean("success"), "avg_jerk": mean("avg_jerk"), "iou": mean("iou"),
+           "time_to_complete": mean("time_to_complete")}
+    s = latency.summary()
+    out.update(rtt_p50_ms=s["round_trip_ms"]["p50"], rtt_p99_ms=s["round_trip_ms"]["p99"],
+               infer_p50_ms=s["inference_ms"]["p50"], infer_p99_ms=s["inference_ms"]["p99"],
+               server_p50_ms=s["server_ms"]["p50"], server_p99_ms=s["server_ms"]["p99"])
+    if any("fresh_%" in r for r in rows):
+        out["fresh_%"] = mean("fresh_%")
+        out["overruns"] = int(sum(r.get("overruns", 0) for r in rows))
+    return out
+
+
+def write_video(path: str, frames: list[np.ndarray], fps: float) -> None:
+    import cv2
+
+    if not frames:
+        raise ValueError("no frames to write")
+    h, w = frames[0].shape[:2]
+    vw = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"mp4v"), float(fps), (w, h))
+    if not vw.isOpened():
+        raise RuntimeError(f"cannot open a video writer for {path}")
+    for f in frames:
+        vw.write(cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
+    vw.release()
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m sim_robot.run", description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--server", required=True, help="the server's HTTP URL, e.g. http://127.0.0.1:8000")
+    p.add_argument("--transport", choices=("http", "zenoh"), default="http")
+    p.add_argument("--model", default=None, help="model name (default: the server's default model)")
+    p.add_argument("--api-key", default=None)
+    p.add_argument("--task", required=True, choices=sorted(sim_robot.TASKS))
+    p.add_argument("--episodes", type=int, default=1)
+    p.add_argument("--seed", type=int, default=0, help="seed of the first episode (then seed+1, ...)")
+    p.add_argument("--render", default=None, metavar="OUT.mp4", help="write the episodes' scene camera video")
+    p.add_argument("--pace", choices=("wall", "sync"), default="wall")
+    p.add_argument("--control-hz", type=float, default=None, help="default: the task's (10 Hz)")
+    p.add_argument("--time-limit", type=float, default=None, help="episode time limit in seconds (default: task's)")
+    p.add_argument("--n-action-steps", type=int, default=None, help="default: the model's")
+    p.add_argument("--prefetch-ticks", type=int, default=None, help="default: n_action_steps // 2; 0 = off")
+    p.add_argument("--ensemble-m", type=float, default=None, help="ACT temporal ensembling weight (default off)")
+    p.add_argument("--num-inference-steps", type=int, default=None)
+    p.add_argument("--timeout-s", type=float, default=5.0)
+    p.add_argument("--zenoh-connect", action="append", default=None, metavar="ENDPOINT",
+                   help="Zenoh endpoint to connect to (repeatable; default tcp/127.0.0.1:7447)")
+    p.add_argument("--zenoh-prefix", default="dpag")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.episodes < 1:
+        print("--episodes must be >= 1", file=sys.stderr)
+        return 2
+    http = PolicyClient(args.server, model=args.model, api_key=args.api_key, timeout_s=args.timeout_s)
+    try:
+        meta = model_meta(http.info(), args.model)
+    except (PolicyError, ValueError) as e:
+        print(f"cannot get the model's metadata from {args.server}: {e}", file=sys.stderr)
+        return 1
+    if args.transport == "zenoh":
+        policy = ZenohPolicyClient(meta.name, prefix=args.zenoh_prefix, timeout_s=args.timeout_s,
+                                   connect=args.zenoh_connect or ["tcp/127.0.0.1:7447"])
+    else:
+        policy = http
+    images = [k for k, s in meta.obs_spec.items() if s.get("image")]
+    env_kw = {}
+    if args.control_hz is not None:
+        env_kw["control_hz"] = args.control_hz
+    if args.time_limit is not None:
+        env_kw["time_limit"] = args.time_limit
+    if images:
+        env_kw["image_size"] = int(meta.obs_spec[images[0]]["shape"][0])
+    env = sim_robot.make(args.task, images=bool(images), **env_kw)
+    try:
+        check_spec(env.obs_spec, meta.obs_spec, env.action_dim, meta.action_dim)
+    except ValueError as e:
+        print(e, file=sys.stderr)
+        return 1
+    n_act = args.n_action_steps or meta.n_action_steps
+    kw = {} if args.num_inference_steps is None else {"num_inference_steps": args.num_inference_steps}
+    print(f"model {meta.name}: horizon {meta.horizon}, n_obs_steps {meta.n_obs_steps}, n_action_steps {n_act}; "
+          f"task {args.task} at {env.control_hz:g} Hz, pace {args.pace}, transport {args.transport}", flush=True)
+    latency = LatencyStats(100_000)
+    rows, frames = [], []
+    chunker = ActionChunker(policy, n_act, env.control_hz, n_obs_steps=meta.n_obs_steps,
+                            prefetch_ticks=args.prefetch_ticks, ensemble_m=args.ensemble_m, predict_kwargs=kw)
+    try:
+        for i in range(args.episodes):
+            seed = args.seed + i
+            if args.pace == "wall":
+                loop = run_wall_episode(env, chunker, seed, record_frames=bool(args.render), latency=latency,
+                                        policy_stats=policy.stats)
+                rows.append(episode_row(i, seed, loop.metrics, loop))
+                frames += loop.frames
+            else:
+                n0 = policy.stats.count
+                out = run_episode(env, _KwPolicy(policy, kw), seed=seed, n_obs_steps=meta.n_obs_steps,
+                                  n_action_steps=n_act, record_frames=bool(args.render))
+                new = policy.stats.timings()[-(policy.stats.count - n0):]
+                ep = LatencyStats(max(len(new), 1))
+                for t in new:
+                    ep.record(t)
+                    latency.record(t)
+                frames += out.pop("frames", [])
+                rows.append(episode_row(i, seed, out, latency=ep.summary()))
+            print(format_rows(rows[-1:]).splitlines()[-1] if i else format_rows(rows), flush=True)
+    except PolicyError as e:
+        print(f"episode failed: {e}", file=sys.stderr)
+        return 1
+    finally:
+        chunker.close()
+        if policy is not http:
+            policy.close()
+        http.close()
+        env.close()
+    print()
+    print(format_rows(rows))
+    print()
+    s = summary_row(rows, latency)
+    print("summary: " + ", ".join(f"{k} {v:.3g}" if isinstance(v, float) else f"{k} {v}" for k, v in s.items()))
+    print(latency.table(f"client latency over {len(latency)} requests ({args.transport}):"))
+    if args.render:
+        write_video(args.render, frames, env.control_hz)
+        print(f"wrote {args.render} ({len(frames)} frames)")
+    return 0
+
+
+class _KwPolicy:
+    """predict(obs) with fixed keyword arguments (num_inference_steps) for rollout.run_episode."""
+
+    def __init__(self, policy, kw: dict):
+        self.policy, self.kw = policy, kw
+
+    def predict(self, obs):
+        return self.policy.predict(obs, **self.kw)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
