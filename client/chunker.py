@@ -241,10 +241,11 @@ class ActionChunker:
         self._tick += 1
         return None if action is None else action.copy()
 
-    def warmup(self, obs: dict, timeout_s: float = 30.0) -> None:
+    def warmup(self, obs: dict) -> None:
         """Before the loop starts (this blocks): fetch the first chunk for ``obs``, taken as tick 0's observation.
 
-        Call it right before the first ``act``; it also warms up the server. Raises the policy's error on failure.
+        Call it right before the first ``act``; it also warms up the server. Raises the policy's error on failure
+        (the policy's own timeout bounds it).
         """
         if self._tick != 0:
             raise RuntimeError("warmup() must come before the first act() of an episode (call reset() first)")

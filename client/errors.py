@@ -67,6 +67,8 @@ def error_from_body(status: int | None, body: Any, *, retry_after_s: float | Non
             code = err.get("code")
             message = err.get("message")
             detail = err.get("detail")
+    if status is None and isinstance(detail, dict) and isinstance(detail.get("status"), int):
+        status = detail["status"]  # Zenoh error replies carry the HTTP-equivalent status in detail
     if message is None:
         message = f"server answered status {status} without a DESIGN §4 error body"
     code = None if code is None else str(code)

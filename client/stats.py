@@ -79,6 +79,11 @@ class LatencyStats:
         with self._lock:
             return len(self._rows)
 
+    def timings(self) -> list[Timing]:
+        """The timings in the window, oldest first."""
+        with self._lock:
+            return list(self._rows)
+
     def values(self, field: str) -> np.ndarray:
         if field not in FIELDS:
             raise KeyError(f"unknown timing field {field!r}; known: {FIELDS}")

@@ -4,8 +4,10 @@ Two modes:
 
 * query (default): ``predict`` sends the msgpack request as a query to ``<prefix>/models/<model>/predict``
   and decodes the reply (the msgpack response, or the error body as an error reply);
-* streaming (``robot_id=...``): ``predict`` publishes the request on ``<prefix>/robots/<robot_id>/obs`` and
-  waits for the message with the same ``request_id`` on ``<prefix>/robots/<robot_id>/actions``.
+* streaming (``robot_id=...``): ``predict`` publishes the request (with ``"model"`` when one is named; the
+  server's default model otherwise) on ``<prefix>/robots/<robot_id>/obs`` and waits for the message with
+  the same ``request_id`` on ``<prefix>/robots/<robot_id>/actions`` (the server drops a queued observation
+  superseded by a newer one of the same robot: its caller then times out).
 
 Nothing is resent once sent. Before sending, the client checks that a server matches the key (Zenoh's
 matching status): while none does, it waits (bounded by ``timeout_s``) and then raises
@@ -114,6 +116,8 @@ class ZenohPolicyClient:
                 obs_timestamp: float | None = None, request_id: str | None = None) -> np.ndarray:
         req = build_request(obs, seed=seed, num_inference_steps=num_inference_steps,
                             obs_timestamp=obs_timestamp, request_id=request_id)
+        if self._publisher is not None and self.model:
+            req["model"] = self.model  # streaming: the server uses its default model without this field
         payload = wire.packb(req)
         deadline = time.monotonic() + self.timeout_s
         with self._lock:
