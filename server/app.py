@@ -1,0 +1,350 @@
+"""``uvicorn server.app:app``: action-chunk prediction over HTTP and Zenoh on onnxruntime (DESIGN.md §4-§6, §9, §10).
+
+``create_app(settings)`` builds an app; the module-level ``app`` reads ``DPAG_*`` from the environment.
+Models load, and Zenoh opens, in the lifespan; on shutdown (uvicorn handles SIGINT/SIGTERM and first
+finishes the HTTP requests in flight) Zenoh stops taking work, the batch queues are computed for up to
+``DPAG_DRAIN_TIMEOUT_S`` and whatever is left is refused with 503, then the Zenoh session closes.
+
+The bind address is uvicorn's: ``uvicorn server.app:app --host 0.0.0.0`` (uvicorn's default is 127.0.0.1);
+``DPAG_HOST`` / ``DPAG_PORT`` are read only by ``python -m server``.
+"""
+from __future__ import annotations
+
+import asyncio
+import hmac
+import json
+import logging
+import math
+import threading
+import time
+from contextlib import asynccontextmanager
+from typing import Any
+
+import numpy as np
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse, Response
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from client import wire
+from server import service
+from server.config import Settings
+from server.errors import ApiError
+from server.metrics import Metrics
+from server.registry import Registry
+from server.zenoh_transport import ZenohTransport
+
+log = logging.getLogger("dpag.server")
+
+MSGPACK = "application/msgpack"
+MSGPACK_TYPES = frozenset({MSGPACK, "application/x-msgpack", "application/vnd.msgpack"})
+JSON = "application/json"
+TIMEOUT_HEADER = "x-dpag-timeout-ms"
+
+_WIRE_DOC = (
+    "Body `application/msgpack` (openpi-client msgpack_numpy layout: an array is the map "
+    "`{\"__ndarray__\": true, \"data\": <raw C-order bytes>, \"dtype\": \"<f4\" | \"|u1\" | ..., \"shape\": [...]}` "
+    "with binary keys) or `application/json` (arrays as nested lists, converted to the spec dtype). "
+    "`obs` maps every key of the model's `obs_spec` to an array of shape `(n_obs_steps, *shape)` and the spec's dtype. "
+    "The response comes in the request's content type. Optional header `X-DPAG-Timeout-Ms`: the request's "
+    "deadline (the server's `DPAG_REQUEST_TIMEOUT_MS` applies too); a request still queued at its deadline gets 504."
+)
+
+_ARRAY_SCHEMA = {"description": "msgpack: an ndarray map; JSON: nested lists", "oneOf": [
+    {"type": "array", "items": {}},
+    {"type": "object", "properties": {"__ndarray__": {"type": "boolean"}, "data": {"type": "string", "format": "binary"},
+                                      "dtype": {"type": "string"}, "shape": {"type": "array", "items": {"type": "integer"}}}},
+]}
+_REQUEST_SCHEMA = {
+    "type": "object", "required": ["obs"], "additionalProperties": False,
+    "properties": {
+        "obs": {"type": "object", "additionalProperties": _ARRAY_SCHEMA,
+                "description": "observation key -> array (n_obs_steps, *shape)"},
+        "request_id": {"type": "string", "maxLength": 128},
+        "obs_timestamp": {"type": "number", "description": "echoed in the response"},
+        "seed": {"type": "integer", "minimum": 0, "description": "same seed, same chunk, whatever the batch"},
+        "num_inference_steps": {"type": "integer", "minimum": 1,
+                                "description": "DDIM steps; = num_train_timesteps is DDPM; at most inference.max_steps"},
+    },
+}
+_RESPONSE_SCHEMA = {
+    "type": "object", "required": ["actions", "n_action_steps", "model", "version", "request_id", "timing"],
+    "properties": {
+        "actions": dict(_ARRAY_SCHEMA, description="float32 (horizon, action_dim), env units"),
+        "n_action_steps": {"type": "integer"}, "model": {"type": "string"}, "version": {"type": "string"},
+        "request_id": {"type": "string"}, "obs_timestamp": {"type": "number"},
+        "timing": {"type": "object", "properties": {k: {"type": "number"} for k in ("queue_ms", "inference_ms", "server_ms")}},
+    },
+}
+_ERROR_SCHEMA = {"type": "object", "properties": {"error": {"type": "object", "required": ["code", "message"], "properties": {
+    "code": {"type": "string"}, "message": {"type": "string"}, "detail": {"type": "object"}}}}}
+
+
+def _err_doc(desc: str) -> dict:
+    return {"description": desc, "content": {JSON: {"schema": _ERROR_SCHEMA}, MSGPACK: {"schema": _ERROR_SCHEMA}}}
+
+
+PREDICT_OPENAPI = {
+    "requestBody": {"required": True, "description": _WIRE_DOC,
+                    "content": {MSGPACK: {"schema": _REQUEST_SCHEMA}, JSON: {"schema": _REQUEST_SCHEMA}}},
+    "responses": {
+        "200": {"description": "the action chunk", "content": {MSGPACK: {"schema": _RESPONSE_SCHEMA},
+                                                               JSON: {"schema": _RESPONSE_SCHEMA}}},
+        "400": _err_doc("undecodable body"), "401": _err_doc("missing or wrong API key"),
+        "404": _err_doc("unknown model"), "413": _err_doc("body over DPAG_MAX_BODY_BYTES"),
+        "415": _err_doc("content type other than msgpack or JSON"),
+        "422": _err_doc("wrong keys, shapes, dtypes, non-finite values, bad seed or num_inference_steps"),
+        "503": _err_doc("queue full (Retry-After) or not ready"), "504": _err_doc("deadline passed before computing"),
+    },
+}
+
+
+def _fmt(ctype: str | None, accept: str) -> str:
+    if ctype in MSGPACK_TYPES:
+        return "msgpack"
+    if ctype == JSON:
+        return "json"
+    return "msgpack" if any(t in accept for t in MSGPACK_TYPES) else "json"
+
+
+def _jsonable(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {k: _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, np.generic):
+        return obj.item()
+    return obj
+
+
+def _encode(obj: dict, fmt: str, status: int = 200, headers: dict | None = None) -> Response:
+    if fmt == "msgpack":
+        return Response(wire.packb(obj), status_code=status, media_type=MSGPACK, headers=headers)
+    return Response(json.dumps(_jsonable(obj), allow_nan=False).encode(), status_code=status, media_type=JSON,
+                    headers=headers)
+
+
+def _error(e: ApiError, fmt: str, rid: str | None = None) -> Response:
+    headers = {}
+    if e.retry_after_s is not None:
+        headers["Retry-After"] = str(int(e.retry_after_s))
+    if e.status == 401:
+        headers["WWW-Authenticate"] = "Bearer"
+    return _encode(e.body(rid), fmt, e.status, headers)
+
+
+def _check_key(request: Request, key: str | None, what: str) -> None:
+    if key is None:
+        return
+    auth = request.headers.get("authorization", "")
+    scheme, _, token = auth.partition(" ")
+    if scheme.lower() != "bearer" or not token:
+        raise ApiError(401, "unauthorized", f"missing {what} key: send 'Authorization: Bearer <key>'")
+    if not hmac.compare_digest(token.strip().encode(), key.encode()):
+        raise ApiError(401, "unauthorized", f"wrong {what} key")
+
+
+async def _read_body(request: Request, limit: int) -> bytes:
+    cl = request.headers.get("content-length")
+    if cl is not None:
+        try:
+            n = int(cl)
+        except ValueError:
+            raise ApiError(400, "bad_request", f"Content-Length {cl[:40]!r} is not an integer") from None
+        if n > limit:
+            raise ApiError(413, "payload_too_large", f"body is {n} bytes, over the limit of {limit} bytes",
+                           {"limit": limit})
+    chunks, size = [], 0
+    async for chunk in request.stream():
+        size += len(chunk)
+        if size > limit:
+            raise ApiError(413, "payload_too_large", f"body is over the limit of {limit} bytes", {"limit": limit})
+        chunks.append(chunk)
+    return b"".join(chunks)
+
+
+def _decode(body: bytes, fmt: str, s: Settings) -> Any:
+    if not body:
+        raise ApiError(400, "bad_request", "empty body")
+    if fmt == "msgpack":
+        try:
+            return wire.unpackb(body, max_bytes=s.max_body_bytes, max_arrays=s.max_arrays,
+                                max_array_bytes=s.max_array_bytes)
+        except wire.WireError as e:
+            raise ApiError(400, "bad_request", f"undecodable msgpack body: {e}") from None
+    try:
+        return json.loads(body)
+    except (ValueError, RecursionError) as e:
+        raise ApiError(400, "bad_request", f"undecodable JSON body: {str(e)[:200]}") from None
+
+
+def _setup_logging(level: str) -> None:
+    log.setLevel(level.upper())
+    if not log.handlers and not logging.getLogger().handlers:
+        h = logging.StreamHandler()
+        h.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+        log.addHandler(h)
+        log.propagate = False
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    s = settings or Settings.from_env()
+    metrics = Metrics()
+    registry = Registry(s, metrics)
+    zt = ZenohTransport(s, registry, metrics) if s.zenoh else None
+    reload_lock = threading.Lock()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        _setup_logging(s.log_level)
+        await asyncio.to_thread(registry.load)
+        if zt is not None:
+            await asyncio.to_thread(zt.open)
+            registry.listeners.append(zt.sync)
+        summ = registry.summary()
+        models = ", ".join(f"{m['name']}/{m['version']}" for m in summ["models"]) or "none"
+        zenoh_txt = (f"zenoh {'up' if zt.up else 'FAILED: ' + str(zt.error)} (prefix {s.zenoh_prefix}, "
+                     f"server_id {s.server_id}, config {s.zenoh_config or 'built-in loopback peer'})") if zt else "zenoh off"
+        log.info("dpag server: models [%s] from %s, default %s; transports: http, %s; predict auth %s, admin auth %s; "
+                 "batching max %d / %.1f ms, queue %d", models, s.models_dir, summ["default_model"], zenoh_txt,
+                 "ON" if s.api_key else "OFF (open)", "ON" if s.admin_key else "OFF (open)", s.max_batch_size,
+                 s.max_queue_delay_ms, s.queue_capacity)
+        for err in summ["errors"]:
+            log.warning("model load problem: %s", err)
+        try:
+            yield
+        finally:
+            t0 = time.monotonic()
+            if zt is not None:
+                zt.stop_intake()
+            await asyncio.to_thread(registry.close, s.drain_timeout_s)
+            if zt is not None:
+                await asyncio.to_thread(zt.close)
+            log.info("dpag server stopped in %.2f s", time.monotonic() - t0)
+
+    app = FastAPI(
+        title="DP-AG policy server",
+        version="0.1.0",
+        description="Action-chunk prediction for Action-Guided Diffusion Policy bundles on onnxruntime. " + _WIRE_DOC,
+        lifespan=lifespan,
+    )
+    app.state.settings, app.state.registry, app.state.metrics, app.state.zenoh = s, registry, metrics, zt
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http_exc(request: Request, exc: StarletteHTTPException):
+        code = {404: "not_found", 405: "method_not_allowed"}.get(exc.status_code, "http_error")
+        return _error(ApiError(exc.status_code, code, str(exc.detail)), "json")
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation_exc(request: Request, exc: RequestValidationError):
+        return _error(ApiError(422, "invalid_request", "invalid request parameters", {"errors": str(exc.errors())[:500]}), "json")
+
+    def ready_problems() -> list[str]:
+        problems = registry.ready_problems()
+        if zt is not None and not zt.up:
+            problems.append(f"zenoh is not up: {zt.error or 'not opened yet'}")
+        return problems
+
+    @app.get("/healthz", summary="liveness (no side effects)")
+    async def healthz():
+        return {"status": "ok"}
+
+    @app.get("/readyz", summary="200 once every model is loaded (and Zenoh is up when enabled), else 503")
+    async def readyz():
+        problems = ready_problems()
+        detail = {**registry.summary(), "zenoh": None if zt is None else {"up": zt.up, "error": zt.error}}
+        if problems:
+            return _error(ApiError(503, "not_ready", "; ".join(problems), detail), "json")
+        return {"ready": True, **detail}
+
+    @app.get("/v1/models", summary="the bundles served")
+    async def list_models():
+        return {**registry.summary(), "models": [e.bundle.public_info() for e in registry.entries.values()]}
+
+    @app.get("/v1/models/{name}", summary="one bundle's spec and metadata")
+    async def model_info(name: str):
+        try:
+            return registry.get(name).bundle.public_info()
+        except ApiError as e:
+            return _error(e, "json")
+
+    async def predict(request: Request, name: str | None) -> Response:
+        t0 = time.perf_counter()
+        ctype = (request.headers.get("content-type") or "").split(";")[0].strip().lower() or None
+        fmt = _fmt(ctype, request.headers.get("accept", ""))
+        model_label, rid = "_unknown", None
+        try:
+            _check_key(request, s.api_key, "API")
+            entry = registry.get(name)
+            model_label = entry.name
+            if ctype not in MSGPACK_TYPES and ctype != JSON:
+                raise ApiError(415, "unsupported_media_type",
+                               f"Content-Type {ctype!r} is not supported; send {MSGPACK} or {JSON}")
+            budget = s.request_timeout_ms
+            if (h := request.headers.get(TIMEOUT_HEADER)) is not None:
+                try:
+                    budget = min(budget, float(h))
+                except ValueError:
+                    raise ApiError(400, "bad_request", f"header X-DPAG-Timeout-Ms {h[:40]!r} is not a number") from None
+                if not math.isfinite(budget) or budget < 0:
+                    raise ApiError(400, "bad_request", f"header X-DPAG-Timeout-Ms {h[:40]!r} must be >= 0")
+            deadline = time.monotonic() + budget / 1000.0
+            obj = _decode(await _read_body(request, s.max_body_bytes), fmt, s)
+            if isinstance(obj, dict) and isinstance(obj.get("request_id"), str):
+                rid = obj["request_id"]
+            entry, job, fut = service.submit(registry, name, obj, "http", deadline)
+            rid = job.request_id
+            res = await service.wait(fut)
+            resp = _encode(service.response(entry, job, res, t0), fmt, headers={"X-Request-ID": rid})
+            status = 200
+        except ApiError as e:
+            resp, status = _error(e, fmt, rid), e.status
+        except asyncio.CancelledError:
+            metrics.observe_request(model_label, "http", "cancelled", time.perf_counter() - t0)
+            raise
+        except Exception as e:  # noqa: BLE001 - a bug must still answer in the error shape
+            log.exception("predict failed")
+            resp, status = _error(ApiError(500, "internal", f"internal error: {type(e).__name__}"), fmt, rid), 500
+        dt = time.perf_counter() - t0
+        metrics.observe_request(model_label, "http", status, dt)
+        log.debug("http predict model=%s status=%d request_id=%s %.2f ms", model_label, status, rid, dt * 1000)
+        return resp
+
+    @app.post("/v1/models/{name}/predict", summary="predict an action chunk with model {name}",
+              openapi_extra=PREDICT_OPENAPI, response_class=Response)
+    async def predict_named(name: str, request: Request):
+        return await predict(request, name)
+
+    @app.post("/v1/predict", summary="predict an action chunk with the default model",
+              openapi_extra=PREDICT_OPENAPI, response_class=Response)
+    async def predict_default(request: Request):
+        return await predict(request, None)
+
+    @app.post("/v1/admin/reload", summary="re-scan the models directory and swap atomically (admin key when set)",
+              responses={401: _err_doc("missing or wrong admin key")})
+    async def reload(request: Request):
+        try:
+            _check_key(request, s.admin_key, "admin")
+        except ApiError as e:
+            return _error(e, "json")
+
+        def run():
+            with reload_lock:
+                return registry.load()
+
+        summ = await asyncio.to_thread(run)
+        metrics.reloads.labels("ok" if not summ["errors"] else "with_errors").inc()
+        log.info("reload: models %s, errors %d", [f"{m['name']}/{m['version']}" for m in summ["models"]], len(summ["errors"]))
+        return summ
+
+    @app.get("/metrics", summary="Prometheus text format", response_class=Response)
+    async def prom():
+        data, ctype = metrics.render()
+        return Response(data, media_type=ctype)
+
+    return app
+
+
+app = create_app()

@@ -1,0 +1,160 @@
+"""The served models: scans ``<models_dir>/<name>/<version>/`` and swaps the whole set atomically.
+
+Per name the highest version that loads is served (numeric versions compare as numbers and rank above
+other names); every bundle that fails is reported with its :class:`~server.bundle.BundleError` message.
+A reload loads the new set first, then swaps it in under a lock; the old models' batchers stop taking
+work and finish what they hold, so in-flight requests complete on the old model.
+"""
+from __future__ import annotations
+
+import logging
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+from server.batcher import Batcher, Job
+from server.bundle import MODEL_JSON, Bundle, BundleError, OrtPolicy, read_bundle
+from server.config import Settings
+from server.errors import ApiError
+from server.metrics import Metrics
+
+log = logging.getLogger("dpag.server")
+
+#: how long an unloaded model's batcher keeps computing what it already holds
+RETIRE_DRAIN_S = 30.0
+
+
+@dataclass(frozen=True)
+class ModelEntry:
+    bundle: Bundle
+    policy: OrtPolicy
+    batcher: Batcher
+
+    @property
+    def name(self) -> str:
+        return self.bundle.name
+
+
+def _version_key(v: str):
+    return (1, int(v), "") if v.isdigit() else (0, 0, v)
+
+
+class Registry:
+    def __init__(self, settings: Settings, metrics: Metrics):
+        self.settings = settings
+        self.metrics = metrics
+        self._lock = threading.Lock()
+        self._entries: dict[str, ModelEntry] = {}
+        self._names_found: set[str] = set()
+        self.errors: list[str] = []
+        self.loaded = False
+        self.listeners: list[Callable[[dict[str, ModelEntry]], None]] = []
+
+    # ------------------------------------------------------------------ reading
+    @property
+    def entries(self) -> dict[str, ModelEntry]:
+        return self._entries
+
+    def default_name(self) -> str | None:
+        e = self._entries
+        if self.settings.default_model:
+            return self.settings.default_model if self.settings.default_model in e else None
+        return min(e) if e else None
+
+    def get(self, name: str | None) -> ModelEntry:
+        e = self._entries
+        if name is None:
+            d = self.default_name()
+            if d is None:
+                if self.settings.default_model:
+                    raise ApiError(503, "not_ready", f"the default model {self.settings.default_model!r} is not loaded")
+                raise ApiError(503, "not_ready", f"no model is loaded (models directory {self.settings.models_dir})")
+            return e[d]
+        if name not in e:
+            raise ApiError(404, "unknown_model", f"unknown model {name!r}; served: {sorted(e) or 'none'}",
+                           {"model": name, "served": sorted(e)})
+        return e[name]
+
+    def ready_problems(self) -> list[str]:
+        problems = []
+        if not self.loaded:
+            problems.append("models are still loading")
+        elif not self._entries:
+            problems.append(f"no model is loaded from {self.settings.models_dir}")
+        missing = sorted(self._names_found - set(self._entries))
+        if missing:
+            problems.append(f"no loadable version of: {', '.join(missing)}")
+        if self.settings.default_model and self.loaded and self.settings.default_model not in self._entries:
+            problems.append(f"default model {self.settings.default_model!r} is not loaded")
+        return problems
+
+    # ------------------------------------------------------------------ writing
+    def submit(self, entry: ModelEntry, job: Job):
+        """Queue ``job`` on ``entry`` if that entry still takes work; None when it was swapped out meanwhile."""
+        with self._lock:
+            if not entry.batcher.accepting:
+                return None
+            return entry.batcher.submit(job)
+
+    def _scan(self) -> tuple[dict[str, ModelEntry], set[str], list[str]]:
+        s = self.settings
+        root = Path(s.models_dir)
+        entries: dict[str, ModelEntry] = {}
+        names: set[str] = set()
+        errors: list[str] = []
+        if not root.is_dir():
+            errors.append(f"models directory {root} does not exist")
+            return entries, names, errors
+        for name_dir in sorted(p for p in root.iterdir() if p.is_dir()):
+            versions = sorted((p for p in name_dir.iterdir() if p.is_dir() and (p / MODEL_JSON).exists()),
+                              key=lambda p: _version_key(p.name), reverse=True)
+            if not versions:
+                continue
+            names.add(name_dir.name)
+            for vdir in versions:
+                try:
+                    bundle = read_bundle(vdir)
+                    if (bundle.name, bundle.version) != (name_dir.name, vdir.name):
+                        raise BundleError(f"{vdir}: directory says {name_dir.name}/{vdir.name}, model.json says "
+                                          f"{bundle.name}/{bundle.version}")
+                    policy = OrtPolicy(bundle, intra_op_threads=s.ort_intra_threads, inter_op_threads=s.ort_inter_threads)
+                except BundleError as e:
+                    errors.append(str(e))
+                    log.error("not serving %s: %s", vdir, e)
+                    continue
+                batcher = Batcher(bundle.name, policy, self.metrics, max_batch_size=s.max_batch_size,
+                                  max_queue_delay_s=s.max_queue_delay_ms / 1000.0, capacity=s.queue_capacity)
+                entries[bundle.name] = ModelEntry(bundle, policy, batcher)
+                break
+        return entries, names, errors
+
+    def load(self) -> dict:
+        """(Re)scan the models directory and swap the new set in atomically; returns a summary."""
+        entries, names, errors = self._scan()
+        with self._lock:
+            old = self._entries
+            self._entries, self._names_found, self.errors = entries, names, errors
+            self.loaded = True
+            for e in old.values():
+                e.batcher.close(RETIRE_DRAIN_S)
+        self.metrics.models_loaded.set(len(entries))
+        for fn in self.listeners:
+            fn(entries)
+        return self.summary()
+
+    def close(self, drain_s: float) -> None:
+        with self._lock:
+            entries = list(self._entries.values())
+            for e in entries:
+                e.batcher.close(drain_s)
+        for e in entries:
+            e.batcher.join(drain_s + 1.0)
+
+    def summary(self) -> dict:
+        return {
+            "models": [{"name": e.name, "version": e.bundle.version, "algo": e.bundle.meta["algo"]}
+                       for e in self._entries.values()],
+            "default_model": self.default_name(),
+            "errors": list(self.errors),
+        }

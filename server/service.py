@@ -1,0 +1,166 @@
+"""What every transport shares: request validation against the obs spec, queuing, and the response map.
+
+A predict request (DESIGN.md §4) is ``{"obs": {key: array}, "request_id"?, "obs_timestamp"?, "seed"?,
+"num_inference_steps"?}``; arrays are numpy arrays (msgpack) or nested lists (JSON), converted to the
+spec dtype.  Every problem is an :class:`~server.errors.ApiError` (422 for content, naming the key, what
+was expected and what came).
+"""
+from __future__ import annotations
+
+import asyncio
+import math
+import secrets
+import time
+import uuid
+from concurrent.futures import Future
+from typing import Any
+
+import numpy as np
+
+from server.batcher import Job, Result
+from server.errors import ApiError, invalid
+from server.registry import ModelEntry, Registry
+
+REQUEST_FIELDS = ("obs", "request_id", "obs_timestamp", "seed", "num_inference_steps")
+MAX_SEED = 2**64 - 1
+MAX_REQUEST_ID = 128
+
+
+def _describe(v: Any) -> str:
+    if isinstance(v, np.ndarray):
+        return f"array of dtype {v.dtype} and shape {list(v.shape)}"
+    return type(v).__name__
+
+
+def _as_int(v: Any) -> int | None:
+    if isinstance(v, (bool, np.bool_)):
+        return None
+    if isinstance(v, (int, np.integer)):
+        return int(v)
+    return None
+
+
+def _to_array(key: str, value: Any, dtype: np.dtype, want: tuple[int, ...]) -> np.ndarray:
+    if isinstance(value, np.ndarray):
+        arr = value
+        if arr.dtype != dtype:
+            raise invalid(f"obs[{key!r}]: expected dtype {dtype}, got {arr.dtype}", key=key,
+                          expected={"dtype": str(dtype), "shape": list(want)}, got={"dtype": str(arr.dtype), "shape": list(arr.shape)})
+    elif isinstance(value, list):
+        try:
+            arr = np.asarray(value)
+        except (ValueError, TypeError, OverflowError, RecursionError) as e:
+            raise invalid(f"obs[{key!r}]: not a rectangular array of numbers ({str(e)[:120]}); expected shape {list(want)}",
+                          key=key, expected={"dtype": str(dtype), "shape": list(want)}) from None
+        if arr.dtype.kind not in "iuf":
+            raise invalid(f"obs[{key!r}]: expected numbers of dtype {dtype} and shape {list(want)}, got elements of "
+                          f"kind {arr.dtype} (shape {list(arr.shape)})", key=key,
+                          expected={"dtype": str(dtype), "shape": list(want)})
+        if dtype == np.uint8:
+            if arr.size and (arr.dtype.kind == "f" or arr.min() < 0 or arr.max() > 255):
+                raise invalid(f"obs[{key!r}]: expected integers in [0, 255] (uint8), got "
+                              f"{'non-integer values' if arr.dtype.kind == 'f' else 'values out of range'}", key=key,
+                              expected={"dtype": "uint8", "shape": list(want)})
+        with np.errstate(over="ignore", invalid="ignore"):
+            arr = arr.astype(dtype)
+    else:
+        raise invalid(f"obs[{key!r}]: expected an array of dtype {dtype} and shape {list(want)}, got {_describe(value)}",
+                      key=key, expected={"dtype": str(dtype), "shape": list(want)})
+    if arr.shape != want:
+        raise invalid(f"obs[{key!r}]: expected shape {list(want)} (n_obs_steps, *shape), got {list(arr.shape)}",
+                      key=key, expected={"dtype": str(dtype), "shape": list(want)},
+                      got={"dtype": str(arr.dtype), "shape": list(arr.shape)})
+    if arr.dtype.kind == "f" and not np.isfinite(arr).all():
+        bad = int(np.size(arr) - np.count_nonzero(np.isfinite(arr)))
+        raise invalid(f"obs[{key!r}]: {bad} non-finite value(s) (NaN or inf); all values must be finite", key=key)
+    return np.ascontiguousarray(arr)
+
+
+def build_job(obj: Any, entry: ModelEntry, transport: str, deadline: float, *, extra_fields: tuple[str, ...] = ()) -> Job:
+    """Validate one decoded request against ``entry``'s spec; raise ApiError(422) naming the problem."""
+    b = entry.bundle
+    if not isinstance(obj, dict):
+        raise invalid(f"the request must be a map with an 'obs' field, got {_describe(obj)}")
+    unknown = sorted(str(k) for k in obj if k not in REQUEST_FIELDS and k not in extra_fields)
+    if unknown:
+        raise invalid(f"unknown request field(s) {unknown}; allowed: {list(REQUEST_FIELDS)}", fields=unknown)
+    rid = obj.get("request_id")
+    if rid is None:
+        rid = uuid.uuid4().hex
+    elif not isinstance(rid, str) or not 0 < len(rid) <= MAX_REQUEST_ID:
+        raise invalid(f"request_id must be a string of 1..{MAX_REQUEST_ID} characters, got {_describe(rid)}")
+    obs = obj.get("obs")
+    if not isinstance(obs, dict):
+        raise invalid(f"field 'obs' must be a map of observation key -> array, got "
+                      f"{'nothing' if obs is None else _describe(obs)}", expected=sorted(b.obs_spec))
+    spec = b.obs_spec
+    missing = sorted(k for k in spec if k not in obs)
+    extra = sorted(str(k) for k in obs if k not in spec)
+    if missing or extra:
+        parts = ([f"missing key(s) {missing}"] if missing else []) + ([f"unexpected key(s) {extra}"] if extra else [])
+        raise invalid(f"obs: {' and '.join(parts)}; model {b.name!r} expects {sorted(spec)}",
+                      missing=missing, unexpected=extra, expected=sorted(spec))
+    arrays = {k: _to_array(k, obs[k], np.dtype(s["dtype"]), (b.n_obs_steps, *s["shape"])) for k, s in spec.items()}
+    seed = obj.get("seed")
+    if seed is None:
+        seed = secrets.randbits(63)
+    else:
+        s = _as_int(seed)
+        if s is None or not 0 <= s <= MAX_SEED:
+            raise invalid(f"seed must be an integer in [0, 2**64 - 1], got {seed!r:.40}"
+                          if s is not None else f"seed must be an integer, got {_describe(seed)}")
+        seed = s
+    steps = obj.get("num_inference_steps")
+    if steps is None:
+        steps = b.default_steps
+    else:
+        n = _as_int(steps)
+        if n is None or not 1 <= n <= b.max_steps:
+            raise invalid(f"num_inference_steps must be an integer in [1, {b.max_steps}], got "
+                          f"{steps!r:.40}" if n is not None else
+                          f"num_inference_steps must be an integer in [1, {b.max_steps}], got {_describe(steps)}",
+                          expected=[1, b.max_steps])
+        steps = n
+    ts = obj.get("obs_timestamp")
+    if ts is not None:
+        if isinstance(ts, (bool, np.bool_)) or not isinstance(ts, (int, float, np.integer, np.floating)) \
+                or not math.isfinite(float(ts)):
+            raise invalid(f"obs_timestamp must be a finite number, got {ts!r:.40}")
+        ts = float(ts)
+    return Job(obs=arrays, seed=seed, num_steps=steps, request_id=rid, transport=transport,
+               deadline=deadline, obs_timestamp=ts)
+
+
+def submit(registry: Registry, name: str | None, obj: Any, transport: str, deadline: float,
+           extra_fields: tuple[str, ...] = ()) -> tuple[ModelEntry, Job, Future]:
+    """Validate against the model served now and queue; if a reload swapped it out meanwhile, redo on the new one."""
+    for _ in range(5):
+        entry = registry.get(name)
+        job = build_job(obj, entry, transport, deadline, extra_fields=extra_fields)
+        fut = registry.submit(entry, job)
+        if fut is not None:
+            return entry, job, fut
+    raise ApiError(503, "not_ready", "the model set is being reloaded; try again", retry_after_s=1)
+
+
+def response(entry: ModelEntry, job: Job, res: Result, t_received: float) -> dict:
+    out = {
+        "actions": res.actions,
+        "n_action_steps": entry.bundle.n_action_steps,
+        "model": entry.bundle.name,
+        "version": entry.bundle.version,
+        "request_id": job.request_id,
+    }
+    if job.obs_timestamp is not None:
+        out["obs_timestamp"] = job.obs_timestamp
+    out["timing"] = {
+        "queue_ms": res.queue_s * 1000.0,
+        "inference_ms": res.inference_s * 1000.0,
+        "server_ms": (time.perf_counter() - t_received) * 1000.0,
+    }
+    return out
+
+
+async def wait(fut: Future) -> Result:
+    """Await a batcher future from the event loop (cancelling it if the caller goes away)."""
+    return await asyncio.wrap_future(fut)

@@ -1,0 +1,241 @@
+"""Zenoh transport (DESIGN.md §6), in the server process, opened in the app's lifespan and always closed.
+
+* ``<prefix>/models/<name>/predict``: one queryable per served model (re-declared on reload); the query
+  payload is the msgpack predict request, the reply the msgpack response, an error the error map sent
+  with ``reply_err``;
+* ``<prefix>/robots/<robot_id>/obs`` -> ``<prefix>/robots/<robot_id>/actions``: a subscriber takes each
+  observation (the same request map, optionally with ``"model"``; default model otherwise) and the
+  server publishes the response or the error map on the robot's actions key.  Only the newest
+  observation of a robot matters: one still queued when the next arrives is dropped, not computed;
+* ``<prefix>/servers/<server_id>``: this replica's liveliness token.
+
+The session's mode, endpoints, TLS, user/password and access control come from the standard Zenoh
+JSON5 config file named by ``DPAG_ZENOH_CONFIG``; without one the session is a peer listening on
+``tcp/127.0.0.1:7447`` with multicast scouting off.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from concurrent.futures import Future
+
+from client import wire
+from server import service
+from server.config import Settings
+from server.errors import ApiError
+from server.metrics import Metrics
+from server.registry import ModelEntry, Registry
+
+log = logging.getLogger("dpag.server")
+
+DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
+
+
+def make_config(settings: Settings):
+    import zenoh
+
+    if settings.zenoh_config is not None:
+        return zenoh.Config.from_file(str(settings.zenoh_config))
+    cfg = zenoh.Config()
+    cfg.insert_json5("mode", json.dumps("peer"))
+    cfg.insert_json5("listen/endpoints", json.dumps([DEFAULT_LISTEN]))
+    cfg.insert_json5("scouting/multicast/enabled", "false")
+    return cfg
+
+
+class ZenohTransport:
+    def __init__(self, settings: Settings, registry: Registry, metrics: Metrics):
+        self.settings = settings
+        self.registry = registry
+        self.metrics = metrics
+        self.prefix = settings.zenoh_prefix
+        self.session = None
+        self.error: str | None = None
+        self._queryables: dict[str, object] = {}
+        self._subscriber = None
+        self._token = None
+        self._lock = threading.Lock()
+        self._latest: dict[str, Future] = {}
+        self._closing = False
+
+    @property
+    def up(self) -> bool:
+        return self.session is not None and self.error is None
+
+    # ------------------------------------------------------------------ lifecycle
+    def open(self) -> None:
+        import zenoh
+
+        try:
+            self.session = zenoh.open(make_config(self.settings))
+            self._token = self.session.liveliness().declare_token(f"{self.prefix}/servers/{self.settings.server_id}")
+            self._subscriber = self.session.declare_subscriber(f"{self.prefix}/robots/*/obs", self._on_obs)
+            self.sync(self.registry.entries)
+        except Exception as e:  # noqa: BLE001 - zenoh raises ZError for bad configs/endpoints
+            self.error = f"{type(e).__name__}: {e}"
+            log.error("Zenoh transport did not open: %s", self.error)
+            self.close()
+            self.error = self.error or "closed"
+
+    def sync(self, entries: dict[str, ModelEntry]) -> None:
+        """Declare a queryable per served model, undeclare those of models no longer served."""
+        with self._lock:
+            if self.session is None or self._closing:
+                return
+            for name in list(self._queryables):
+                if name not in entries:
+                    self._queryables.pop(name).undeclare()
+            for name in entries:
+                if name not in self._queryables:
+                    self._queryables[name] = self.session.declare_queryable(
+                        f"{self.prefix}/models/{name}/predict", lambda q, n=name: self._on_query(n, q), complete=True)
+
+    def stop_intake(self) -> None:
+        """Stop taking queries and observations (first step of shutdown); the session stays open to answer."""
+        with self._lock:
+            self._closing = True
+            for q in self._queryables.values():
+                q.undeclare()
+            self._queryables.clear()
+            if self._subscriber is not None:
+                self._subscriber.undeclare()
+                self._subscriber = None
+
+    def close(self) -> None:
+        self.stop_intake()
+        with self._lock:
+            if self._token is not None:
+                try:
+                    self._token.undeclare()
+                except Exception:  # noqa: BLE001 - already gone with the session
+                    pass
+                self._token = None
+            if self.session is not None:
+                self.session.close()
+                self.session = None
+
+    # ------------------------------------------------------------------ handlers (zenoh threads)
+    def _decode(self, payload) -> object:
+        data = payload.to_bytes() if payload is not None else b""
+        s = self.settings
+        if len(data) > s.max_body_bytes:
+            raise ApiError(413, "payload_too_large", f"payload is {len(data)} bytes, over the limit of {s.max_body_bytes}")
+        try:
+            return wire.unpackb(data, max_bytes=s.max_body_bytes, max_arrays=s.max_arrays,
+                                max_array_bytes=s.max_array_bytes)
+        except wire.WireError as e:
+            raise ApiError(400, "bad_request", f"undecodable msgpack payload: {e}") from None
+
+    def _deadline(self) -> float:
+        return time.monotonic() + self.settings.request_timeout_ms / 1000.0
+
+    def _on_query(self, name: str, query) -> None:
+        t0 = time.perf_counter()
+        key = f"{self.prefix}/models/{name}/predict"
+        rid = None
+        try:
+            obj = self._decode(query.payload)
+            if isinstance(obj, dict) and isinstance(obj.get("request_id"), str):
+                rid = obj["request_id"]
+            entry, job, fut = service.submit(self.registry, name, obj, "zenoh", self._deadline())
+        except ApiError as e:
+            self._finish_err(query, e, name, rid, t0)
+            return
+        except Exception as e:  # noqa: BLE001 - never leave a query hanging
+            log.exception("zenoh query on %s failed", key)
+            self._finish_err(query, ApiError(500, "internal", f"internal error: {type(e).__name__}"), name, rid, t0)
+            return
+
+        def done(f: Future) -> None:
+            try:
+                res = f.result()
+            except ApiError as e:
+                self._finish_err(query, e, name, job.request_id, t0)
+                return
+            except BaseException as e:  # noqa: BLE001 - cancelled or inference crash
+                self._finish_err(query, ApiError(503, "cancelled", f"not computed: {type(e).__name__}"), name,
+                                 job.request_id, t0)
+                return
+            try:
+                query.reply(key, wire.packb(service.response(entry, job, res, t0)))
+            except Exception as e:  # noqa: BLE001 - the querier or the session went away
+                log.debug("zenoh reply for %s lost: %s", job.request_id, e)
+            finally:
+                _drop(query)
+            self._record(name, 200, t0, job.request_id)
+
+        fut.add_done_callback(done)
+
+    def _finish_err(self, query, e: ApiError, name: str, rid: str | None, t0: float) -> None:
+        try:
+            query.reply_err(wire.packb(e.body(rid)))
+        except Exception as ex:  # noqa: BLE001
+            log.debug("zenoh error reply lost: %s", ex)
+        finally:
+            _drop(query)
+        self._record(name if name in self.registry.entries else "_unknown", e.status, t0, rid, e.message)
+
+    def _record(self, model: str, status: int | str, t0: float, rid: str | None, msg: str = "") -> None:
+        dt = time.perf_counter() - t0
+        self.metrics.observe_request(model, "zenoh", status, dt)
+        log.debug("zenoh predict model=%s status=%s request_id=%s %.2f ms %s", model, status, rid, dt * 1000, msg)
+
+    def _on_obs(self, sample) -> None:
+        t0 = time.perf_counter()
+        robot = str(sample.key_expr).split("/")[-2]
+        out_key = f"{self.prefix}/robots/{robot}/actions"
+        rid = None
+        name = None
+        try:
+            obj = self._decode(sample.payload)
+            if isinstance(obj, dict):
+                rid = obj.get("request_id") if isinstance(obj.get("request_id"), str) else None
+                name = obj.pop("model", None)
+                if name is not None and not isinstance(name, str):
+                    raise ApiError(422, "invalid_request", f"field 'model' must be a model name, got {type(name).__name__}")
+            entry, job, fut = service.submit(self.registry, name, obj, "zenoh", self._deadline())
+        except ApiError as e:
+            self._publish(out_key, e.body(rid))
+            self._record(name or "_default", e.status, t0, rid, e.message)
+            return
+        with self._lock:
+            prev = self._latest.get(robot)
+            self._latest[robot] = fut
+        if prev is not None and prev.cancel():
+            log.debug("robot %s: dropped a queued observation superseded by request %s", robot, job.request_id)
+
+        def done(f: Future) -> None:
+            with self._lock:
+                if self._latest.get(robot) is f:
+                    del self._latest[robot]
+            if f.cancelled():
+                self._record(entry.name, "superseded", t0, job.request_id)
+                return
+            try:
+                res = f.result()
+            except ApiError as e:
+                self._publish(out_key, e.body(job.request_id))
+                self._record(entry.name, e.status, t0, job.request_id, e.message)
+                return
+            self._publish(out_key, service.response(entry, job, res, t0))
+            self._record(entry.name, 200, t0, job.request_id)
+
+        fut.add_done_callback(done)
+
+    def _publish(self, key: str, msg: dict) -> None:
+        s = self.session
+        if s is None:
+            return
+        try:
+            s.put(key, wire.packb(msg))
+        except Exception as e:  # noqa: BLE001 - session closing
+            log.debug("zenoh publish on %s lost: %s", key, e)
+
+
+def _drop(query) -> None:
+    try:
+        query.drop()
+    except Exception:  # noqa: BLE001 - already finalised
+        pass
