@@ -32,6 +32,7 @@ from .errors import PolicyError, PolicyServerError, PolicyTimeout, PolicyUnavail
 from .stats import LatencyStats, Timing
 
 MSGPACK = "application/msgpack"
+TIMEOUT_HEADER = "X-DPAG-Timeout-Ms"
 
 
 class PolicyClient:
@@ -39,7 +40,8 @@ class PolicyClient:
 
     url: ``http://host:port`` (an optional path prefix is kept). model: the model name
     (``None``: the server's default model, ``POST /v1/predict``). api_key: sent as
-    ``Authorization: Bearer <key>``. timeout_s: deadline of one call, retries included.
+    ``Authorization: Bearer <key>``. timeout_s: deadline of one call, retries included; predict requests
+    carry the time left in ``X-DPAG-Timeout-Ms`` so the server does not compute answers that come too late.
     """
 
     def __init__(self, url: str = "http://127.0.0.1:8000", model: str | None = None, api_key: str | None = None,
@@ -120,10 +122,12 @@ class PolicyClient:
         self.close()
 
     # ------------------------------------------------------------------ transport
-    def _headers(self, has_body: bool) -> dict:
+    def _headers(self, has_body: bool, left_s: float) -> dict:
         h = {"Accept": MSGPACK, "Connection": "keep-alive"}
         if has_body:
             h["Content-Type"] = MSGPACK
+            # our deadline: the server answers 504 instead of computing a chunk nobody waits for any more
+            h[TIMEOUT_HEADER] = str(max(int(left_s * 1e3), 1))
         if self.api_key:
             h["Authorization"] = f"Bearer {self.api_key}"
         return h
@@ -185,8 +189,9 @@ class PolicyClient:
                 # -- send + receive phase: the request may execute from here on
                 t0 = time.perf_counter()
                 try:
-                    conn.sock.settimeout(max(deadline - time.monotonic(), 1e-3))
-                    conn.request(method, url_path, body=body, headers=self._headers(body is not None))
+                    left = max(deadline - time.monotonic(), 1e-3)
+                    conn.sock.settimeout(left)
+                    conn.request(method, url_path, body=body, headers=self._headers(body is not None, left))
                     resp = conn.getresponse()
                     data = resp.read()
                 except (socket.timeout, TimeoutError) as e:

@@ -1,0 +1,414 @@
+"""End to end: the client and ActionChunker against real ``uvicorn server.app:app`` subprocesses on 127.0.0.1
+(HTTP and Zenoh on one server), serving the tiny model trained in this test session (``tiny_bundle``).
+
+What each test exercises is said in its docstring. The "slow server" is the real server behind a small
+delaying TCP proxy written here (every byte from the server to the client is held back ``delay`` seconds).
+No timed asserts: periods are checked structurally (``act`` never blocked more than 1.5 periods; ticks counted).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from client import (ActionChunker, PolicyClient, PolicyRejected, PolicyTimeout, PolicyUnavailable,
+                    ZenohPolicyClient)
+from client import wire
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def free_port() -> int:
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+class ServerProcess:
+    """``uvicorn server.app:app`` on 127.0.0.1:<port>, Zenoh peer listening on tcp/127.0.0.1:<zenoh_port>."""
+
+    def __init__(self, models_dir: Path, workdir: Path, env: dict | None = None, zenoh: bool = True):
+        self.models_dir = models_dir
+        self.port = free_port()
+        self.zenoh_port = free_port() if zenoh else None
+        self.workdir = workdir
+        self.log_path = workdir / f"server-{self.port}.log"
+        self.env = {**os.environ, "DPAG_MODELS_DIR": str(models_dir), "DPAG_ORT_INTRA_THREADS": "1",
+                    "DPAG_LOG_LEVEL": "warning", **(env or {})}
+        if zenoh:
+            cfg = workdir / f"zenoh-{self.zenoh_port}.json5"
+            cfg.write_text(json.dumps({"mode": "peer", "listen": {"endpoints": [f"tcp/127.0.0.1:{self.zenoh_port}"]},
+                                       "scouting": {"multicast": {"enabled": False}}}))
+            self.env.update(DPAG_ZENOH="1", DPAG_ZENOH_CONFIG=str(cfg))
+        self.proc: subprocess.Popen | None = None
+        self.url = f"http://127.0.0.1:{self.port}"
+
+    def start(self) -> "ServerProcess":
+        log = open(self.log_path, "ab")
+        self.proc = subprocess.Popen([sys.executable, "-m", "uvicorn", "server.app:app", "--host", "127.0.0.1",
+                                      "--port", str(self.port), "--log-level", "warning"],
+                                     cwd=REPO, env=self.env, stdout=log, stderr=subprocess.STDOUT)
+        log.close()
+        return self
+
+    def wait_ready(self, timeout_s: float = 90.0) -> "ServerProcess":
+        c = PolicyClient(self.url, timeout_s=2.0, max_retries=0)
+        deadline = time.monotonic() + timeout_s
+        try:
+            while time.monotonic() < deadline:
+                if self.proc.poll() is not None:
+                    raise RuntimeError(f"server exited with {self.proc.returncode}:\n{self.log()}")
+                try:
+                    if c.health()["ready"]:
+                        return self
+                except PolicyUnavailable:
+                    pass
+                time.sleep(0.1)
+        finally:
+            c.close()
+        raise RuntimeError(f"server not ready within {timeout_s} s:\n{self.log()}")
+
+    def kill(self) -> None:
+        """A crash: SIGKILL, no draining."""
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGKILL)
+            self.proc.wait(10)
+
+    def stop(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(15)
+            except subprocess.TimeoutExpired:
+                self.kill()
+
+    def log(self) -> str:
+        return self.log_path.read_text(errors="replace")[-4000:] if self.log_path.exists() else ""
+
+    def requests_total(self, transport: str | None = None, status: str | None = None) -> float:
+        """Sum of dpag_requests_total over the samples matching transport/status, from GET /metrics."""
+        import urllib.request
+
+        text = urllib.request.urlopen(self.url + "/metrics", timeout=5).read().decode()
+        total = 0.0
+        for m in re.finditer(r'^dpag_requests_total\{([^}]*)\} ([0-9.e+]+)$', text, re.M):
+            labels = dict(re.findall(r'(\w+)="([^"]*)"', m.group(1)))
+            if transport is not None and labels.get("transport") != transport:
+                continue
+            if status is not None and labels.get("status") != status:
+                continue
+            total += float(m.group(2))
+        return total
+
+
+class DelayProxy:
+    """TCP proxy 127.0.0.1:<port> -> upstream; bytes from upstream to the client are delayed ``delay`` s."""
+
+    def __init__(self, upstream_port: int, delay: float):
+        self.upstream_port = upstream_port
+        self.delay = delay
+        self.sock = socket.socket()
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.listen(16)
+        self.port = self.sock.getsockname()[1]
+        self.closed = False
+        self.conns: list[socket.socket] = []
+        threading.Thread(target=self._accept, daemon=True).start()
+
+    def _accept(self):
+        while not self.closed:
+            try:
+                c, _ = self.sock.accept()
+            except OSError:
+                return
+            try:
+                u = socket.create_connection(("127.0.0.1", self.upstream_port))
+            except OSError:
+                c.close()
+                continue
+            for s in (c, u):
+                s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            self.conns += [c, u]
+            threading.Thread(target=self._pump, args=(c, u, 0.0), daemon=True).start()
+            threading.Thread(target=self._pump, args=(u, c, self.delay), daemon=True).start()
+
+    @staticmethod
+    def _pump(src: socket.socket, dst: socket.socket, delay: float):
+        # each received piece is sent ``delay`` after it arrived (pieces keep their order and spacing)
+        import queue
+
+        q: queue.Queue = queue.Queue()
+
+        def sender():
+            while True:
+                t, data = q.get()
+                if data is None:
+                    break
+                time.sleep(max(0.0, t + delay - time.monotonic()))
+                try:
+                    dst.sendall(data)
+                except OSError:
+                    break
+            try:
+                dst.shutdown(socket.SHUT_WR)
+            except OSError:
+                pass
+
+        th = threading.Thread(target=sender, daemon=True)
+        th.start()
+        while True:
+            try:
+                data = src.recv(65536)
+            except OSError:
+                data = b""
+            q.put((time.monotonic(), data or None))
+            if not data:
+                break
+
+    def close(self):
+        self.closed = True
+        self.sock.close()
+        for s in self.conns:
+            try:
+                s.close()
+            except OSError:
+                pass
+
+
+# ---------------------------------------------------------------------------------------------- fixtures
+@pytest.fixture(scope="module")
+def models_dir(tiny_bundle) -> Path:
+    return Path(tiny_bundle).parent.parent
+
+
+@pytest.fixture(scope="module")
+def meta(tiny_bundle) -> dict:
+    return json.loads((Path(tiny_bundle) / "model.json").read_text())
+
+
+@pytest.fixture(scope="module")
+def server(models_dir, tmp_path_factory):
+    s = ServerProcess(models_dir, tmp_path_factory.mktemp("server")).start()
+    try:
+        yield s.wait_ready()
+    finally:
+        s.stop()
+
+
+def make_obs(meta: dict, tick: int = 0, stacked: bool = True) -> dict:
+    """An observation of the model's spec; the first low-dim value encodes ``tick`` (unique for 200 ticks)."""
+    rng = np.random.default_rng(tick)
+    out = {}
+    first = True
+    for k, s in sorted(meta["obs_spec"].items()):
+        shape = ([meta["n_obs_steps"]] if stacked else []) + list(s["shape"])
+        if s["dtype"] == "uint8":
+            out[k] = rng.integers(0, 256, shape, dtype=np.uint8)
+        else:
+            v = rng.uniform(-0.5, 0.5, shape).astype(np.float32)
+            if first and not s.get("image"):
+                v.reshape(-1, s["shape"][-1])[..., 0] = (tick % 200) / 100.0 - 1.0
+                first = False
+            out[k] = v
+    return out
+
+
+def obs_tick(meta: dict, obs: dict) -> int:
+    """Inverse of make_obs's tick encoding, on the newest step of a stacked observation."""
+    k = next(k for k, s in sorted(meta["obs_spec"].items()) if not s.get("image") and s["dtype"] != "uint8")
+    return int(round((float(obs[k][-1].reshape(-1)[0]) + 1.0) * 100.0))
+
+
+class Recorder:
+    """Wraps a client: remembers (tick of the observation, chunk) of every answered predict."""
+
+    def __init__(self, policy, meta):
+        self.policy, self.meta = policy, meta
+        self.chunks: list[tuple[int, np.ndarray]] = []
+        self.lock = threading.Lock()
+
+    def predict(self, obs, **kw):
+        a = self.policy.predict(obs, **kw)
+        with self.lock:
+            self.chunks.append((obs_tick(self.meta, obs), a.copy()))
+        return a
+
+
+def paced_loop(chunker: ActionChunker, meta: dict, ticks: int, on_tick=None):
+    """A robot loop at chunker.control_hz of wall time on synthetic tick-encoded observations."""
+    period = chunker.period_s
+    executed, act_s, sources = [], [], []
+    start = time.perf_counter()
+    nxt = start
+    for t in range(ticks):
+        a = chunker.act(make_obs(meta, t, stacked=False))
+        executed.append(a)
+        act_s.append(chunker.last_step.act_s)
+        sources.append(chunker.last_step.source)
+        if on_tick is not None:
+            on_tick(t)
+        nxt += period
+        time.sleep(max(0.0, nxt - time.perf_counter()))
+        nxt = max(nxt, time.perf_counter() - period)  # an overrun restarts the schedule (no catch-up burst)
+    return executed, act_s, sources
+
+
+def assert_no_stale_action(executed, sources, rec: Recorder, meta: dict, n_action_steps: int):
+    """Every action served from a chunk equals the row of a chunk predicted *for that tick*."""
+    offset = meta["n_obs_steps"] - 1
+    checked = 0
+    for t, (a, src) in enumerate(zip(executed, sources)):
+        if src != "chunk":
+            continue
+        ok = any(0 <= t - k < n_action_steps and np.allclose(a, chunk[offset + t - k], atol=1e-6)
+                 for k, chunk in rec.chunks)
+        assert ok, f"tick {t} executed an action that no chunk predicted for tick {t}"
+        checked += 1
+    return checked
+
+
+# ---------------------------------------------------------------------------------------------- HTTP
+def test_http_predict_info_health_and_server_metrics(server, meta):
+    """Real server over HTTP: predict shape/dtype, seeded reproducibility, info, health, /metrics counts."""
+    before = server.requests_total("http", "200")
+    with PolicyClient(server.url, model=meta["name"], timeout_s=10) as c:
+        a = c.predict(make_obs(meta), seed=5)
+        b = c.predict(make_obs(meta), seed=5, obs_timestamp=1.5)
+        assert a.shape == (meta["horizon"], meta["action_dim"]) and a.dtype == np.float32
+        assert np.array_equal(a, b) and c.last_response["obs_timestamp"] == 1.5
+        assert c.predict(make_obs(meta), num_inference_steps=2).shape == a.shape
+        assert c.info()["obs_spec"] == meta["obs_spec"]
+        assert c.health()["ready"] is True
+        s = c.stats.summary()
+        assert s["round_trip_ms"]["n"] == 3 and s["server_ms"]["n"] == 3 and s["inference_ms"]["p50"] > 0
+    with PolicyClient(server.url, timeout_s=10) as c:                       # default model: POST /v1/predict
+        assert c.predict(make_obs(meta)).shape == a.shape
+    assert server.requests_total("http", "200") - before == 4
+
+
+def test_http_typed_errors_from_the_real_server(server, meta):
+    """422 / 404 / 415 / 400 provoked on the real server; each is one arrival (not resent)."""
+    c = PolicyClient(server.url, model=meta["name"], timeout_s=10)
+    obs = make_obs(meta)
+    k = next(iter(sorted(obs)))
+    bad = dict(obs, **{k: obs[k][..., :0] if obs[k].shape[-1] > 1 else obs[k][:0]})
+    before = server.requests_total("http")
+    with pytest.raises(PolicyRejected) as ei:
+        c.predict(bad)
+    assert ei.value.status == 422 and k in ei.value.message
+    with pytest.raises(PolicyRejected) as ei:
+        c.predict({**obs, "bogus": np.zeros(1, np.float32)})
+    assert ei.value.status == 422 and "bogus" in ei.value.message
+    with pytest.raises(PolicyRejected) as ei:
+        PolicyClient(server.url, model="no_such_model", timeout_s=10).predict(obs)
+    assert ei.value.status == 404
+    with pytest.raises(PolicyRejected) as ei:
+        c.predict(obs, num_inference_steps=10_000)
+    assert ei.value.status == 422 and "num_inference_steps" in ei.value.message
+    assert server.requests_total("http") - before == 4
+    # content type and undecodable bodies: what another client could send; the same typed errors
+    import http.client as hc
+    from client.errors import error_from_body
+
+    conn = hc.HTTPConnection("127.0.0.1", server.port, timeout=10)
+    for ctype, body, status in (("text/plain", b"hi", 415), ("application/msgpack", b"\xc1", 400)):
+        conn.request("POST", f"/v1/models/{meta['name']}/predict", body=body, headers={"Content-Type": ctype})
+        r = conn.getresponse()
+        err = error_from_body(r.status, wire.unpackb(r.read()) if "msgpack" in r.getheader("content-type")
+                              else json.loads(r.read()))
+        assert r.status == status and isinstance(err, PolicyRejected) and err.code
+    conn.close()
+
+
+@pytest.fixture(scope="module")
+def strict_server(models_dir, tmp_path_factory):
+    """API key set, 4 KiB body limit, queue of 1 whose batches gather 300 ms, 1 ms request deadline:
+    every valid request is queued past its deadline (504); a second one meanwhile finds the queue full (503)."""
+    s = ServerProcess(models_dir, tmp_path_factory.mktemp("strict"), zenoh=False,
+                      env={"DPAG_API_KEY": "s3cret", "DPAG_MAX_BODY_BYTES": "4096", "DPAG_QUEUE_CAPACITY": "1",
+                           "DPAG_MAX_QUEUE_DELAY_MS": "300", "DPAG_REQUEST_TIMEOUT_MS": "1"}).start()
+    try:
+        yield s.wait_ready()
+    finally:
+        s.stop()
+
+
+def test_http_auth_size_queue_and_deadline_errors(strict_server, meta):
+    """401 / 413 / 504 / 503 on the real server; 504 and 503-with-Retry-After are counted at the server."""
+    s = strict_server
+    obs = make_obs(meta)
+    with pytest.raises(PolicyRejected) as ei:
+        PolicyClient(s.url, model=meta["name"], timeout_s=10).predict(obs)
+    assert ei.value.status == 401 and ei.value.code == "unauthorized"
+    with pytest.raises(PolicyRejected) as ei:
+        PolicyClient(s.url, model=meta["name"], api_key="wrong", timeout_s=10).predict(obs)
+    assert ei.value.status == 401
+    c = PolicyClient(s.url, model=meta["name"], api_key="s3cret", timeout_s=10, max_retries=3)
+    with pytest.raises(PolicyRejected) as ei:
+        c.predict({**obs, "big": np.zeros(8192, np.uint8)})
+    assert ei.value.status == 413
+    before = s.requests_total("http", "504")
+    with pytest.raises(PolicyTimeout) as ei:
+        c.predict(obs)                                   # queued 300 ms > its 1 ms deadline: never computed
+    assert ei.value.status == 504 and ei.value.code == "deadline_exceeded"
+    assert s.requests_total("http", "504") - before == 1  # a 504 is not resent
+    # 503 queue_full: one request sits in the queue (300 ms gather), the other finds it full
+    errors: list = []
+
+    def first():
+        try:
+            PolicyClient(s.url, model=meta["name"], api_key="s3cret", timeout_s=10).predict(obs)
+        except Exception as e:  # noqa: BLE001
+            errors.append(e)
+
+    th = threading.Thread(target=first)
+    th.start()
+    time.sleep(0.1)
+    no_retry = PolicyClient(s.url, model=meta["name"], api_key="s3cret", timeout_s=10, max_retries=0)
+    before = s.requests_total("http", "503")
+    with pytest.raises(PolicyUnavailable) as ei:
+        no_retry.predict(obs)
+    th.join()
+    assert ei.value.status == 503 and ei.value.code == "queue_full" and ei.value.retry_after_s >= 1
+    assert s.requests_total("http", "503") - before == 1
+    assert isinstance(errors[0], PolicyTimeout)
+
+
+# ---------------------------------------------------------------------------------------------- Zenoh
+def zenoh_client(server, meta, **kw):
+    return ZenohPolicyClient(kw.pop("model", meta["name"]), connect=[f"tcp/127.0.0.1:{kw.pop('port', server.zenoh_port)}"],
+                             timeout_s=kw.pop("timeout_s", 10), **kw)
+
+
+def test_zenoh_query_and_stream_against_the_real_server(server, meta):
+    """Real server over Zenoh: queryable and robot stream, typed error replies, /metrics counts zenoh."""
+    before = server.requests_total("zenoh", "200")
+    with zenoh_client(server, meta) as c:
+        a = c.predict(make_obs(meta), seed=5)
+        assert a.shape == (meta["horizon"], meta["action_dim"])
+        with PolicyClient(server.url, model=meta["name"], timeout_s=10) as h:
+            assert np.array_equal(a, h.predict(make_obs(meta), seed=5))   # same seed, same chunk on both
+        with pytest.raises(PolicyRejected) as ei:
+            c.predict({**make_obs(meta), "bogus": np.zeros(1, np.float32)})
+        assert ei.value.status == 422 and "bogus" in ei.value.message
+        assert c.health()["live"] and c.stats.summary()["server_ms"]["n"] == 1
+    with zenoh_client(server, meta, robot_id="ur5-test") as st:
+        b = st.predict(make_obs(meta), seed=5)
+        assert np.array_equal(a, b)
+        with pytest.raises(PolicyRejected):
+            st.predict({**make_obs(meta), "bogus": np.zeros(1, np.float32)})
+    assert server.requests_total("zenoh", "200") - before == 2
