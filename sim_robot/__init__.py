@@ -9,10 +9,14 @@ from __future__ import annotations
 
 from .base import UR5Env
 from .candy_push import CandyPushDynamicEnv, CandyPushEnv
+from .painting import PaintingEnv
+from .peg_in_hole import PegInHoleEnv
 
 TASKS: dict[str, type[UR5Env]] = {
+    "painting": PaintingEnv,
     "candy_push": CandyPushEnv,
     "candy_push_dynamic": CandyPushDynamicEnv,
+    "peg_in_hole": PegInHoleEnv,
 }
 
 

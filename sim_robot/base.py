@@ -182,7 +182,8 @@ class UR5Env:
         self.data.qpos[self.controller.qadr] = q
         self.data.qvel[:] = 0.0
         mujoco.mj_forward(self.model, self.data)
-        self.controller.reset()
+        self.controller.reset()  # joint targets = placed joints, so the arm starts at rest
+        mujoco.mj_forward(self.model, self.data)
         self.t = 0.0
         self.n_physics = 0
         self._success_time = None
