@@ -1,0 +1,105 @@
+"""Helpers for the server tests: a real uvicorn server in a thread, a bundle copier, obs makers, Zenoh configs."""
+from __future__ import annotations
+
+import json
+import socket
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import uvicorn
+
+from server.app import create_app
+from server.bundle import Bundle, read_bundle, write_bundle
+from server.config import Settings
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def copy_bundle(src: Path, models_dir: Path, version: str | None = None) -> Path:
+    """Re-write bundle ``src`` into ``models_dir/<name>/<version>`` (the source's version unless given)."""
+    b = read_bundle(src)
+    meta = dict(b.meta)
+    meta.pop("files")
+    meta["version"] = version or b.version
+    files = {f: b.path / f for f in b.meta["files"]}
+    return write_bundle(Path(models_dir) / b.name / meta["version"], meta, files)
+
+
+def obs_for(bundle: Bundle, seed: int = 0) -> dict[str, np.ndarray]:
+    """A valid request obs for any bundle's spec: (n_obs_steps, *shape) per key."""
+    rng = np.random.default_rng(seed)
+    out = {}
+    for k, s in bundle.obs_spec.items():
+        shape = (bundle.n_obs_steps, *s["shape"])
+        if s["dtype"] == "uint8":
+            out[k] = rng.integers(0, 256, shape, dtype=np.uint8)
+        else:
+            out[k] = rng.uniform(-1, 1, shape).astype(np.float32)
+    return out
+
+
+def zenoh_config(path: Path, *, listen=(), connect=(), extra: dict | None = None) -> Path:
+    cfg = {"mode": "peer", "listen": {"endpoints": list(listen)}, "connect": {"endpoints": list(connect)},
+           "scouting": {"multicast": {"enabled": False}}}
+    if extra:
+        cfg.update(extra)
+    path.write_text(json.dumps(cfg, indent=2))
+    return path
+
+
+class ServerThread:
+    """``with ServerThread(settings) as srv:`` a real uvicorn server on 127.0.0.1:<free port>; ``srv.url``, ``srv.app``."""
+
+    def __init__(self, settings: Settings):
+        self.port = free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.app = create_app(settings)
+        cfg = uvicorn.Config(self.app, host="127.0.0.1", port=self.port, log_level="warning", lifespan="on")
+        self.server = uvicorn.Server(cfg)
+        self.thread = threading.Thread(target=self.server.run, daemon=True)
+
+    def __enter__(self) -> "ServerThread":
+        self.thread.start()
+        deadline = time.monotonic() + 30
+        while not self.server.started:
+            if not self.thread.is_alive() or time.monotonic() > deadline:
+                raise RuntimeError("uvicorn did not start")
+            time.sleep(0.01)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.server.should_exit = True
+        self.thread.join(15)
+
+    @property
+    def registry(self):
+        return self.app.state.registry
+
+    def batcher(self, name: str):
+        return self.registry.entries[name].batcher
+
+
+@pytest.fixture(scope="session")
+def source_bundle(request, tmp_path_factory) -> Path:
+    """The lead's trained+exported ``tiny_bundle`` when conftest has it, else the hand-built ONNX bundle."""
+    try:
+        return Path(request.getfixturevalue("tiny_bundle"))
+    except pytest.FixtureLookupError:
+        from server_tiny_bundle import make_tiny_bundle
+
+        return make_tiny_bundle(tmp_path_factory.mktemp("src_models"))
+
+
+@pytest.fixture()
+def models_dir(source_bundle, tmp_path) -> Path:
+    """A fresh models dir holding a copy of the source bundle (tests may add versions and reload)."""
+    d = tmp_path / "models"
+    copy_bundle(source_bundle, d)
+    return d
