@@ -250,11 +250,15 @@ class Recorder:
 
 def paced_loop(chunker: ActionChunker, meta: dict, ticks: int, on_tick=None):
     """A robot loop at chunker.control_hz of wall time on synthetic tick-encoded observations."""
+    return paced_loop_from(chunker, meta, 0, ticks, on_tick)
+
+
+def paced_loop_from(chunker: ActionChunker, meta: dict, first: int, ticks: int, on_tick=None):
     period = chunker.period_s
     executed, act_s, sources = [], [], []
     start = time.perf_counter()
     nxt = start
-    for t in range(ticks):
+    for t in range(first, first + ticks):
         a = chunker.act(make_obs(meta, t, stacked=False))
         executed.append(a)
         act_s.append(chunker.last_step.act_s)
@@ -412,3 +416,88 @@ def test_zenoh_query_and_stream_against_the_real_server(server, meta):
         with pytest.raises(PolicyRejected):
             st.predict({**make_obs(meta), "bogus": np.zeros(1, np.float32)})
     assert server.requests_total("zenoh", "200") - before == 2
+
+
+# ---------------------------------------------------------------------------------------------- chunker + real server
+def chunker_for(policy, meta, hz: float, **kw) -> ActionChunker:
+    return ActionChunker(policy, meta["n_action_steps"], hz, n_obs_steps=meta["n_obs_steps"],
+                         hold_action=np.zeros(meta["action_dim"]), **kw)
+
+
+@pytest.mark.parametrize("transport", ["http", "zenoh"])
+def test_slow_server_loop_keeps_its_period_and_executes_no_stale_action(server, meta, transport):
+    """The real server behind a proxy delaying every answer by 2.5 ticks (more than a tick, less than a chunk):
+    the 10 Hz loop is never blocked beyond a tick, stale actions are dropped, none is executed."""
+    hz = 10.0
+    delay = 2.5 / hz
+    assert delay < meta["n_action_steps"] / hz
+    proxy = DelayProxy(server.port if transport == "http" else server.zenoh_port, delay)
+    try:
+        if transport == "http":
+            client = PolicyClient(f"http://127.0.0.1:{proxy.port}", model=meta["name"], timeout_s=10)
+        else:
+            client = zenoh_client(server, meta, port=proxy.port)
+        rec = Recorder(client, meta)
+        ch = chunker_for(rec, meta, hz, prefetch_ticks=meta["n_action_steps"] - 1)
+        ch.warmup(make_obs(meta, 0, stacked=False))
+        executed, act_s, sources = paced_loop(ch, meta, 30)
+        s = ch.stats()
+        ch.close()
+        client.close()
+    finally:
+        proxy.close()
+    assert max(act_s) < 1.5 / hz                     # structural: act() never held the loop beyond a tick
+    assert s["chunks_received"] >= 3 and s["errors"] == 0
+    assert s["actions_dropped_stale"] > 0            # answers came ticks after their observation...
+    assert assert_no_stale_action(executed, sources, rec, meta, meta["n_action_steps"]) > 0  # ...none ran late
+    assert min(rt for rt in client.stats.values("round_trip_ms")) >= delay * 1e3
+
+
+def test_server_killed_mid_loop_holds_then_resumes_with_fresh_chunks(models_dir, meta, tmp_path):
+    """SIGKILL the real server in the middle of a 10 Hz loop, restart it on the same port: the chunker holds
+    the last target (typed errors reported, loop never blocked beyond a tick), then runs fresh chunks again."""
+    srv = ServerProcess(models_dir, tmp_path, zenoh=False).start().wait_ready()
+    hz = 10.0
+    client = PolicyClient(srv.url, model=meta["name"], timeout_s=2, max_retries=2)
+    rec = Recorder(client, meta)
+    ch = chunker_for(rec, meta, hz)
+    events: dict = {}
+
+    def on_tick(t):
+        if t == 10:
+            srv.kill()
+            events["killed_at"] = t
+
+            def restart():
+                time.sleep(1.0)
+                srv.start()
+            threading.Thread(target=restart, daemon=True).start()
+        if "killed_at" in events and "error" not in events and ch.last_error is not None:
+            events["error"] = ch.last_error
+        if "killed_at" in events and t > 10 and not ch.holding and "hold_seen" in events and "resumed" not in events:
+            events["resumed"] = t
+        if "killed_at" in events and ch.holding:
+            events["hold_seen"] = t
+
+    try:
+        ch.warmup(make_obs(meta, 0, stacked=False))
+        ticks = 0
+        executed, act_s, sources = [], [], []
+        while "resumed" not in events or ticks < events["resumed"] + 10:
+            assert ticks < 600, f"no fresh chunk within 60 s of the restart:\n{srv.log()}"
+            e, a, s = paced_loop_from(ch, meta, ticks, 10, on_tick)
+            executed += e; act_s += a; sources += s
+            ticks += 10
+        stats = ch.stats()
+        assert srv.requests_total("http", "200") >= 1      # the restarted server answered
+    finally:
+        ch.close()
+        client.close()
+        srv.stop()
+    assert isinstance(events["error"], PolicyUnavailable)
+    held = [a for a, src in zip(executed, sources) if src == "hold"]
+    assert held and all(np.array_equal(h, held[0]) for h in held)   # one target held through the outage
+    assert all(src == "chunk" for src in sources[events["resumed"]:])
+    assert max(act_s) < 1.5 / hz
+    assert stats["errors"] >= 1 and stats["holds"] >= 1
+    assert assert_no_stale_action(executed, sources, rec, meta, meta["n_action_steps"]) > 0
