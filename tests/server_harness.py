@@ -15,6 +15,8 @@ from server.app import create_app
 from server.bundle import Bundle, read_bundle, write_bundle
 from server.config import Settings
 
+REPO = Path(__file__).resolve().parents[1]
+
 
 def free_port() -> int:
     with socket.socket() as s:
