@@ -43,8 +43,8 @@ class UR5Env:
     # World-frame box the TCP target is clipped into (safety limits, like a real cell's).
     workspace_low = np.array([0.30, -0.30, TABLE_TOP + 0.0])
     workspace_high = np.array([0.70, 0.30, TABLE_TOP + 0.35])
-    scene_camera_eye = (0.80, 0.0, 0.58)
-    scene_camera_target = (0.47, 0.0, 0.0)
+    scene_camera_eye = (0.88, 0.0, 0.50)
+    scene_camera_target = (0.40, 0.0, 0.0)
 
     def __init__(self, images: bool = False, image_size: int = 96, control_hz: float = 10.0,
                  physics_hz: float = 500.0, record_hz: float = 100.0, time_limit: float | None = None):

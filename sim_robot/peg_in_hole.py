@@ -39,7 +39,7 @@ class PegInHoleEnv(UR5Env):
     name = "peg_in_hole"
     action_dim = 3
     time_limit = 25.0
-    scene_camera_target = (0.5, 0.0, 0.04)
+    scene_camera_target = (0.42, 0.0, 0.04)
 
     def _tool_xml(self) -> str:
         return f"""

@@ -1,0 +1,130 @@
+"""Demonstrations on disk (DESIGN.md section 1), rendering, and the CLI entry points."""
+from __future__ import annotations
+
+import importlib.util
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import zarr
+
+import sim_robot
+from sim_robot.collect import collect
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def peg_zarr(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demos") / "peg.zarr"
+    summary = collect("peg_in_hole", 2, str(out), images=True, seed=0, progress=False)
+    return out, summary
+
+
+def test_zarr_has_diffusion_policy_layout(peg_zarr):
+    out, summary = peg_zarr
+    root = zarr.open(str(out), mode="r")
+    assert set(root.group_keys()) == {"data", "meta"}
+    ends = root["meta/episode_ends"][:]
+    assert ends.dtype == np.int64 and len(ends) == 2 and np.all(np.diff(ends) > 0)
+    total = int(ends[-1])
+    env = sim_robot.make("peg_in_hole", images=True)
+    assert set(root["data"].array_keys()) == set(env.obs_spec) | {"action"}
+    for key, spec in env.obs_spec.items():
+        arr = root["data"][key]
+        assert arr.shape == (total, *spec["shape"]) and arr.dtype == np.dtype(spec["dtype"])
+    act = root["data/action"]
+    assert act.shape == (total, 3) and act.dtype == np.float32
+    assert root["data/scene_image"].dtype == np.uint8
+    assert root.attrs["task"] == "peg_in_hole" and root.attrs["obs_spec"] == env.obs_spec
+    assert summary["episodes"] >= 2 and summary["success_rate"][0] > 0
+
+
+def test_zarr_steps_replay_the_recorded_episode(peg_zarr):
+    """Step t holds the observation the expert saw and the action it took: replaying reproduces it."""
+    out, _ = peg_zarr
+    root = zarr.open(str(out), mode="r")
+    ends = root["meta/episode_ends"][:]
+    env = sim_robot.make("peg_in_hole")
+    obs, _ = env.reset(seed=0)
+    acts = root["data/action"][: ends[0]]
+    ee = root["data/ee_pos"][: ends[0]]
+    for t, a in enumerate(acts):
+        np.testing.assert_allclose(obs["ee_pos"], ee[t], atol=1e-6)
+        obs, _, term, trunc, _ = env.step(a)
+    assert term  # the kept episode succeeded on its last step
+
+
+@pytest.mark.skipif(importlib.util.find_spec("torch") is None or not (REPO / "training" / "data.py").exists(),
+                    reason="training.data (and torch) not available")
+def test_training_reader_loads_the_demos(peg_zarr):
+    from training.data import SequenceDataset, infer_obs_spec, read_replay_buffer
+
+    out, _ = peg_zarr
+    data, ends = read_replay_buffer(str(out))
+    spec = infer_obs_spec(data)
+    assert spec == sim_robot.make("peg_in_hole", images=True).obs_spec
+    ds = SequenceDataset(data, ends, np.arange(len(ends)), list(spec), horizon=16, n_obs_steps=2, n_action_steps=8)
+    item = ds[0]
+    assert tuple(item["obs"]["wrist_image"].shape) == (2, 96, 96, 3)
+    assert tuple(item["action"].shape) == (16, 3)
+
+
+def test_rendered_images_change_when_the_arm_moves():
+    env = sim_robot.make("candy_push", images=True)
+    obs0, _ = env.reset(seed=0)
+    assert obs0["scene_image"].shape == (96, 96, 3) and obs0["scene_image"].dtype == np.uint8
+    assert obs0["scene_image"].std() > 5  # not a blank frame
+    target = obs0["ee_pos"][:2] + np.array([0.0, -0.08])
+    for _ in range(10):
+        obs, *_ = env.step(target)
+    for cam in ("scene_image", "wrist_image"):
+        diff = np.abs(obs[cam].astype(int) - obs0[cam].astype(int)).mean()
+        assert diff > 1.0, f"{cam} did not change when the arm moved ({diff:.2f})"
+    env.reset(seed=0)
+    np.testing.assert_array_equal(env.render("scene"), obs0["scene_image"])  # same state, same frame
+    with pytest.raises(ValueError, match="no camera named 'top'"):
+        env.render("top")
+    env.close()
+
+
+def test_paint_shows_up_in_the_rendered_canvas():
+    env = sim_robot.make("painting")
+    obs, _ = env.reset(seed=1)
+    before = env.render("scene", (120, 160))
+    expert = env.make_expert(1)
+    for _ in range(60):
+        obs, *_ = env.step(expert.act(obs))
+    assert obs["tool"][1] > 0.2  # coverage grew
+    after = env.render("scene", (120, 160))
+    red = lambda im: ((im[..., 0] > 150) & (im[..., 1] < 80) & (im[..., 2] < 80)).sum()  # noqa: E731
+    assert red(after) > red(before) + 20
+
+
+def test_collect_cli_prints_the_expert_table(tmp_path):
+    out = tmp_path / "cp.zarr"
+    r = subprocess.run([sys.executable, "-m", "sim_robot.collect", "--task", "peg_in_hole", "--episodes", "2",
+                        "--out", str(out), "--seed", "3"], cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert "success_rate" in r.stdout and "avg_jerk" in r.stdout and "expert" in r.stdout
+    assert len(zarr.open(str(out), mode="r")["meta/episode_ends"]) == 2
+
+
+def test_render_cli_writes_a_video(tmp_path):
+    out = tmp_path / "ep.mp4"
+    r = subprocess.run([sys.executable, "-m", "sim_robot.render", "--task", "peg_in_hole", "--policy", "expert",
+                        "--out", str(out), "--width", "160", "--height", "120"],
+                       cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    cap = cv2.VideoCapture(str(out))
+    frames = []
+    while True:
+        ok, f = cap.read()
+        if not ok:
+            break
+        frames.append(f)
+    assert len(frames) > 10 and frames[0].shape == (120, 160, 3)
+    assert np.abs(frames[-1].astype(int) - frames[0].astype(int)).mean() > 1.0
