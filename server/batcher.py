@@ -1,8 +1,8 @@
 """Dynamic batching: one worker thread per served model, off the event loop.
 
 Requests for one model that are queued together (up to ``max_batch_size``, waiting at most
-``max_queue_delay`` after the oldest arrived) and ask for the same number of denoising steps are
-computed as one onnxruntime batch; each keeps its own noise, drawn from its own seed, so its answer is
+``max_queue_delay`` after the oldest arrived while requests overlap; a lone client in request-response is
+not held) and ask for the same number of denoising steps are computed as one onnxruntime batch; each keeps its own noise, drawn from its own seed, so its answer is
 the one it would get alone.  The queue is bounded (full -> 503 with Retry-After); a request whose
 deadline passed while queued is answered 504 without being computed; a request whose caller went away
 (its future cancelled) is skipped.
@@ -62,6 +62,9 @@ class Batcher:
         self._closed = False
         self._drain_until = math.inf
         self._last_batch_s = 0.0
+        # whether requests overlapped lately (last batch > 1, or work queued while it computed): only then is
+        # it worth holding a request for up to max_queue_delay; a lone client in request-response never waits
+        self._overlap = True
         b = policy.bundle
         self._noise_args = (b.horizon, b.action_dim)
         self._k = b.num_train_timesteps
@@ -114,7 +117,7 @@ class Batcher:
                         j.future.set_exception(ApiError(503, "shutting_down", "the server is stopping; not computed"))
                 return []
             steps = self._q[0].num_steps
-            gather_until = self._q[0].enqueued + self.max_queue_delay_s
+            gather_until = self._q[0].enqueued + (self.max_queue_delay_s if self._overlap else 0.0)
             while not self._closed:
                 n = sum(1 for j in self._q if j.num_steps == steps)
                 left = gather_until - time.monotonic()
@@ -161,6 +164,7 @@ class Batcher:
             return
         dt = time.perf_counter() - t0
         self._last_batch_s = dt
+        self._overlap = len(live) > 1 or bool(self._q)
         self.metrics.inference.labels(self.name).observe(dt)
         self.metrics.batch_size.labels(self.name).observe(len(live))
         for i, j in enumerate(live):

@@ -1,0 +1,245 @@
+"""Per-chunk latency and throughput of the policy server (prints, no asserts).
+
+    python bench/serve_latency.py [BUNDLE_DIR] [--n 200] [--seconds 2] [--steps N]
+
+BUNDLE_DIR defaults to server/default_models/candy_push/1.  In one run:
+* latency p50/p99 at batch 1: bare onnxruntime in-process (OrtPolicy.predict with per-seed noise), over HTTP
+  (msgpack, kept-alive connection) and over Zenoh (a querier on tcp/127.0.0.1) against a real
+  `uvicorn server.app:app` subprocess, and the overhead each transport adds over bare onnxruntime;
+* throughput (chunks/s) with 1, 4 and 16 concurrent HTTP clients, dynamic batching on and off.
+Every loop is bounded by --n requests or --seconds.
+"""
+from __future__ import annotations
+
+import argparse
+import http.client
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from client import wire  # noqa: E402
+from server.bundle import OrtPolicy, read_bundle  # noqa: E402
+
+
+def free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def make_obs(bundle, seed=0):
+    rng = np.random.default_rng(seed)
+    out = {}
+    for k, s in bundle.obs_spec.items():
+        shape = (bundle.n_obs_steps, *s["shape"])
+        out[k] = (rng.integers(0, 256, shape, dtype=np.uint8) if s["dtype"] == "uint8"
+                  else rng.uniform(-1, 1, shape).astype(np.float32))
+    return out
+
+
+def pct(xs):
+    a = np.asarray(xs) * 1000
+    return float(np.percentile(a, 50)), float(np.percentile(a, 99))
+
+
+class Server:
+    """`python -m uvicorn server.app:app` on a models dir holding only this bundle."""
+
+    def __init__(self, bundle, tmp: Path, *, batching: bool, zenoh_port: int | None, threads: int):
+        self.models = tmp / ("models-b" if batching else "models-nb")
+        dst = self.models / bundle.name / bundle.version
+        if not dst.exists():
+            shutil.copytree(bundle.path, dst)
+        self.port = free_port()
+        env = {**os.environ, "DPAG_MODELS_DIR": str(self.models), "DPAG_LOG_LEVEL": "warning",
+               "DPAG_ORT_INTRA_THREADS": str(threads), "DPAG_QUEUE_CAPACITY": "256",
+               "DPAG_MAX_BATCH_SIZE": "16" if batching else "1", "DPAG_MAX_QUEUE_DELAY_MS": "2" if batching else "0"}
+        if zenoh_port:
+            cfg = tmp / "zenoh-server.json5"
+            cfg.write_text(json.dumps({"mode": "peer", "listen": {"endpoints": [f"tcp/127.0.0.1:{zenoh_port}"]},
+                                       "scouting": {"multicast": {"enabled": False}}}))
+            env.update(DPAG_ZENOH="1", DPAG_ZENOH_CONFIG=str(cfg))
+        self.proc = subprocess.Popen([sys.executable, "-m", "uvicorn", "server.app:app", "--host", "127.0.0.1",
+                                      "--port", str(self.port), "--log-level", "warning", "--no-access-log"],
+                                     cwd=REPO, env=env)
+        deadline = time.monotonic() + 60
+        while True:
+            try:
+                c = http.client.HTTPConnection("127.0.0.1", self.port, timeout=1)
+                c.request("GET", "/readyz")
+                if c.getresponse().status == 200:
+                    break
+            except OSError:
+                pass
+            if time.monotonic() > deadline or self.proc.poll() is not None:
+                raise SystemExit("server did not become ready")
+            time.sleep(0.1)
+
+    def close(self):
+        self.proc.terminate()
+        self.proc.wait(10)
+
+
+def http_predict(conn, path, body):
+    conn.request("POST", path, body=body, headers={"Content-Type": "application/msgpack"})
+    r = conn.getresponse()
+    data = r.read()
+    if r.status != 200:
+        raise RuntimeError(f"HTTP {r.status}: {data[:200]!r}")
+    return data
+
+
+def latency_http(port, path, bundle, steps, n, seconds):
+    conn = http.client.HTTPConnection("127.0.0.1", port, timeout=30)
+    obs = make_obs(bundle)
+    lat, t_end = [], time.monotonic() + seconds
+    for i in range(n + 5):
+        body = wire.packb({"obs": obs, "seed": i, "num_inference_steps": steps})
+        t0 = time.perf_counter()
+        wire.unpackb(http_predict(conn, path, body))
+        if i >= 5:
+            lat.append(time.perf_counter() - t0)
+        if time.monotonic() > t_end:
+            break
+    conn.close()
+    return lat
+
+
+def latency_zenoh(zport, bundle, steps, n, seconds):
+    import zenoh
+
+    cfg = zenoh.Config()
+    cfg.insert_json5("mode", '"peer"')
+    cfg.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{zport}"]))
+    cfg.insert_json5("scouting/multicast/enabled", "false")
+    obs = make_obs(bundle)
+    lat = []
+    with zenoh.open(cfg) as z:
+        q = z.declare_querier(f"dpag/models/{bundle.name}/predict", timeout=30)
+        deadline = time.monotonic() + 10
+        while not q.matching_status.matching and time.monotonic() < deadline:
+            time.sleep(0.01)
+        t_end = time.monotonic() + seconds
+        for i in range(n + 5):
+            body = wire.packb({"obs": obs, "seed": i, "num_inference_steps": steps})
+            t0 = time.perf_counter()
+            replies = list(q.get(payload=body))
+            if not replies or replies[0].ok is None:
+                raise RuntimeError("zenoh predict failed")
+            wire.unpackb(replies[0].ok.payload.to_bytes())
+            if i >= 5:
+                lat.append(time.perf_counter() - t0)
+            if time.monotonic() > t_end:
+                break
+        q.undeclare()
+    return lat
+
+
+def throughput(port, path, bundle, steps, clients, seconds):
+    obs = make_obs(bundle)
+    counts = [0] * clients
+    errors = []
+    start = threading.Barrier(clients + 1)
+    stop_at = [0.0]
+
+    def worker(ci):
+        conn = http.client.HTTPConnection("127.0.0.1", port, timeout=30)
+        start.wait()
+        i = 0
+        try:
+            while time.monotonic() < stop_at[0] and i < 100_000:
+                http_predict(conn, path, wire.packb({"obs": obs, "seed": ci * 100_000 + i, "num_inference_steps": steps}))
+                i += 1
+        except Exception as e:  # noqa: BLE001 - report, do not hide
+            errors.append(repr(e))
+        counts[ci] = i
+        conn.close()
+
+    threads = [threading.Thread(target=worker, args=(c,)) for c in range(clients)]
+    for t in threads:
+        t.start()
+    stop_at[0] = time.monotonic() + seconds
+    t0 = time.monotonic()
+    start.wait()
+    for t in threads:
+        t.join()
+    dt = time.monotonic() - t0
+    return sum(counts) / dt, errors
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("bundle", nargs="?", default=str(REPO / "server" / "default_models" / "candy_push" / "1"))
+    ap.add_argument("--n", type=int, default=200, help="latency samples per path (bounded also by --seconds)")
+    ap.add_argument("--seconds", type=float, default=2.0, help="time bound of each latency path / throughput cell")
+    ap.add_argument("--steps", type=int, default=None, help="num_inference_steps (default: the bundle's default)")
+    ap.add_argument("--threads", type=int, default=None, help="ORT intra-op threads (default: server default)")
+    args = ap.parse_args()
+    try:
+        bundle = read_bundle(args.bundle)
+    except Exception as e:  # noqa: BLE001
+        raise SystemExit(f"cannot read bundle {args.bundle}: {e}")
+    steps = args.steps or bundle.default_steps
+    from server.bundle import default_intra_op_threads
+
+    threads = args.threads or default_intra_op_threads()
+    print(f"bundle {bundle.name}/{bundle.version} ({bundle.path}); horizon {bundle.horizon} x action_dim "
+          f"{bundle.action_dim}; {steps} steps; ORT intra-op threads {threads}; cpu_count {os.cpu_count()}")
+
+    pol = OrtPolicy(bundle, intra_op_threads=threads)
+    obs1 = {k: v[None] for k, v in make_obs(bundle).items()}
+    bare, t_end = [], time.monotonic() + args.seconds
+    for i in range(args.n + 5):
+        t0 = time.perf_counter()
+        pol.predict(obs1, pol.noise([i], steps), steps)
+        if i >= 5:
+            bare.append(time.perf_counter() - t0)
+        if time.monotonic() > t_end:
+            break
+    del pol
+
+    path = f"/v1/models/{bundle.name}/predict"
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        zport = free_port()
+        srv = Server(bundle, tmp, batching=True, zenoh_port=zport, threads=threads)
+        try:
+            lat_http = latency_http(srv.port, path, bundle, steps, args.n, args.seconds)
+            lat_zenoh = latency_zenoh(zport, bundle, steps, args.n, args.seconds)
+            tp_on = {c: throughput(srv.port, path, bundle, steps, c, args.seconds) for c in (1, 4, 16)}
+        finally:
+            srv.close()
+        srv = Server(bundle, tmp, batching=False, zenoh_port=None, threads=threads)
+        try:
+            tp_off = {c: throughput(srv.port, path, bundle, steps, c, args.seconds) for c in (1, 4, 16)}
+        finally:
+            srv.close()
+
+    b50, b99 = pct(bare)
+    print("\nlatency per chunk at batch 1 (ms)      p50      p99     n   overhead p50 vs bare")
+    print(f"  bare onnxruntime in-process     {b50:8.2f} {b99:8.2f} {len(bare):5d}")
+    for name, lat in (("HTTP (msgpack, keep-alive)", lat_http), ("Zenoh (query, tcp loopback)", lat_zenoh)):
+        p50, p99 = pct(lat)
+        print(f"  {name:31s} {p50:8.2f} {p99:8.2f} {len(lat):5d}   {p50 - b50:+8.2f}")
+    print("\nthroughput over HTTP (chunks/s)   batching on   batching off")
+    for c in (1, 4, 16):
+        (on, e1), (off, e2) = tp_on[c], tp_off[c]
+        err = f"   errors: {(e1 + e2)[:2]}" if e1 or e2 else ""
+        print(f"  {c:2d} concurrent clients       {on:10.1f}   {off:12.1f}{err}")
+
+
+if __name__ == "__main__":
+    main()
