@@ -234,12 +234,12 @@ def run_loop(policy, meta: dict, hz: float, seconds: float, prefetch_ticks: int)
             "tick_p50_ms": 1e3 * float(np.percentile(tick_s, 50)), "tick_p99_ms": 1e3 * float(np.percentile(tick_s, 99)),
             "tick_max_ms": 1e3 * max(tick_s), "act_p99_ms": 1e3 * float(np.percentile(act_s, 99)),
             "act_max_ms": 1e3 * max(act_s), "fresh_%": 100.0 * s["fresh_fraction"], "holds": s["holds"],
-            "rows_past": s["actions_dropped_stale"], "requests": s["requests"],
+            "stale_skipped": s["actions_dropped_stale"], "requests": s["requests"],
             "rtt_p50_ms": rt["p50"], "rtt_p99_ms": rt["p99"]}
 
 
 COLS = ("transport", "delay_ms", "prefetch", "ticks", "tick_p50_ms", "tick_p99_ms", "tick_max_ms", "act_p99_ms",
-        "act_max_ms", "fresh_%", "holds", "rows_past", "requests", "rtt_p50_ms", "rtt_p99_ms")
+        "act_max_ms", "fresh_%", "holds", "stale_skipped", "requests", "rtt_p50_ms", "rtt_p99_ms")
 
 
 def fmt_row(r: dict) -> str:

@@ -30,6 +30,7 @@ import numpy as np
 
 import sim_robot
 from client import ActionChunker, LatencyStats, PolicyClient, PolicyError, ZenohPolicyClient
+from sim_robot.render import write_video
 from sim_robot.rollout import Episode, run_episode
 
 
@@ -152,7 +153,7 @@ def _pct(v, q):
 def format_rows(rows: list[dict]) -> str:
     cols = [("episode", "{:d}"), ("seed", "{:d}"), ("success", "{}"), ("avg_jerk", "{:.3f}"), ("iou", "{:.3f}"),
             ("time_to_complete", "{:.2f}"), ("ticks", "{:d}"), ("fresh_%", "{:.1f}"), ("holds", "{:d}"),
-            ("stale_actions", "{:d}"), ("overruns", "{:d}"), ("tick_p50_ms", "{:.1f}"), ("tick_p99_ms", "{:.1f}"),
+            ("stale_skipped", "{:d}"), ("overruns", "{:d}"), ("tick_p50_ms", "{:.1f}"), ("tick_p99_ms", "{:.1f}"),
             ("rtt_p50_ms", "{:.1f}"), ("rtt_p99_ms", "{:.1f}"), ("infer_p50_ms", "{:.1f}"),
             ("infer_p99_ms", "{:.1f}")]
     cols = [(c, f) for c, f in cols if any(c in r for r in rows)]
@@ -166,7 +167,7 @@ def format_rows(rows: list[dict]) -> str:
             else:
                 line.append(f.format(v))
         cells.append(line)
-    widths = [max(len(row[i]) for row in cells) for i in range(len(cols))]
+    widths = [max(len(c), 6) for c, _ in cols]  # fixed widths: rows printed one by one line up
     return "\n".join("  ".join(x.rjust(w) for x, w in zip(row, widths)) for row in cells)
 
 
@@ -175,7 +176,7 @@ def episode_row(i: int, seed: int, metrics: dict, loop: LoopResult | None = None
            "iou": metrics.get("iou", float("nan")), "time_to_complete": metrics.get("time_to_complete")}
     if loop is not None:
         row.update(ticks=loop.ticks, overruns=loop.overruns, holds=loop.chunker["holds"],
-                   stale_actions=loop.chunker["actions_dropped_stale"],
+                   stale_skipped=loop.chunker["actions_dropped_stale"],
                    **{"fresh_%": 100.0 * loop.chunker["fresh_fraction"],
                       "tick_p50_ms": 1e3 * _pct(loop.tick_s, 50), "tick_p99_ms": 1e3 * _pct(loop.tick_s, 99)})
     lat = latency if latency is not None else (loop.latency if loop is not None else {})
@@ -200,20 +201,6 @@ def summary_row(rows: list[dict], latency: LatencyStats) -> dict:
         out["fresh_%"] = mean("fresh_%")
         out["overruns"] = int(sum(r.get("overruns", 0) for r in rows))
     return out
-
-
-def write_video(path: str, frames: list[np.ndarray], fps: float) -> None:
-    import cv2
-
-    if not frames:
-        raise ValueError("no frames to write")
-    h, w = frames[0].shape[:2]
-    vw = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"mp4v"), float(fps), (w, h))
-    if not vw.isOpened():
-        raise RuntimeError(f"cannot open a video writer for {path}")
-    for f in frames:
-        vw.write(cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
-    vw.release()
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -309,13 +296,11 @@ def main(argv: list[str] | None = None) -> int:
         http.close()
         env.close()
     print()
-    print(format_rows(rows))
-    print()
     s = summary_row(rows, latency)
     print("summary: " + ", ".join(f"{k} {v:.3g}" if isinstance(v, float) else f"{k} {v}" for k, v in s.items()))
     print(latency.table(f"client latency over {len(latency)} requests ({args.transport}):"))
     if args.render:
-        write_video(args.render, frames, env.control_hz)
+        write_video(frames, args.render, env.control_hz)
         print(f"wrote {args.render} ({len(frames)} frames)")
     return 0
 
