@@ -200,6 +200,10 @@ class ZenohTransport:
             self._publish(out_key, e.body(rid))
             self._record(name or "_default", e.status, t0, rid, e.message)
             return
+        except Exception as e:  # noqa: BLE001 - a bug must still answer in the error shape
+            log.exception("zenoh observation on %s failed", sample.key_expr)
+            self._publish(out_key, ApiError(500, "internal", f"internal error: {type(e).__name__}").body(rid))
+            return
         with self._lock:
             prev = self._latest.get(robot)
             self._latest[robot] = fut

@@ -175,3 +175,18 @@ def test_zenoh_tls_and_user_password(models_dir, bundle, tmp_path):
             with zenoh.open(zenoh.Config.from_file(str(client_cfg(name, pw, ca)))) as z:
                 assert query(z, key, payload, timeout=1.0) is None
                 assert list(z.info.peers_zid()) == []
+
+
+def test_zenoh_that_cannot_open_leaves_http_up_but_not_ready(models_dir, bundle, tmp_path):
+    import socket
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        cfg = zenoh_config(tmp_path / "server.json5", listen=[f"tcp/127.0.0.1:{taken.getsockname()[1]}"])
+        with ServerThread(zsettings(models_dir, cfg)) as srv, httpx.Client(base_url=srv.url) as c:
+            r = c.get("/readyz")
+            assert r.status_code == 503 and "zenoh is not up" in r.json()["error"]["message"]
+            assert "Address already in use" in r.json()["error"]["message"]
+            assert c.get("/healthz").status_code == 200
+            assert c.post("/v1/predict", content=wire.packb({"obs": obs_for(bundle)}), headers=MP).status_code == 200
