@@ -292,12 +292,16 @@ def test_slow_server_loop_keeps_its_period_and_executes_no_stale_action(server, 
     assert min(rt for rt in client.stats.values("round_trip_ms")) >= delay * 1e3
 
 
-def test_server_killed_mid_loop_holds_then_resumes_with_fresh_chunks(models_dir, meta, tmp_path):
-    """SIGKILL the real server in the middle of a 10 Hz loop, restart it on the same port: the chunker holds
+@pytest.mark.parametrize("transport", ["http", "zenoh"])
+def test_server_killed_mid_loop_holds_then_resumes_with_fresh_chunks(models_dir, meta, tmp_path, transport):
+    """SIGKILL the real server in the middle of a 10 Hz loop, restart it on the same port(s): the chunker holds
     the last target (typed errors reported, loop never blocked beyond a tick), then runs fresh chunks again."""
-    srv = ServerProcess(models_dir, tmp_path, zenoh=False).start().wait_ready()
+    srv = ServerProcess(models_dir, tmp_path, zenoh=transport == "zenoh").start().wait_ready()
     hz = 10.0
-    client = PolicyClient(srv.url, model=meta["name"], timeout_s=2, max_retries=2)
+    if transport == "http":
+        client = PolicyClient(srv.url, model=meta["name"], timeout_s=2, max_retries=2)
+    else:
+        client = zenoh_client(srv, meta, timeout_s=2)
     rec = Recorder(client, meta)
     ch = chunker_for(rec, meta, hz)
     events: dict = {}
@@ -328,7 +332,7 @@ def test_server_killed_mid_loop_holds_then_resumes_with_fresh_chunks(models_dir,
             executed += e; act_s += a; sources += s
             ticks += 10
         stats = ch.stats()
-        assert srv.requests_total("http", "200") >= 1      # the restarted server answered
+        assert srv.requests_total(transport, "200") >= 1   # the restarted server answered
     finally:
         ch.close()
         client.close()
