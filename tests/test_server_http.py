@@ -270,8 +270,8 @@ def test_concurrent_clients_are_batched_and_each_gets_its_unbatched_answer(model
                 results.update(part)
         text = httpx.get(srv.url + "/metrics").text
     assert len(results) == len(jobs)
-    for i, seed in jobs:
-        np.testing.assert_allclose(results[i], reference(bundle, obs[i], seed), atol=1e-5)
+    for i, seed in jobs:  # batched vs alone: onnxruntime kernels may round differently per batch size
+        np.testing.assert_allclose(results[i], reference(bundle, obs[i], seed), atol=1e-4)
     n_batches = metric(text, "dpag_batch_size_count", model=bundle.name)
     n_single = metric(text, "dpag_batch_size_bucket", model=bundle.name, le="1.0")
     assert metric(text, "dpag_batch_size_sum", model=bundle.name) == len(jobs)
