@@ -105,6 +105,8 @@ class UR5Env:
     <light name="top" pos="0.4 0 1.5" dir="0 0 -1" directional="true" castshadow="false" diffuse="0.5 0.5 0.5"/>
     <geom name="floor" type="plane" size="2 2 0.1" pos="0 0 {TABLE_TOP - 0.75}" material="floor_mat" contype="0" conaffinity="0"/>
     <geom name="table" type="box" size="0.6 0.6 0.375" pos="0.3 0 {TABLE_TOP - 0.375}" rgba="0.62 0.5 0.38 1"
+          contype="0" conaffinity="0"/>
+    <geom name="table_top" type="plane" size="0.6 0.6 0.01" pos="0.3 0 {TABLE_TOP}" rgba="0 0 0 0"
           friction="0.5 0.005 0.0001"/>
     <camera name="scene" pos="{' '.join(map(str, self.scene_camera_eye))}" xyaxes="{cam}" fovy="50"/>
     {arm}
@@ -272,12 +274,19 @@ class UR5Env:
 
 
 def add_segment(scene: mujoco.MjvScene, p0, p1, width: float, rgba) -> bool:
-    """Append a flat capsule from p0 to p1 to `scene` (visual only). False when the scene is full."""
+    """Append a flat box from p0 to p1 (half-width `width`, lying in the xy plane) to `scene`, visual only.
+
+    Boxes rather than capsules: 12 triangles each, so a painted canvas costs little to render.
+    Returns False when the scene is full."""
     if scene.ngeom >= scene.maxgeom:
         return False
-    g = scene.geoms[scene.ngeom]
-    mujoco.mjv_initGeom(g, mujoco.mjtGeom.mjGEOM_CAPSULE, np.zeros(3), np.zeros(3), np.eye(3).ravel(),
+    p0, p1 = np.asarray(p0, float), np.asarray(p1, float)
+    d = p1[:2] - p0[:2]
+    length = float(np.hypot(d[0], d[1]))
+    c, s = (d / length) if length > 1e-9 else (1.0, 0.0)
+    mat = np.array([c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0])
+    size = np.array([length / 2 + width, width, 0.0002])
+    mujoco.mjv_initGeom(scene.geoms[scene.ngeom], mujoco.mjtGeom.mjGEOM_BOX, size, (p0 + p1) / 2, mat,
                         np.asarray(rgba, dtype=np.float32))
-    mujoco.mjv_connector(g, mujoco.mjtGeom.mjGEOM_CAPSULE, width, np.asarray(p0, float), np.asarray(p1, float))
     scene.ngeom += 1
     return True

@@ -133,7 +133,7 @@ class PaintingEnv(UR5Env):
         else:
             q = self._prev_touch[0]
             cv2.line(self.paint, tuple(int(v) for v in q), tuple(int(v) for v in p), 1, thickness=thick, shift=4)
-            if np.linalg.norm(tip[:2] - self.strokes[-1][-1][:2]) > 0.002:
+            if np.linalg.norm(tip[:2] - self.strokes[-1][-1][:2]) > 0.004:  # rendering samples
                 self.strokes[-1].append(tip.copy())
         self._prev_touch = (p, r)
 
@@ -172,9 +172,9 @@ class PaintingEnv(UR5Env):
 
     def _decorate_scene(self, scene):
         z = CANVAS_TOP + 0.0004
-        guide = self.contour[::8]
+        guide = self.contour[::10]  # the target contour, faint blue (what an image policy must trace)
         for a, b in zip(guide[:-1], guide[1:]):
-            add_segment(scene, [a[0], a[1], z], [b[0], b[1], z], 0.0012, (0.75, 0.75, 0.8, 1.0))
+            add_segment(scene, [a[0], a[1], z], [b[0], b[1], z], 0.0015, (0.35, 0.55, 0.95, 1.0))
         for stroke in self.strokes:
             pts = stroke if len(stroke) > 1 else stroke * 2
             for a, b in zip(pts[:-1], pts[1:]):
