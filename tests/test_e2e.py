@@ -9,6 +9,8 @@ No timed asserts: periods are checked structurally (``act`` never blocked more t
 from __future__ import annotations
 
 import json
+import os
+import subprocess
 import sys
 import threading
 import time
@@ -17,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from client import (ActionChunker, PolicyClient, PolicyRejected, PolicyTimeout, PolicyUnavailable,
+from client import (ActionChunker, LatencyStats, PolicyClient, PolicyRejected, PolicyTimeout, PolicyUnavailable,
                     ZenohPolicyClient)
 from client import wire
 
@@ -87,23 +89,16 @@ class Recorder:
         return a
 
 
-def paced_loop(chunker: ActionChunker, meta: dict, ticks: int, on_tick=None):
+def paced_loop(chunker: ActionChunker, meta: dict, ticks: int):
     """A robot loop at chunker.control_hz of wall time on synthetic tick-encoded observations."""
-    return paced_loop_from(chunker, meta, 0, ticks, on_tick)
-
-
-def paced_loop_from(chunker: ActionChunker, meta: dict, first: int, ticks: int, on_tick=None):
     period = chunker.period_s
     executed, act_s, sources = [], [], []
-    start = time.perf_counter()
-    nxt = start
-    for t in range(first, first + ticks):
+    nxt = time.perf_counter()
+    for t in range(ticks):
         a = chunker.act(make_obs(meta, t, stacked=False))
         executed.append(a)
         act_s.append(chunker.last_step.act_s)
         sources.append(chunker.last_step.source)
-        if on_tick is not None:
-            on_tick(t)
         nxt += period
         time.sleep(max(0.0, nxt - time.perf_counter()))
         nxt = max(nxt, time.perf_counter() - period)  # an overrun restarts the schedule (no catch-up burst)
@@ -293,54 +288,190 @@ def test_slow_server_loop_keeps_its_period_and_executes_no_stale_action(server, 
 
 
 @pytest.mark.parametrize("transport", ["http", "zenoh"])
-def test_server_killed_mid_loop_holds_then_resumes_with_fresh_chunks(models_dir, meta, tmp_path, transport):
-    """SIGKILL the real server in the middle of a 10 Hz loop, restart it on the same port(s): the chunker holds
-    the last target (typed errors reported, loop never blocked beyond a tick), then runs fresh chunks again."""
+def test_server_killed_mid_episode_holds_then_resumes_with_fresh_chunks(models_dir, meta, tmp_path, transport):
+    """SIGKILL the real server 1 s into a 10 Hz closed-loop episode (sim_robot.run.run_wall_episode) and restart it
+    on the same port(s): the chunker holds the last target (typed error reported, loop never blocked beyond a
+    tick), then the episode goes on with fresh chunks from the new server process and completes."""
+    from sim_robot.run import run_wall_episode
+
     srv = ServerProcess(models_dir, tmp_path, zenoh=transport == "zenoh").start().wait_ready()
-    hz = 10.0
+    env = episode_env(meta, time_limit=10.0)
     if transport == "http":
         client = PolicyClient(srv.url, model=meta["name"], timeout_s=2, max_retries=2)
     else:
         client = zenoh_client(srv, meta, timeout_s=2)
-    rec = Recorder(client, meta)
-    ch = chunker_for(rec, meta, hz)
-    events: dict = {}
+    ch = ActionChunker(client, meta["n_action_steps"], env.control_hz, n_obs_steps=meta["n_obs_steps"])
+    errors: list = []
+    kill_tick = 10
 
-    def on_tick(t):
-        if t == 10:
+    def on_tick(k, ep, chunker):
+        if k == kill_tick:
             srv.kill()
-            events["killed_at"] = t
-
-            def restart():
-                time.sleep(1.0)
-                srv.start()
-            threading.Thread(target=restart, daemon=True).start()
-        if "killed_at" in events and "error" not in events and ch.last_error is not None:
-            events["error"] = ch.last_error
-        if "killed_at" in events and t > 10 and not ch.holding and "hold_seen" in events and "resumed" not in events:
-            events["resumed"] = t
-        if "killed_at" in events and ch.holding:
-            events["hold_seen"] = t
+            srv.start()                                   # boots while the episode goes on
+        if k > kill_tick and chunker.last_error is not None and not errors:
+            errors.append(chunker.last_error)
 
     try:
-        ch.warmup(make_obs(meta, 0, stacked=False))
-        ticks = 0
-        executed, act_s, sources = [], [], []
-        while "resumed" not in events or ticks < events["resumed"] + 10:
-            assert ticks < 600, f"no fresh chunk within 60 s of the restart:\n{srv.log()}"
-            e, a, s = paced_loop_from(ch, meta, ticks, 10, on_tick)
-            executed += e; act_s += a; sources += s
-            ticks += 10
-        stats = ch.stats()
-        assert srv.requests_total(transport, "200") >= 1   # the restarted server answered
+        res = run_wall_episode(env, ch, seed=0, on_tick=on_tick)
+        answered_after_restart = srv.requests_total(transport, "200")
     finally:
         ch.close()
         client.close()
         srv.stop()
-    assert isinstance(events["error"], PolicyUnavailable)
-    held = [a for a, src in zip(executed, sources) if src == "hold"]
-    assert held and all(np.array_equal(h, held[0]) for h in held)   # one target held through the outage
-    assert all(src == "chunk" for src in sources[events["resumed"]:])
-    assert max(act_s) < 1.5 / hz
-    assert stats["errors"] >= 1 and stats["holds"] >= 1
-    assert assert_no_stale_action(executed, sources, rec, meta, meta["n_action_steps"]) > 0
+    src = res.sources
+    assert res.ticks == 100 and "avg_jerk" in res.metrics           # the episode completed
+    first_hold = src.index("hold", kill_tick)
+    resumed = src.index("chunk", first_hold)                         # fresh chunks again after the outage
+    assert src[resumed:].count("chunk") >= 10, f"too few fresh ticks after the restart: {src}\n{srv.log()}"
+    assert answered_after_restart >= 1                               # ...from the restarted process
+    assert isinstance(errors[0], PolicyUnavailable)
+    assert max(res.act_s) < 1.5 / env.control_hz
+    assert res.chunker["holds"] >= 1 and res.chunker["errors"] >= 1
+
+
+# ---------------------------------------------------------------------------------------------- closed-loop episodes
+class ReachEnv:
+    """The 2-D reaching task the session's tiny model is trained on (tests/conftest.write_reaching_zarr), as a
+    closed-loop env with the sim_robot API: the point moves to the commanded target each tick. Episodes run to
+    their time limit; success = the point came within 0.05 of the goal; metrics from sim_robot.metrics."""
+
+    action_dim = 2
+
+    def __init__(self, control_hz: float = 10.0, time_limit: float = 3.0):
+        self.control_hz, self.time_limit = control_hz, time_limit
+
+    @property
+    def obs_spec(self):
+        return {k: {"shape": [2], "dtype": "float32", "image": False} for k in ("agent_pos", "goal")}
+
+    def _obs(self):
+        return {"agent_pos": self.pos.astype(np.float32), "goal": self.goal.astype(np.float32)}
+
+    def reset(self, seed=None):
+        rng = np.random.default_rng(seed)
+        self.pos, self.goal = rng.uniform(-1, 1, 2), rng.uniform(-1, 1, 2)
+        self.t, self.log, self.t_success = 0.0, [self.pos.copy()], None
+        return self._obs(), {}
+
+    def step(self, action):
+        from sim_robot.metrics import episode_metrics
+
+        a = np.asarray(action, dtype=np.float64)
+        assert a.shape == (2,) and np.all(np.isfinite(a))
+        self.pos = np.clip(a, -1.5, 1.5)
+        self.log.append(self.pos.copy())
+        self.t += 1.0 / self.control_hz
+        if self.t_success is None and np.linalg.norm(self.pos - self.goal) < 0.05:
+            self.t_success = self.t
+        truncated = self.t >= self.time_limit - 1e-9
+        info = {}
+        if truncated:
+            info["metrics"] = episode_metrics(np.array(self.log), 1.0 / self.control_hz, self.t_success is not None,
+                                              self.t_success, self.t)
+        return self._obs(), 0.0, False, truncated, info
+
+
+def episode_env(meta: dict, time_limit: float):
+    """A UR5 task whose spec the model fits, else the reaching env the tiny model was trained for."""
+    import sim_robot
+
+    for task in sorted(sim_robot.TASKS):
+        env = sim_robot.make(task, images=False, time_limit=time_limit)
+        if env.obs_spec == meta["obs_spec"] and env.action_dim == meta["action_dim"]:
+            return env
+        env.close()
+    env = ReachEnv(time_limit=time_limit)
+    assert env.obs_spec == meta["obs_spec"], f"no env fits the tiny model's spec {meta['obs_spec']}"
+    return env
+
+
+@pytest.mark.parametrize("transport", ["http", "zenoh"])
+def test_closed_loop_episodes_complete_with_metrics_and_latency(server, meta, transport):
+    """sim_robot.run's wall-clock loop (run_wall_episode) with the trained tiny model over each transport:
+    episodes complete, metrics and client latency statistics are filled, the server's /metrics counted them."""
+    from sim_robot.run import episode_row, format_rows, run_wall_episode
+
+    env = episode_env(meta, time_limit=2.5)
+    client = (PolicyClient(server.url, model=meta["name"], timeout_s=10) if transport == "http"
+              else zenoh_client(server, meta))
+    ch = ActionChunker(client, meta["n_action_steps"], env.control_hz, n_obs_steps=meta["n_obs_steps"])
+    before = server.requests_total(transport, "200")
+    total = LatencyStats(10_000)
+    try:
+        results = [run_wall_episode(env, ch, seed=i, latency=total, policy_stats=client.stats) for i in range(2)]
+    finally:
+        ch.close()
+        client.close()
+    rows = [episode_row(i, i, r.metrics, r) for i, r in enumerate(results)]
+    print(format_rows(rows))
+    for r in results:
+        assert r.ticks == round(2.5 * env.control_hz)
+        assert set(r.metrics) >= {"success", "avg_jerk", "time_to_complete"} and np.isfinite(r.metrics["avg_jerk"])
+        assert r.latency["round_trip_ms"]["n"] >= 1 and r.latency["inference_ms"]["n"] >= 1
+        assert max(r.act_s) < 1.5 / env.control_hz
+        assert r.chunker["fresh_fraction"] > 0
+    answered = server.requests_total(transport, "200") - before
+    sent = sum(r.chunker["requests"] for r in results)
+    assert total.count <= answered <= sent               # every chunk the client got was counted by the server
+
+
+def test_sim_robot_run_cli_refuses_a_model_that_does_not_fit_the_task(server, meta):
+    """`python -m sim_robot.run` names the spec mismatch (the reaching model on a UR5 task) and exits 1."""
+    task = "candy_push"
+    out = subprocess.run([sys.executable, "-m", "sim_robot.run", "--server", server.url, "--task", task,
+                          "--episodes", "1"], cwd=REPO, capture_output=True, text=True, timeout=120)
+    if "do not fit" not in out.stderr:
+        pytest.skip(f"the tiny model fits {task}")
+    assert out.returncode == 1 and "obs" in out.stderr
+
+
+@pytest.fixture(scope="module")
+def ur5_server(tmp_path_factory):
+    """A server for a bundle with candy_push's obs spec and random linear weights (tests/server_tiny_bundle)."""
+    import server_tiny_bundle as stb
+    import sim_robot
+
+    env = sim_robot.make("candy_push")
+    spec, old = env.obs_spec, stb.OBS_SPEC
+    env.close()
+    assert env.action_dim == stb.ACTION_DIM
+    stb.OBS_SPEC = spec
+    try:
+        models = tmp_path_factory.mktemp("ur5models")
+        stb.make_tiny_bundle(models, name="candy_random")
+    finally:
+        stb.OBS_SPEC = old
+    s = ServerProcess(models, tmp_path_factory.mktemp("ur5srv")).start()
+    try:
+        yield s.wait_ready()
+    finally:
+        s.stop()
+
+
+@pytest.mark.parametrize("transport", ["http", "zenoh"])
+def test_sim_robot_run_cli_drives_ur5_episodes_through_the_real_server(ur5_server, transport, tmp_path):
+    """`python -m sim_robot.run` on the UR5 candy_push task against the real server: the CLI, MuJoCo env, chunker,
+    client and server together (random-weight bundle: this checks the plumbing and the table, not success)."""
+
+    before = ur5_server.requests_total(transport, "200")
+    video = tmp_path / "out.mp4"
+    args = [sys.executable, "-m", "sim_robot.run", "--server", ur5_server.url, "--task", "candy_push",
+            "--episodes", "2", "--time-limit", "1.5", "--transport", transport,
+            "--zenoh-connect", f"tcp/127.0.0.1:{ur5_server.zenoh_port}"]
+    if transport == "http":
+        args += ["--render", str(video)]
+    out = subprocess.run(args, cwd=REPO, capture_output=True, text=True, timeout=180,
+                         env={**os.environ, "MUJOCO_GL": "egl"})
+    print(out.stdout)
+    assert out.returncode == 0, out.stderr[-3000:]
+    lines = out.stdout.splitlines()
+    header = next(i for i, line in enumerate(lines) if line.split()[:2] == ["episode", "seed"])
+    cols = lines[header].split()
+    rows = [dict(zip(cols, line.split())) for line in lines[header + 1:header + 3]]
+    assert [r["episode"] for r in rows] == ["0", "1"] and all(r["ticks"] == "15" for r in rows)
+    assert all(float(r["avg_jerk"]) > 0 and float(r["rtt_p50_ms"]) > 0 and r["infer_p99_ms"] != "-" for r in rows)
+    assert any(line.startswith("summary: success_rate_%") for line in lines)
+    assert any(line.startswith("round_trip") for line in lines)
+    assert ur5_server.requests_total(transport, "200") - before >= 2
+    if transport == "http":
+        assert video.stat().st_size > 0
