@@ -1,0 +1,76 @@
+"""Shared fixtures: a tiny synthetic replay buffer, a tiny trained DP-AG run and its exported bundle."""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zarr
+
+REPO = Path(__file__).resolve().parents[1]
+os.environ.setdefault("MUJOCO_GL", "egl")
+# 2 cores shared by pytest, servers and trainers: one intra-op thread each avoids spin-wait oversubscription
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+
+def write_reaching_zarr(path: Path, n_episodes: int = 8, length: int = 40, seed: int = 0) -> Path:
+    """A 2-D point that moves to a goal; obs agent_pos (2,), goal (2,); action = next position target."""
+    rng = np.random.default_rng(seed)
+    pos_all, goal_all, act_all, ends = [], [], [], []
+    for _ in range(n_episodes):
+        pos, goal = rng.uniform(-1, 1, 2), rng.uniform(-1, 1, 2)
+        for _ in range(length):
+            target = pos + 0.15 * (goal - pos)
+            pos_all.append(pos.copy()), goal_all.append(goal.copy()), act_all.append(target)
+            pos = target
+        ends.append(len(act_all))
+    root = zarr.open(str(path), mode="w")
+    root["data/agent_pos"] = np.asarray(pos_all, np.float32)
+    root["data/goal"] = np.asarray(goal_all, np.float32)
+    root["data/action"] = np.asarray(act_all, np.float32)
+    root["meta/episode_ends"] = np.asarray(ends, np.int64)
+    return path
+
+
+def run_module(*args: str, timeout: float = 600, env: dict | None = None) -> subprocess.CompletedProcess:
+    proc = subprocess.run([sys.executable, "-m", *args], cwd=REPO, capture_output=True, text=True,
+                          timeout=timeout, env={**os.environ, **(env or {})})
+    assert proc.returncode == 0, f"{args} failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
+    return proc
+
+
+TINY_TRAIN_ARGS = ("--down-dims", "16", "32", "64", "--lowdim-hidden", "64", "--batch-size", "32",
+                   "--warmup-steps", "10", "--lr", "1e-3", "--val-every", "5", "--val-batches", "1")
+
+
+@pytest.fixture(scope="session")
+def reaching_zarr(tmp_path_factory) -> Path:
+    return write_reaching_zarr(tmp_path_factory.mktemp("data") / "reaching.zarr")
+
+
+@pytest.fixture(scope="session")
+def tiny_run(tmp_path_factory, reaching_zarr) -> Path:
+    """A DP-AG run trained for a few seconds on the reaching data."""
+    out = tmp_path_factory.mktemp("runs") / "tiny"
+    run_module("training.train", "--data", str(reaching_zarr), "--out", str(out), "--algo", "dpag",
+               "--epochs", "10", "--num-inference-steps", "10", "--task", "reaching", *TINY_TRAIN_ARGS)
+    return out
+
+
+@pytest.fixture(scope="session")
+def tiny_bundle(tmp_path_factory, tiny_run) -> Path:
+    """tiny_run exported by training.export into <models_dir>/tiny/1 (models_dir = the bundle's grandparent)."""
+    out = tmp_path_factory.mktemp("models") / "tiny" / "1"
+    run_module("training.export", str(tiny_run), "--out", str(out))
+    return out
+
+
+@pytest.fixture(scope="session")
+def tiny_torch_policy(tiny_run):
+    """The PyTorch EMA policy that tiny_bundle was exported from (eval mode)."""
+    from training.export import load_policy
+
+    return load_policy(tiny_run)[0]

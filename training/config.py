@@ -1,0 +1,114 @@
+"""One dataclass of documented defaults for DP and DP-AG (LeRobot's configuration_* style).
+
+`PolicyConfig` fixes the architecture and the loss; it is stored as JSON beside every checkpoint and is
+enough to rebuild the model. The `preset` chooses between the paper's equations and the authors' released
+code where the two differ (see the README's preset table); every other field applies to both presets.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+
+PRESETS = ("paper", "reference")
+ALGOS = ("dp", "dpag")
+
+
+@dataclass
+class PolicyConfig:
+    # --- problem ---
+    obs_spec: dict  # key -> {"shape": [...], "dtype": "float32"|"uint8", "image": bool} (DESIGN.md §2)
+    action_dim: int
+    horizon: int = 16  # actions predicted per chunk
+    n_obs_steps: int = 2  # observations the policy is conditioned on
+    n_action_steps: int = 8  # actions executed per chunk
+
+    # --- observation encoders ---
+    lowdim_hidden: int = 256  # MLP hidden width for the concatenated low-dimensional keys
+    lowdim_feature_dim: int = 64  # MLP output width per observation step
+    image_feature_dim: int = 64  # ResNet-18 + spatial-softmax output width per image key and step
+    spatial_softmax_keypoints: int = 32
+    crop_shape: tuple[int, int] | None = (84, 84)  # random crop in training, centre crop at inference
+
+    # --- noise predictor: Diffusion Policy's ConditionalUnet1D ---
+    down_dims: tuple[int, ...] = (64, 128, 256)  # Diffusion Policy's full size is (256, 512, 1024)
+    kernel_size: int = 5
+    n_groups: int = 8
+    diffusion_step_embed_dim: int = 128
+
+    # --- DDPM ---
+    num_train_timesteps: int = 100
+    beta_schedule: str = "squaredcos_cap_v2"
+    clip_sample_range: float = 1.0
+    num_inference_steps: int = 100  # default at inference; == num_train_timesteps -> DDPM, fewer -> DDIM
+
+    # --- DP-AG ---
+    algo: str = "dpag"  # "dp" switches every DP-AG addition off
+    preset: str = "paper"
+    gamma: float = 1.0  # VJP strength in z~ = mu + gamma * sigma * VJP
+    tau: float = 0.8  # InfoNCE temperature
+    lambda_cont: float = 1.0  # weight of the cycle-consistent InfoNCE loss
+    lambda_kl: float = 1.0  # weight of the KL term
+    lambda_lh: float = 0.0  # weight of the likelihood loss ||eps_theta(a^k, z~, k) - eps||^2 (Appendix H.2)
+    logvar_clamp: tuple[float, float] = (-10.0, 2.0)
+
+    def __post_init__(self):
+        if self.algo not in ALGOS:
+            raise ValueError(f"algo must be one of {ALGOS}, got {self.algo!r}")
+        if self.preset not in PRESETS:
+            raise ValueError(f"preset must be one of {PRESETS}, got {self.preset!r}")
+        if not self.obs_spec:
+            raise ValueError("obs_spec is empty: a policy needs at least one observation key")
+        if not 1 <= self.n_action_steps <= self.horizon - self.n_obs_steps + 1:
+            raise ValueError(
+                f"n_action_steps={self.n_action_steps} must be in [1, horizon - n_obs_steps + 1]"
+                f" = [1, {self.horizon - self.n_obs_steps + 1}]"
+            )
+        if self.horizon % (2 ** (len(self.down_dims) - 1)):
+            raise ValueError(f"horizon={self.horizon} must be divisible by 2**(len(down_dims)-1)")
+        if not 1 <= self.num_inference_steps <= self.num_train_timesteps:
+            raise ValueError(f"num_inference_steps must be in [1, {self.num_train_timesteps}]")
+        self.down_dims = tuple(self.down_dims)
+        self.logvar_clamp = tuple(self.logvar_clamp)
+        if self.crop_shape is not None:
+            self.crop_shape = tuple(self.crop_shape)
+
+    @property
+    def image_keys(self) -> list[str]:
+        return sorted(k for k, s in self.obs_spec.items() if s["image"])
+
+    @property
+    def lowdim_keys(self) -> list[str]:
+        return sorted(k for k, s in self.obs_spec.items() if not s["image"])
+
+    @property
+    def reference(self) -> bool:
+        return self.preset == "reference"
+
+    def to_json(self) -> str:
+        return json.dumps(dataclasses.asdict(self), indent=2)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "PolicyConfig":
+        return cls(**d)
+
+
+@dataclass
+class TrainConfig:
+    epochs: int = 100
+    batch_size: int = 256  # Diffusion Policy uses 256 for low-dim tasks, 64 for images
+    lr: float = 1e-4
+    weight_decay: float = 1e-6
+    betas: tuple[float, float] = (0.95, 0.999)
+    warmup_steps: int = 500
+    ema_power: float = 0.75
+    ema_max_decay: float = 0.9999
+    val_ratio: float = 0.1  # fraction of episodes held out for validation
+    val_every: int = 1  # epochs between validation passes (sampled-chunk action MSE)
+    val_batches: int = 2  # mini-batches of validation chunks sampled per pass
+    checkpoint_every: int = 10
+    seed: int = 0
+    extra: dict = field(default_factory=dict)  # free-form: e.g. the task name for the bundle summary
+
+    def to_json(self) -> str:
+        return json.dumps(dataclasses.asdict(self), indent=2)

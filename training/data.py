@@ -1,0 +1,90 @@
+"""Diffusion Policy's zarr replay buffer (DESIGN.md §1) as training windows.
+
+`data/<key>` holds every step of every episode on axis 0 and `meta/episode_ends` the exclusive end of each
+episode. A sample is `n_obs_steps` observations and `horizon` actions starting at the same step, padded by
+repeating the first/last step at episode edges (pad_before = n_obs_steps - 1, pad_after = n_action_steps - 1),
+exactly as Diffusion Policy's SequenceSampler does.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+import zarr
+
+from training.model import limits_stats
+
+
+def read_replay_buffer(path: str, keys: list[str] | None = None) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """Load `data/*` (or just `keys` and `action`) and `meta/episode_ends` into memory."""
+    root = zarr.open(str(path), mode="r")
+    if "data" not in root or "meta" not in root or "episode_ends" not in root["meta"]:
+        raise ValueError(f"{path}: not a Diffusion Policy replay buffer (needs data/<key> and meta/episode_ends)")
+    ends = np.asarray(root["meta"]["episode_ends"][:], dtype=np.int64)
+    names = list(root["data"].keys()) if keys is None else sorted(set(keys) | {"action"})
+    missing = [k for k in names if k not in root["data"]]
+    if missing:
+        raise ValueError(f"{path}: data/ has no {missing}; it has {sorted(root['data'].keys())}")
+    data = {k: np.asarray(root["data"][k][:]) for k in names}
+    total = int(ends[-1]) if len(ends) else 0
+    for k, v in data.items():
+        if len(v) != total:
+            raise ValueError(f"{path}: data/{k} has {len(v)} steps but meta/episode_ends says {total}")
+    if len(ends) and (np.any(np.diff(ends) <= 0) or ends[0] <= 0):
+        raise ValueError(f"{path}: meta/episode_ends must be strictly increasing and positive")
+    return data, ends
+
+
+def infer_obs_spec(data: dict[str, np.ndarray]) -> dict:
+    """Observation spec of every non-action key: uint8 (T, H, W, 3) arrays are images, the rest low-dim."""
+    spec = {}
+    for k, v in data.items():
+        if k == "action":
+            continue
+        image = v.dtype == np.uint8 and v.ndim == 4 and v.shape[-1] == 3
+        spec[k] = {"shape": list(v.shape[1:]), "dtype": "uint8" if image else "float32", "image": bool(image)}
+    return spec
+
+
+def split_episodes(n_episodes: int, val_ratio: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Episode indices for training and validation; at least one of each when there are two or more."""
+    order = np.random.default_rng(seed).permutation(n_episodes)
+    n_val = min(max(1, round(n_episodes * val_ratio)), n_episodes - 1) if n_episodes > 1 and val_ratio > 0 else 0
+    return np.sort(order[n_val:]), np.sort(order[:n_val])
+
+
+class SequenceDataset(torch.utils.data.Dataset):
+    def __init__(self, data: dict[str, np.ndarray], episode_ends: np.ndarray, episodes: np.ndarray,
+                 obs_keys: list[str], horizon: int, n_obs_steps: int, n_action_steps: int):
+        self.data, self.obs_keys = data, obs_keys
+        self.horizon, self.n_obs_steps = horizon, n_obs_steps
+        starts = np.concatenate([[0], episode_ends[:-1]])
+        pad_before, pad_after = n_obs_steps - 1, n_action_steps - 1
+        windows = []
+        for e in episodes:
+            s, end = int(starts[e]), int(episode_ends[e])
+            for w in range(s - pad_before, end - horizon + pad_after + 1):
+                windows.append((w, s, end))
+        self.windows = np.array(windows, dtype=np.int64).reshape(-1, 3)
+
+    def __len__(self) -> int:
+        return len(self.windows)
+
+    def _steps(self, i: int, length: int) -> np.ndarray:
+        w, s, end = self.windows[i]
+        return np.clip(np.arange(w, w + length), s, end - 1)
+
+    def __getitem__(self, i: int) -> dict:
+        obs_idx = self._steps(i, self.n_obs_steps)
+        return {
+            "obs": {k: torch.from_numpy(self.data[k][obs_idx]) for k in self.obs_keys},
+            "action": torch.from_numpy(self.data["action"][self._steps(i, self.horizon)].astype(np.float32)),
+        }
+
+
+def normalizer_stats(data: dict[str, np.ndarray], obs_spec: dict) -> dict:
+    """Limits statistics for the action and every low-dim key, computed on the training data."""
+    stats = {"action": limits_stats(data["action"])}
+    for k, s in obs_spec.items():
+        if not s["image"]:
+            stats[k] = limits_stats(data[k].reshape(len(data[k]), -1))
+    return stats

@@ -1,0 +1,81 @@
+"""DDPM noise schedule and the DDPM / DDIM samplers in torch.
+
+The numpy twin in `server/sampler.py` runs the same arithmetic on onnxruntime outputs; export checks that the
+two agree. Conventions (diffusers' DDPMScheduler with fixed_small variance, DDIMScheduler with eta = 0,
+set_alpha_to_one and "leading" spacing, epsilon prediction, x0 clipped to [-clip, clip]) are written out in
+`server/sampler.py`'s docstring.
+"""
+from __future__ import annotations
+
+import math
+from typing import Callable
+
+import numpy as np
+import torch
+
+
+def squaredcos_cap_v2(num_train_timesteps: int, max_beta: float = 0.999) -> np.ndarray:
+    """Betas of the cosine schedule (Nichol & Dhariwal 2021), float64."""
+
+    def alpha_bar(t: float) -> float:
+        return math.cos((t + 0.008) / 1.008 * math.pi / 2) ** 2
+
+    k = num_train_timesteps
+    return np.array(
+        [min(1 - alpha_bar((i + 1) / k) / alpha_bar(i / k), max_beta) for i in range(k)], dtype=np.float64
+    )
+
+
+def alphas_cumprod(num_train_timesteps: int, beta_schedule: str = "squaredcos_cap_v2") -> np.ndarray:
+    if beta_schedule != "squaredcos_cap_v2":
+        raise ValueError(f"unsupported beta_schedule {beta_schedule!r}; only 'squaredcos_cap_v2'")
+    return np.cumprod(1.0 - squaredcos_cap_v2(num_train_timesteps))
+
+
+def add_noise(x0: torch.Tensor, noise: torch.Tensor, t: torch.Tensor, ac: torch.Tensor) -> torch.Tensor:
+    """q(x_t | x_0): sqrt(a_t) x0 + sqrt(1 - a_t) eps, with `ac` the alphas_cumprod tensor."""
+    a = ac[t].view(-1, *([1] * (x0.dim() - 1)))
+    return a.sqrt() * x0 + (1 - a).sqrt() * noise
+
+
+def n_noise(num_steps: int, num_train_timesteps: int) -> int:
+    """Noise rows a request consumes: x_T, plus one per stochastic DDPM step."""
+    return num_train_timesteps if num_steps == num_train_timesteps else 1
+
+
+def sample(
+    denoise: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
+    noise: torch.Tensor,
+    num_steps: int,
+    ac: np.ndarray,
+    clip: float = 1.0,
+) -> torch.Tensor:
+    """Run the reverse process. `denoise(x, t_batch) -> eps`; `noise` is (B, n_noise, H, A) (see `n_noise`)."""
+    k = len(ac)
+    if not 1 <= num_steps <= k:
+        raise ValueError(f"num_steps must be in [1, {k}], got {num_steps}")
+    if noise.shape[1] != n_noise(num_steps, k):
+        raise ValueError(f"noise has {noise.shape[1]} rows, {n_noise(num_steps, k)} needed for {num_steps} steps")
+    x = noise[:, 0]
+    b = x.shape[0]
+    if num_steps == k:
+        for t in range(k - 1, -1, -1):
+            eps = denoise(x, torch.full((b,), t, dtype=torch.long))
+            a_t, a_prev = float(ac[t]), float(ac[t - 1]) if t > 0 else 1.0
+            b_t, b_prev = 1 - a_t, 1 - a_prev
+            cur_a = a_t / a_prev
+            cur_b = 1 - cur_a
+            x0 = ((x - math.sqrt(b_t) * eps) / math.sqrt(a_t)).clamp(-clip, clip)
+            x = (math.sqrt(a_prev) * cur_b / b_t) * x0 + (math.sqrt(cur_a) * b_prev / b_t) * x
+            if t > 0:
+                x = x + math.sqrt(max(b_prev / b_t * cur_b, 1e-20)) * noise[:, k - t]
+        return x
+    step = k // num_steps
+    for t in range(step * (num_steps - 1), -1, -step):
+        eps = denoise(x, torch.full((b,), t, dtype=torch.long))
+        a_t = float(ac[t])
+        a_prev = float(ac[t - step]) if t - step >= 0 else 1.0
+        x0 = ((x - math.sqrt(1 - a_t) * eps) / math.sqrt(a_t)).clamp(-clip, clip)
+        eps = (x - math.sqrt(a_t) * x0) / math.sqrt(1 - a_t)
+        x = math.sqrt(a_prev) * x0 + math.sqrt(1 - a_prev) * eps
+    return x

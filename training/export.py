@@ -1,0 +1,187 @@
+"""Export a training run to a model bundle (DESIGN.md §3) served by `uvicorn server.app:app`.
+
+    python -m training.export RUN_DIR --out MODELS_DIR/NAME/VERSION [--checkpoint PATH] [--default-steps N]
+
+The EMA weights become two ONNX graphs with a dynamic batch axis: `obs_encoder.onnx` (raw observations ->
+global condition; normalisation and centre crop inside) and `noise_pred.onnx` (the ConditionalUnet1D).
+Before anything is written to OUT, the chunk sampled by onnxruntime (server.bundle.OrtPolicy) and by PyTorch
+from the same observations and the same noise must agree within --tolerance (max abs, normalised units) for
+batch 1 and 4, DDPM and DDIM; otherwise export fails and says by how much.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import shutil
+import sys
+import tempfile
+import warnings
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from server import bundle as bundle_lib
+from server.sampler import draw_noise
+from training.config import PolicyConfig
+from training.model import DiffusionPolicy
+
+OPSET = 17
+
+
+class _Encoder(torch.nn.Module):
+    def __init__(self, policy: DiffusionPolicy, keys: list[str]):
+        super().__init__()
+        self.policy, self.keys = policy, keys
+
+    def forward(self, *obs):
+        return self.policy.global_cond(dict(zip(self.keys, obs)))
+
+
+class _NoisePred(torch.nn.Module):
+    def __init__(self, policy: DiffusionPolicy):
+        super().__init__()
+        self.unet = policy.unet
+
+    def forward(self, sample, timestep, global_cond):
+        return self.unet(sample, timestep, global_cond)
+
+
+def load_policy(run_dir: Path, checkpoint: Path | None = None) -> tuple[DiffusionPolicy, dict]:
+    """The EMA policy of a run (eval mode) and the run's config.json."""
+    config = json.loads((run_dir / "config.json").read_text())
+    policy = DiffusionPolicy(PolicyConfig.from_dict(config["policy"]))
+    state = torch.load(checkpoint or run_dir / "checkpoints" / "latest.pt", map_location="cpu", weights_only=True)
+    policy.load_state_dict(state["ema"]["model"])
+    return policy.eval(), config
+
+
+def example_obs(policy: DiffusionPolicy, batch: int, seed: int) -> dict[str, np.ndarray]:
+    """Observations spread over the normaliser's range (low-dim) and random pixels (images)."""
+    cfg, rng = policy.cfg, np.random.default_rng(seed)
+    obs = {}
+    for k, s in cfg.obs_spec.items():
+        shape = (batch, cfg.n_obs_steps, *s["shape"])
+        if s["image"]:
+            obs[k] = rng.integers(0, 256, shape, dtype=np.uint8)
+        else:
+            n = policy.obs_encoder.normalizer
+            scale, offset = getattr(n, f"{k}_scale").numpy(), getattr(n, f"{k}_offset").numpy()
+            u = rng.uniform(-1, 1, (batch, cfg.n_obs_steps, scale.size))
+            obs[k] = ((u - offset) / scale).reshape(shape).astype(np.float32)
+    return obs
+
+
+def export_onnx(policy: DiffusionPolicy, out: Path) -> None:
+    cfg = policy.cfg
+    keys = list(cfg.obs_spec)
+    obs = {k: torch.from_numpy(v) for k, v in example_obs(policy, 2, 0).items()}
+    cond = policy.global_cond(obs)
+    sample = torch.zeros(2, cfg.horizon, cfg.action_dim)
+    timestep = torch.zeros(2, dtype=torch.long)
+    batch = {0: "batch"}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(_Encoder(policy, keys), tuple(obs[k] for k in keys), str(out / bundle_lib.OBS_ENCODER),
+                          input_names=keys, output_names=["global_cond"], opset_version=OPSET, dynamo=False,
+                          dynamic_axes={**{k: batch for k in keys}, "global_cond": batch})
+        torch.onnx.export(_NoisePred(policy), (sample, timestep, cond), str(out / bundle_lib.NOISE_PRED),
+                          input_names=["sample", "timestep", "global_cond"], output_names=["eps"],
+                          opset_version=OPSET, dynamo=False,
+                          dynamic_axes={"sample": batch, "timestep": batch, "global_cond": batch, "eps": batch})
+
+
+def parity(policy: DiffusionPolicy, ort_policy: bundle_lib.OrtPolicy, steps: list[int]) -> list[dict]:
+    """Max abs difference (normalised units) between torch and onnxruntime chunks, per (batch, steps)."""
+    cfg = policy.cfg
+    scale = policy.action_normalizer.action_scale.numpy()
+    offset = policy.action_normalizer.action_offset.numpy()
+    rows = []
+    for batch in (1, 4):
+        obs = example_obs(policy, batch, seed=batch)
+        for n in steps:
+            noise = np.stack([draw_noise(s, cfg.horizon, cfg.action_dim, n, cfg.num_train_timesteps)
+                              for s in range(batch)])
+            ref = policy.predict_action({k: torch.from_numpy(v) for k, v in obs.items()},
+                                        noise=torch.from_numpy(noise), num_steps=n, normalized=True).numpy()
+            got = ort_policy.predict(obs, noise, n) * scale + offset
+            rows.append({"batch": batch, "steps": n, "sampler": "DDPM" if n == cfg.num_train_timesteps else "DDIM",
+                         "max_abs_diff": float(np.abs(got - ref).max())})
+    return rows
+
+
+def bundle_meta(policy: DiffusionPolicy, config: dict, run_dir: Path, name: str, version: str,
+                default_steps: int) -> dict:
+    cfg = policy.cfg
+    final = {}
+    metrics = run_dir / "metrics.csv"
+    if metrics.exists():
+        rows = list(csv.DictReader(open(metrics)))
+        if rows:
+            final = {k: float(v) for k, v in rows[-1].items() if k.startswith(("loss", "val")) and v not in ("", "nan")}
+    epochs = int(rows[-1]["epoch"]) + 1 if metrics.exists() and rows else 0
+    return {
+        "format_version": bundle_lib.FORMAT_VERSION, "name": name, "version": version, "algo": cfg.algo,
+        "obs_spec": cfg.obs_spec, "action_dim": cfg.action_dim, "horizon": cfg.horizon,
+        "n_obs_steps": cfg.n_obs_steps, "n_action_steps": cfg.n_action_steps,
+        "scheduler": {"type": "ddpm", "num_train_timesteps": cfg.num_train_timesteps,
+                      "beta_schedule": cfg.beta_schedule, "prediction_type": "epsilon", "clip_sample": True,
+                      "clip_sample_range": cfg.clip_sample_range},
+        "inference": {"default_steps": default_steps, "max_steps": cfg.num_train_timesteps},
+        "normalizer": policy.normalizer_stats(),
+        "training": {"task": config["train"].get("extra", {}).get("task", ""), "preset": cfg.preset,
+                     "episodes": config["data"]["episodes"], "epochs": epochs, "final_losses": final,
+                     "parameters": sum(p.numel() for p in policy.parameters())},
+    }
+
+
+def export(run_dir: Path, out: Path, checkpoint: Path | None = None, default_steps: int | None = None,
+           tolerance: float = 1e-4) -> list[dict]:
+    policy, config = load_policy(run_dir, checkpoint)
+    cfg = policy.cfg
+    default_steps = default_steps or cfg.num_inference_steps
+    ddim = default_steps if default_steps < cfg.num_train_timesteps else 10
+    staging = Path(tempfile.mkdtemp(prefix=".export-", dir=out.parent if out.parent.exists() else None))
+    try:
+        export_onnx(policy, staging)
+        files = {f.name: f for f in staging.iterdir()}
+        meta = bundle_meta(policy, config, run_dir, out.parent.name or "model", out.name, default_steps)
+        bundle_lib.write_bundle(staging, meta, files)
+        rows = parity(policy, bundle_lib.OrtPolicy(staging, intra_op_threads=1),
+                      [cfg.num_train_timesteps, ddim])
+        worst = max(r["max_abs_diff"] for r in rows)
+        if worst > tolerance:
+            detail = ", ".join(f"batch {r['batch']} {r['sampler']}-{r['steps']}: {r['max_abs_diff']:.2e}" for r in rows)
+            raise SystemExit(f"export parity failed: onnxruntime and PyTorch chunks differ by up to {worst:.3e} "
+                             f"> {tolerance:g} (normalised units): {detail}. Nothing written to {out}.")
+        if out.exists():
+            shutil.rmtree(out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        staging.rename(out)
+        out.chmod(0o755)
+        bundle_lib.read_bundle(out)
+        return rows
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m training.export", description=__doc__.split("\n\n")[0])
+    p.add_argument("run_dir", type=Path)
+    p.add_argument("--out", type=Path, required=True, help="MODELS_DIR/NAME/VERSION")
+    p.add_argument("--checkpoint", type=Path, default=None, help="default: RUN_DIR/checkpoints/latest.pt")
+    p.add_argument("--default-steps", type=int, default=None,
+                   help="denoising steps when a request names none (default: the run's num_inference_steps)")
+    p.add_argument("--tolerance", type=float, default=1e-4)
+    a = p.parse_args(argv)
+    rows = export(a.run_dir, a.out, a.checkpoint, a.default_steps, a.tolerance)
+    print(f"{'batch':>5} {'sampler':>8} {'steps':>5} {'max |ort - torch|':>18}")
+    for r in rows:
+        print(f"{r['batch']:>5} {r['sampler']:>8} {r['steps']:>5} {r['max_abs_diff']:>18.2e}")
+    print(f"bundle written to {a.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,383 @@
+"""DP and DP-AG in torch: observation encoders, Diffusion Policy's ConditionalUnet1D, and the policy.
+
+`DiffusionPolicy.forward(batch)` is the training loss (DP's noise matching plus, for algo "dpag", the
+action-guided VJP latent, the cycle-consistent InfoNCE, the KL and optionally the likelihood term);
+`DiffusionPolicy.predict_action(obs)` samples an unnormalised action chunk. At inference the VJP is not used:
+the noise predictor is conditioned on the static feature, so DP-AG costs what DP costs to serve.
+"""
+from __future__ import annotations
+
+import copy
+import math
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from training import diffusion, losses
+from training.config import PolicyConfig
+
+
+# ----------------------------------------------------------------------------------------------------------
+# normalisation (Diffusion Policy's limits normaliser: each dimension to [-1, 1]; images [0, 255] -> [-1, 1])
+
+
+def limits_stats(x: np.ndarray, range_eps: float = 1e-4) -> dict:
+    """scale/offset with normalised = x * scale + offset mapping [min, max] to [-1, 1] per dimension."""
+    x = x.reshape(-1, x.shape[-1]).astype(np.float64)
+    lo, hi = x.min(0), x.max(0)
+    rng = hi - lo
+    flat = rng < range_eps
+    scale = np.where(flat, 1.0, 2.0 / np.where(flat, 1.0, rng))
+    offset = np.where(flat, -lo, -1.0 - scale * lo)
+    return {"scale": scale.astype(np.float32).tolist(), "offset": offset.astype(np.float32).tolist()}
+
+
+class Normalizer(nn.Module):
+    """Affine normalisation for the action and each low-dim key; parameters are buffers in the state dict."""
+
+    def __init__(self, dims: dict[str, int]):
+        super().__init__()
+        self.keys = sorted(dims)
+        for k, d in dims.items():
+            self.register_buffer(f"{k}_scale", torch.ones(d))
+            self.register_buffer(f"{k}_offset", torch.zeros(d))
+
+    def set_stats(self, stats: dict) -> None:
+        for k in self.keys:
+            getattr(self, f"{k}_scale").copy_(torch.tensor(stats[k]["scale"]))
+            getattr(self, f"{k}_offset").copy_(torch.tensor(stats[k]["offset"]))
+
+    def stats(self) -> dict:
+        return {
+            k: {"scale": getattr(self, f"{k}_scale").tolist(), "offset": getattr(self, f"{k}_offset").tolist()}
+            for k in self.keys
+        }
+
+    def normalize(self, key: str, x: torch.Tensor) -> torch.Tensor:
+        return x * getattr(self, f"{key}_scale") + getattr(self, f"{key}_offset")
+
+    def unnormalize(self, key: str, x: torch.Tensor) -> torch.Tensor:
+        return (x - getattr(self, f"{key}_offset")) / getattr(self, f"{key}_scale")
+
+
+# ----------------------------------------------------------------------------------------------------------
+# observation encoders
+
+
+def _group_norm(channels: int) -> nn.GroupNorm:
+    return nn.GroupNorm(channels // 16, channels)  # Diffusion Policy's replace_bn_with_gn
+
+
+class BasicBlock(nn.Module):
+    def __init__(self, cin: int, cout: int, stride: int):
+        super().__init__()
+        self.conv1 = nn.Conv2d(cin, cout, 3, stride, 1, bias=False)
+        self.norm1 = _group_norm(cout)
+        self.conv2 = nn.Conv2d(cout, cout, 3, 1, 1, bias=False)
+        self.norm2 = _group_norm(cout)
+        self.down = None
+        if stride != 1 or cin != cout:
+            self.down = nn.Sequential(nn.Conv2d(cin, cout, 1, stride, bias=False), _group_norm(cout))
+
+    def forward(self, x):
+        y = F.relu(self.norm1(self.conv1(x)))
+        y = self.norm2(self.conv2(y))
+        return F.relu(y + (x if self.down is None else self.down(x)))
+
+
+class SpatialSoftmax(nn.Module):
+    """Keypoints as the expected (x, y) of a per-channel spatial softmax (robomimic / Diffusion Policy)."""
+
+    def __init__(self, channels: int, height: int, width: int, num_kp: int):
+        super().__init__()
+        self.kp = nn.Conv2d(channels, num_kp, 1)
+        ys, xs = torch.meshgrid(torch.linspace(-1, 1, height), torch.linspace(-1, 1, width), indexing="ij")
+        self.register_buffer("pos", torch.stack([xs.reshape(-1), ys.reshape(-1)], dim=1))  # (H*W, 2)
+
+    def forward(self, x):
+        b = x.shape[0]
+        attn = F.softmax(self.kp(x).flatten(2), dim=-1)  # (B, K, H*W)
+        return (attn @ self.pos).reshape(b, -1)  # (B, 2K)
+
+
+class ResNet18Encoder(nn.Module):
+    """ResNet-18 with GroupNorm instead of BatchNorm and a spatial-softmax head, as Diffusion Policy uses."""
+
+    def __init__(self, in_hw: tuple[int, int], num_kp: int, feature_dim: int):
+        super().__init__()
+        self.stem = nn.Sequential(
+            nn.Conv2d(3, 64, 7, 2, 3, bias=False), _group_norm(64), nn.ReLU(), nn.MaxPool2d(3, 2, 1)
+        )
+        layers, cin = [], 64
+        for cout, stride in ((64, 1), (128, 2), (256, 2), (512, 2)):
+            layers += [BasicBlock(cin, cout, stride), BasicBlock(cout, cout, 1)]
+            cin = cout
+        self.layers = nn.Sequential(*layers)
+        with torch.no_grad():
+            _, c, h, w = self.layers(self.stem(torch.zeros(1, 3, *in_hw))).shape
+        self.pool = SpatialSoftmax(c, h, w, num_kp)
+        self.proj = nn.Linear(2 * num_kp, feature_dim)
+
+    def forward(self, x):
+        return self.proj(self.pool(self.layers(self.stem(x))))
+
+
+def crop(x: torch.Tensor, size: tuple[int, int], random: bool) -> torch.Tensor:
+    """Crop (N, C, H, W) images: a random window per image in training, the centre at inference."""
+    n, c, h, w = x.shape
+    ch, cw = size
+    if not random:
+        top, left = (h - ch) // 2, (w - cw) // 2
+        return x[:, :, top : top + ch, left : left + cw]
+    top = torch.randint(0, h - ch + 1, (n,), device=x.device)
+    left = torch.randint(0, w - cw + 1, (n,), device=x.device)
+    rows = (top[:, None] + torch.arange(ch, device=x.device))[:, None, :, None]
+    cols = (left[:, None] + torch.arange(cw, device=x.device))[:, None, None, :]
+    return x[torch.arange(n, device=x.device)[:, None, None, None], torch.arange(c, device=x.device)[None, :, None, None], rows, cols]
+
+
+class ObsEncoder(nn.Module):
+    """Raw observations (B, n_obs_steps, *shape) per key -> static features h (B, n_obs_steps, feature_dim).
+
+    Normalisation happens here, so the exported graph takes what a robot sends.
+    """
+
+    def __init__(self, cfg: PolicyConfig):
+        super().__init__()
+        self.cfg = cfg
+        spec = cfg.obs_spec
+        lowdim = {k: int(np.prod(spec[k]["shape"])) for k in cfg.lowdim_keys}
+        self.normalizer = Normalizer(lowdim)
+        self.feature_dim = 0
+        self.mlp = None
+        if lowdim:
+            self.mlp = nn.Sequential(
+                nn.Linear(sum(lowdim.values()), cfg.lowdim_hidden),
+                nn.Mish(),
+                nn.Linear(cfg.lowdim_hidden, cfg.lowdim_feature_dim),
+            )
+            self.feature_dim += cfg.lowdim_feature_dim
+        self.cnns = nn.ModuleDict()
+        for k in cfg.image_keys:
+            h, w, _ = spec[k]["shape"]
+            hw = cfg.crop_shape or (h, w)
+            self.cnns[k] = ResNet18Encoder(hw, cfg.spatial_softmax_keypoints, cfg.image_feature_dim)
+            self.feature_dim += cfg.image_feature_dim
+
+    def forward(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+        cfg = self.cfg
+        b, t = next(iter(obs.values())).shape[:2]
+        feats = []
+        if self.mlp is not None:
+            x = torch.cat(
+                [self.normalizer.normalize(k, obs[k].reshape(b, t, -1).float()) for k in cfg.lowdim_keys], dim=-1
+            )
+            feats.append(self.mlp(x))
+        for k in cfg.image_keys:
+            img = obs[k].reshape(b * t, *obs[k].shape[2:]).permute(0, 3, 1, 2).float() / 127.5 - 1.0
+            if cfg.crop_shape is not None:
+                img = crop(img, cfg.crop_shape, random=self.training)
+            feats.append(self.cnns[k](img).reshape(b, t, -1))
+        return torch.cat(feats, dim=-1)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Diffusion Policy's ConditionalUnet1D
+
+
+class SinusoidalPosEmb(nn.Module):
+    def __init__(self, dim: int):
+        super().__init__()
+        self.dim = dim
+
+    def forward(self, t):
+        half = self.dim // 2
+        freq = torch.exp(torch.arange(half, device=t.device) * -(math.log(10000) / (half - 1)))
+        arg = t.float()[:, None] * freq[None, :]
+        return torch.cat([arg.sin(), arg.cos()], dim=-1)
+
+
+class Conv1dBlock(nn.Sequential):
+    def __init__(self, cin: int, cout: int, kernel: int, groups: int):
+        super().__init__(nn.Conv1d(cin, cout, kernel, padding=kernel // 2), nn.GroupNorm(groups, cout), nn.Mish())
+
+
+class ConditionalResidualBlock1D(nn.Module):
+    """Two conv blocks with FiLM (per-channel scale and bias from the condition) between them."""
+
+    def __init__(self, cin: int, cout: int, cond_dim: int, kernel: int, groups: int):
+        super().__init__()
+        self.block1 = Conv1dBlock(cin, cout, kernel, groups)
+        self.block2 = Conv1dBlock(cout, cout, kernel, groups)
+        self.film = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, 2 * cout))
+        self.residual = nn.Conv1d(cin, cout, 1) if cin != cout else nn.Identity()
+        self.cout = cout
+
+    def forward(self, x, cond):
+        scale, bias = self.film(cond).reshape(-1, 2, self.cout, 1).unbind(1)
+        y = self.block1(x) * scale + bias
+        return self.block2(y) + self.residual(x)
+
+
+class ConditionalUnet1D(nn.Module):
+    def __init__(self, input_dim: int, global_cond_dim: int, cfg: PolicyConfig):
+        super().__init__()
+        dims = [input_dim, *cfg.down_dims]
+        dsed, k, g = cfg.diffusion_step_embed_dim, cfg.kernel_size, cfg.n_groups
+        self.step_encoder = nn.Sequential(
+            SinusoidalPosEmb(dsed), nn.Linear(dsed, dsed * 4), nn.Mish(), nn.Linear(dsed * 4, dsed)
+        )
+        cond_dim = dsed + global_cond_dim
+        in_out = list(zip(dims[:-1], dims[1:]))
+        self.down = nn.ModuleList(
+            nn.ModuleList(
+                [
+                    ConditionalResidualBlock1D(cin, cout, cond_dim, k, g),
+                    ConditionalResidualBlock1D(cout, cout, cond_dim, k, g),
+                    nn.Conv1d(cout, cout, 3, 2, 1) if i < len(in_out) - 1 else nn.Identity(),
+                ]
+            )
+            for i, (cin, cout) in enumerate(in_out)
+        )
+        mid = dims[-1]
+        self.mid = nn.ModuleList([ConditionalResidualBlock1D(mid, mid, cond_dim, k, g) for _ in range(2)])
+        self.up = nn.ModuleList(
+            nn.ModuleList(
+                [
+                    ConditionalResidualBlock1D(cout * 2, cin, cond_dim, k, g),
+                    ConditionalResidualBlock1D(cin, cin, cond_dim, k, g),
+                    nn.ConvTranspose1d(cin, cin, 4, 2, 1),
+                ]
+            )
+            for cin, cout in reversed(in_out[1:])
+        )
+        start = cfg.down_dims[0]
+        self.final = nn.Sequential(Conv1dBlock(start, start, k, g), nn.Conv1d(start, input_dim, 1))
+
+    def forward(self, sample: torch.Tensor, timestep: torch.Tensor, global_cond: torch.Tensor) -> torch.Tensor:
+        """sample (B, T, input_dim), timestep (B,), global_cond (B, global_cond_dim) -> eps (B, T, input_dim)."""
+        cond = torch.cat([self.step_encoder(timestep), global_cond], dim=-1)
+        x = sample.transpose(1, 2)
+        skips = []
+        for res1, res2, downsample in self.down:
+            x = res2(res1(x, cond), cond)
+            skips.append(x)
+            x = downsample(x)
+        for res in self.mid:
+            x = res(x, cond)
+        for res1, res2, upsample in self.up:
+            x = torch.cat([x, skips.pop()], dim=1)
+            x = upsample(res2(res1(x, cond), cond))
+        return self.final(x).transpose(1, 2)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# the policy
+
+
+class DiffusionPolicy(nn.Module):
+    def __init__(self, cfg: PolicyConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.obs_encoder = ObsEncoder(cfg)
+        feat = self.obs_encoder.feature_dim
+        self.unet = ConditionalUnet1D(cfg.action_dim, feat * cfg.n_obs_steps, cfg)
+        self.action_normalizer = Normalizer({"action": cfg.action_dim})
+        self.register_buffer(
+            "alphas_cumprod",
+            torch.tensor(diffusion.alphas_cumprod(cfg.num_train_timesteps, cfg.beta_schedule), dtype=torch.float32),
+        )
+        # DP-AG posterior heads, created last so that DP and DP-AG with one seed share every other weight
+        self.logvar_head = nn.Linear(feat, feat) if cfg.algo == "dpag" else None
+        self.mu_head = nn.Linear(feat, feat) if cfg.algo == "dpag" and not cfg.reference else None
+
+    def set_normalizer(self, stats: dict) -> None:
+        """stats: {"action": {...}, <low-dim key>: {...}} as made by `limits_stats`."""
+        self.action_normalizer.set_stats({"action": stats["action"]})
+        self.obs_encoder.normalizer.set_stats(stats)
+
+    def normalizer_stats(self) -> dict:
+        return {"action": self.action_normalizer.stats()["action"], "obs": self.obs_encoder.normalizer.stats()}
+
+    def forward(self, batch: dict) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """Training loss on a batch {"obs": {key: (B, To, ...)}, "action": (B, horizon, A)}; returns (loss, terms)."""
+        cfg = self.cfg
+        a0 = self.action_normalizer.normalize("action", batch["action"])
+        h = self.obs_encoder(batch["obs"])  # static features (B, To, F)
+        noise = torch.randn_like(a0)
+        t = torch.randint(0, cfg.num_train_timesteps, (a0.shape[0],), device=a0.device)
+        a_k = diffusion.add_noise(a0, noise, t, self.alphas_cumprod)
+        eps_k = self.unet(a_k, t, h.flatten(1))
+        loss_dp = F.mse_loss(eps_k, noise)
+        terms = {"loss_dp": loss_dp}
+        if cfg.algo == "dp":
+            return loss_dp, terms
+
+        ref = cfg.reference
+        logvar = self.logvar_head(h).clamp(*cfg.logvar_clamp)
+        mu = h if ref else self.mu_head(h)
+        g = losses.vjp(eps_k, h, create_graph=not ref)
+        if ref:
+            g = F.normalize(g.detach(), dim=-1)
+        z_tilde = mu + cfg.gamma * torch.exp(0.5 * logvar) * g
+        eps_tilde = self.unet(a_k, t, z_tilde.flatten(1))
+        if ref:
+            eps_tilde = eps_tilde.detach()
+        terms["loss_cont"] = losses.info_nce(eps_k, eps_tilde, cfg.tau, exclude_positive=not ref)
+        terms["loss_kl"] = losses.kl_to_prior(mu, logvar, None if ref else h, reduce="mean" if ref else "sum")
+        terms["loss_lh"] = F.mse_loss(eps_tilde, noise)
+        loss = loss_dp
+        for name, weight in (("loss_cont", cfg.lambda_cont), ("loss_kl", cfg.lambda_kl), ("loss_lh", cfg.lambda_lh)):
+            if weight:
+                loss = loss + weight * terms[name]
+        return loss, terms
+
+    def global_cond(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+        return self.obs_encoder(obs).flatten(1)
+
+    @torch.no_grad()
+    def predict_action(
+        self, obs: dict[str, torch.Tensor], noise: torch.Tensor | None = None, num_steps: int | None = None,
+        normalized: bool = False,
+    ) -> torch.Tensor:
+        """Sample an action chunk (B, horizon, A); `noise` (B, n_noise, H, A) fixes every random draw."""
+        cfg = self.cfg
+        num_steps = num_steps or cfg.num_inference_steps
+        cond = self.global_cond(obs)
+        if noise is None:
+            n = diffusion.n_noise(num_steps, cfg.num_train_timesteps)
+            noise = torch.randn(cond.shape[0], n, cfg.horizon, cfg.action_dim, device=cond.device)
+        ac = self.alphas_cumprod.double().cpu().numpy()
+        x = diffusion.sample(lambda x, t: self.unet(x, t, cond), noise, num_steps, ac, cfg.clip_sample_range)
+        return x if normalized else self.action_normalizer.unnormalize("action", x)
+
+
+class EMA:
+    """Exponential moving average of the weights with Diffusion Policy's schedule:
+    decay = 1 - (1 + step) ** -power, capped at max_decay (power 0.75)."""
+
+    def __init__(self, model: nn.Module, power: float = 0.75, max_decay: float = 0.9999):
+        self.model = copy.deepcopy(model).eval().requires_grad_(False)
+        self.power, self.max_decay = power, max_decay
+        self.step = 0
+
+    def decay(self) -> float:
+        return 0.0 if self.step <= 0 else min(1 - (1 + self.step) ** -self.power, self.max_decay)
+
+    @torch.no_grad()
+    def update(self, model: nn.Module) -> None:
+        d = self.decay()
+        for ema_p, p in zip(self.model.parameters(), model.parameters()):
+            ema_p.mul_(d).add_(p.detach(), alpha=1 - d)
+        for ema_b, b in zip(self.model.buffers(), model.buffers()):
+            ema_b.copy_(b)
+        self.step += 1
+
+    def state_dict(self) -> dict:
+        return {"model": self.model.state_dict(), "step": self.step}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.model.load_state_dict(state["model"])
+        self.step = int(state["step"])

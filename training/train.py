@@ -1,0 +1,286 @@
+"""Train DP or DP-AG on a Diffusion Policy zarr dataset.
+
+    python -m training.train --data X.zarr --algo dpag --preset paper --out RUN_DIR [--epochs N] [--seed S]
+    torchrun --nproc_per_node 2 -m training.train ...      # DistributedDataParallel (gloo on the CPU)
+
+RUN_DIR receives config.json, metrics.csv (every loss term and the validation action MSE of sampled chunks),
+loss_curve.png and checkpoints/{latest,epoch_NNNN}.pt (state dicts only: torch.load(..., weights_only=True)).
+Re-running the same command with --resume continues from checkpoints/latest.pt and reproduces an uninterrupted
+run exactly: each epoch's shuffling and noise come from a generator seeded by (seed, epoch, rank).
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from tqdm import tqdm
+
+from training import data as data_lib
+from training.config import ALGOS, PRESETS, PolicyConfig, TrainConfig
+from training.model import EMA, DiffusionPolicy
+
+METRIC_FIELDS = ["epoch", "step", "lr", "loss", "loss_dp", "loss_cont", "loss_kl", "loss_lh", "val_action_mse", "seconds"]
+
+
+def cosine_with_warmup(warmup: int, total: int):
+    def factor(step: int) -> float:
+        if step < warmup:
+            return step / max(1, warmup)
+        progress = (step - warmup) / max(1, total - warmup)
+        return max(0.0, 0.5 * (1 + math.cos(math.pi * min(1.0, progress))))
+
+    return factor
+
+
+def epoch_seed(seed: int, epoch: int, rank: int) -> int:
+    return int.from_bytes(hashlib.sha256(f"{seed}/{epoch}/{rank}".encode()).digest()[:8], "little") >> 1
+
+
+def to_device(batch: dict, device: torch.device) -> dict:
+    return {"obs": {k: v.to(device) for k, v in batch["obs"].items()}, "action": batch["action"].to(device)}
+
+
+def weights_digest(model: torch.nn.Module) -> str:
+    h = hashlib.sha256()
+    for name, t in sorted(model.state_dict().items()):
+        h.update(name.encode())
+        h.update(t.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
+def collate(dataset: data_lib.SequenceDataset, idx) -> dict:
+    items = [dataset[int(i)] for i in idx]
+    return {
+        "obs": {k: torch.stack([it["obs"][k] for it in items]) for k in items[0]["obs"]},
+        "action": torch.stack([it["action"] for it in items]),
+    }
+
+
+@torch.no_grad()
+def validation_mse(policy: DiffusionPolicy, dataset, batch_size: int, n_batches: int, steps: int, device) -> float:
+    """Action MSE (normalised units, whole horizon) of chunks sampled with fixed noise on held-out windows."""
+    if len(dataset) == 0:
+        return float("nan")
+    gen = torch.Generator().manual_seed(0)
+    idx = torch.randperm(len(dataset), generator=gen)[: batch_size * n_batches]
+    errs = []
+    for chunk in idx.split(batch_size):
+        b = to_device(collate(dataset, chunk), device)
+        cfg = policy.cfg
+        n = 1 if steps < cfg.num_train_timesteps else cfg.num_train_timesteps
+        noise = torch.randn(len(chunk), n, cfg.horizon, cfg.action_dim, generator=gen).to(device)
+        pred = policy.predict_action(b["obs"], noise=noise, num_steps=steps, normalized=True)
+        target = policy.action_normalizer.normalize("action", b["action"])
+        errs.append(((pred - target) ** 2).mean(dim=(1, 2)))
+    return float(torch.cat(errs).mean())
+
+
+def plot_losses(csv_path: Path, png_path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = list(csv.DictReader(open(csv_path)))
+    if not rows:
+        return
+    ep = [int(r["epoch"]) for r in rows]
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4))
+    for key in ("loss", "loss_dp", "loss_cont", "loss_kl", "loss_lh"):
+        vals = [float(r[key]) if r[key] else float("nan") for r in rows]
+        if not all(math.isnan(v) for v in vals):
+            ax1.plot(ep, vals, label=key)
+    ax1.set_xlabel("epoch"), ax1.set_ylabel("training loss"), ax1.set_yscale("symlog", linthresh=1e-2)
+    ax1.legend(), ax1.grid(alpha=0.3)
+    val = [(e, float(r["val_action_mse"])) for e, r in zip(ep, rows) if r["val_action_mse"] not in ("", "nan")]
+    if val:
+        ax2.plot(*zip(*val), marker="o")
+    ax2.set_xlabel("epoch"), ax2.set_ylabel("validation action MSE (normalised)"), ax2.set_yscale("log")
+    ax2.grid(alpha=0.3)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(png_path, dpi=110)
+    plt.close(fig)
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(prog="python -m training.train", description=__doc__.split("\n\n")[0])
+    p.add_argument("--data", required=True, help="Diffusion Policy zarr dataset (DESIGN.md §1)")
+    p.add_argument("--out", required=True, help="run directory")
+    p.add_argument("--algo", choices=ALGOS, default="dpag")
+    p.add_argument("--preset", choices=PRESETS, default="paper")
+    p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoints/latest.pt")
+    p.add_argument("--obs-keys", default=None, help="comma-separated observation keys (default: every data/ key)")
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    for f in dataclasses.fields(TrainConfig):
+        if f.name != "extra":
+            p.add_argument("--" + f.name.replace("_", "-"), type=type(f.default) if f.name != "betas" else float,
+                           nargs=2 if f.name == "betas" else None, default=None)
+    for name in ("horizon", "n_obs_steps", "n_action_steps", "num_inference_steps", "lowdim_hidden"):
+        p.add_argument("--" + name.replace("_", "-"), type=int, default=None)
+    for name in ("gamma", "tau", "lambda_cont", "lambda_kl", "lambda_lh"):
+        p.add_argument("--" + name.replace("_", "-"), type=float, default=None)
+    p.add_argument("--down-dims", type=int, nargs="+", default=None)
+    p.add_argument("--crop", type=int, nargs=2, default=None, help="image crop H W (default 84 84)")
+    p.add_argument("--val-steps", type=int, default=10, help="denoising steps for validation sampling (DDIM)")
+    p.add_argument("--task", default=None, help="task name recorded in the bundle's training summary")
+    return p.parse_args(argv)
+
+
+def build_configs(args, obs_spec: dict, action_dim: int) -> tuple[PolicyConfig, TrainConfig]:
+    overrides = {k: getattr(args, k) for k in ("horizon", "n_obs_steps", "n_action_steps", "num_inference_steps",
+                                               "lowdim_hidden", "gamma", "tau", "lambda_cont", "lambda_kl",
+                                               "lambda_lh", "down_dims") if getattr(args, k) is not None}
+    if args.crop is not None:
+        overrides["crop_shape"] = tuple(args.crop)
+    pcfg = PolicyConfig(obs_spec=obs_spec, action_dim=action_dim, algo=args.algo, preset=args.preset, **overrides)
+    tdefaults = {}
+    if any(s["image"] for s in obs_spec.values()):
+        tdefaults["batch_size"] = 64
+    tkw = {f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)
+           if f.name != "extra" and getattr(args, f.name) is not None}
+    tcfg = TrainConfig(**{**tdefaults, **tkw}, extra={"task": args.task or Path(args.data).stem})
+    if isinstance(tcfg.betas, list):
+        tcfg.betas = tuple(tcfg.betas)
+    return pcfg, tcfg
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    if world > 1:
+        dist.init_process_group("gloo" if args.device == "cpu" else "nccl")
+    device = torch.device(args.device if world == 1 or args.device == "cpu" else f"cuda:{os.environ['LOCAL_RANK']}")
+    out = Path(args.out)
+    ckpt_dir = out / "checkpoints"
+    latest = ckpt_dir / "latest.pt"
+
+    keys = args.obs_keys.split(",") if args.obs_keys else None
+    data, ends = data_lib.read_replay_buffer(args.data, keys)
+    if args.resume:
+        saved = json.loads((out / "config.json").read_text())
+        pcfg = PolicyConfig.from_dict(saved["policy"])
+        tcfg = TrainConfig(**saved["train"])
+        if args.epochs is not None:
+            tcfg.epochs = args.epochs
+        tcfg.betas = tuple(tcfg.betas)
+    else:
+        pcfg, tcfg = build_configs(args, data_lib.infer_obs_spec(data), int(data["action"].shape[-1]))
+    train_eps, val_eps = data_lib.split_episodes(len(ends), tcfg.val_ratio, tcfg.seed)
+    mk = lambda eps: data_lib.SequenceDataset(data, ends, eps, list(pcfg.obs_spec), pcfg.horizon,
+                                              pcfg.n_obs_steps, pcfg.n_action_steps)
+    train_set, val_set = mk(train_eps), mk(val_eps)
+    if len(train_set) == 0:
+        raise SystemExit(f"{args.data}: no training windows (episodes shorter than the horizon?)")
+
+    torch.manual_seed(tcfg.seed)
+    policy = DiffusionPolicy(pcfg).to(device)
+    policy.set_normalizer(data_lib.normalizer_stats(data, pcfg.obs_spec))
+    ema = EMA(policy, tcfg.ema_power, tcfg.ema_max_decay)
+    model = torch.nn.parallel.DistributedDataParallel(policy) if world > 1 else policy
+    opt = torch.optim.AdamW(policy.parameters(), lr=tcfg.lr, betas=tcfg.betas, weight_decay=tcfg.weight_decay)
+    per_rank = len(train_set) // world
+    steps_per_epoch = max(1, math.ceil(per_rank / tcfg.batch_size))
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, cosine_with_warmup(tcfg.warmup_steps, steps_per_epoch * tcfg.epochs))
+
+    start_epoch, step = 0, 0
+    if args.resume:
+        state = torch.load(latest, map_location=device, weights_only=True)
+        policy.load_state_dict(state["model"])
+        ema.load_state_dict(state["ema"])
+        opt.load_state_dict(state["optimizer"])
+        sched.load_state_dict(state["lr_scheduler"])
+        start_epoch, step = int(state["epoch"]) + 1, int(state["step"])
+
+    main_proc = rank == 0
+    metrics_path = out / "metrics.csv"
+    if main_proc:
+        ckpt_dir.mkdir(parents=True, exist_ok=True)
+        (out / "config.json").write_text(json.dumps({
+            "policy": dataclasses.asdict(pcfg), "train": dataclasses.asdict(tcfg),
+            "data": {"path": str(args.data), "episodes": len(ends), "train_episodes": len(train_eps),
+                     "val_episodes": len(val_eps)}, "world_size": world}, indent=2))
+        if not args.resume:
+            with open(metrics_path, "w", newline="") as f:
+                csv.writer(f).writerow(METRIC_FIELDS)
+        n_params = sum(p.numel() for p in policy.parameters())
+        print(f"{pcfg.algo}/{pcfg.preset}: {n_params / 1e6:.2f} M parameters, {len(train_eps)} train / "
+              f"{len(val_eps)} val episodes, {len(train_set)} windows, {steps_per_epoch} steps/epoch x {world} "
+              f"process(es) on {device}", flush=True)
+
+    bar = tqdm(range(start_epoch, tcfg.epochs), disable=not main_proc, desc="train", unit="epoch",
+               initial=start_epoch, total=tcfg.epochs)
+    row = {}
+    for epoch in bar:
+        t0 = time.time()
+        torch.manual_seed(epoch_seed(tcfg.seed, epoch, rank))
+        perm = torch.randperm(len(train_set), generator=torch.Generator().manual_seed(epoch_seed(tcfg.seed, epoch, -1)))
+        mine = perm[rank * per_rank:(rank + 1) * per_rank]
+        model.train()
+        sums, count = {}, 0
+        for idx in mine.split(tcfg.batch_size):
+            if len(idx) < 2 and pcfg.algo == "dpag":
+                continue  # InfoNCE needs a batch of at least two
+            loss, terms = model(to_device(collate(train_set, idx), device))
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            sched.step()
+            ema.update(policy)
+            step += 1
+            count += 1
+            for k, v in {"loss": loss, **terms}.items():
+                sums[k] = sums.get(k, 0.0) + float(v.detach())
+        row = {"epoch": epoch, "step": step, "lr": sched.get_last_lr()[0],
+               **{k: v / max(count, 1) for k, v in sums.items()}}
+        if main_proc and ((epoch + 1) % tcfg.val_every == 0 or epoch + 1 == tcfg.epochs):
+            row["val_action_mse"] = validation_mse(ema.model, val_set if len(val_set) else train_set,
+                                                   tcfg.batch_size, tcfg.val_batches, args.val_steps, device)
+        row["seconds"] = time.time() - t0
+        if main_proc:
+            with open(metrics_path, "a", newline="") as f:
+                csv.DictWriter(f, METRIC_FIELDS).writerow(row)
+            bar.set_postfix(loss=f"{row.get('loss', float('nan')):.4f}",
+                            val=f"{row.get('val_action_mse', float('nan')):.4f}")
+            if (epoch + 1) % tcfg.checkpoint_every == 0 or epoch + 1 == tcfg.epochs:
+                state = {"model": policy.state_dict(), "ema": ema.state_dict(), "optimizer": opt.state_dict(),
+                         "lr_scheduler": sched.state_dict(), "epoch": epoch, "step": step}
+                torch.save(state, ckpt_dir / f"epoch_{epoch + 1:04d}.pt")
+                torch.save(state, latest)
+    bar.close()
+
+    if world > 1:
+        print(f"rank {rank} weights sha256 {weights_digest(policy)}", flush=True)
+        dist.barrier()
+        dist.destroy_process_group()
+    if main_proc:
+        plot_losses(metrics_path, out / "loss_curve.png", f"{pcfg.algo} ({pcfg.preset}) on {Path(args.data).name}")
+        print_summary(out, row)
+    return 0
+
+
+def print_summary(out: Path, row: dict) -> None:
+    width = max(len(k) for k in METRIC_FIELDS)
+    print("\n" + "-" * (width + 16))
+    for k in METRIC_FIELDS:
+        v = row.get(k, "")
+        print(f"{k:<{width}}  {v:>12.6g}" if isinstance(v, float) else f"{k:<{width}}  {v!s:>12}")
+    print("-" * (width + 16))
+    print(f"run dir: {out}   (metrics.csv, loss_curve.png, checkpoints/latest.pt)")
+
+
+if __name__ == "__main__":
+    sys.exit(main())
