@@ -121,12 +121,17 @@ class ZenohPolicyClient:
         payload = wire.packb(req)
         deadline = time.monotonic() + self.timeout_s
         with self._lock:
+            if self._session is None:
+                raise PolicyUnavailable("the Zenoh client is closed", code="closed")
             self._wait_for_server(deadline)
             t0 = time.perf_counter()
-            if self._querier is not None:
-                reply = self._query(payload)
-            else:
-                reply = self._stream(payload, req["request_id"], deadline)
+            try:
+                if self._querier is not None:
+                    reply = self._query(payload)
+                else:
+                    reply = self._stream(payload, req["request_id"], deadline)
+            except self._zenoh.ZError as e:  # the session failed under us: typed, never a bare zenoh error
+                raise PolicyUnavailable(f"Zenoh error on {self.key}: {e}; not resent", code="connection_lost") from None
             rtt = time.perf_counter() - t0
         actions = parse_response(reply, req["request_id"])
         self.last_response = reply
