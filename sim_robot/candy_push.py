@@ -66,7 +66,10 @@ class CandyPushEnv(UR5Env):
         if self.dynamic:
             xml.append(f'<body name="ball" mocap="true" pos="0.5 0.05 {TABLE_TOP + BALL_R}">'
                        f'<geom name="ball_geom" type="sphere" size="{BALL_R}" rgba="0.9 0.1 0.1 1" '
-                       'contype="2" conaffinity="2"/></body>')
+                       # a soft contact: a candy caught between the kinematic ball and the pusher
+                       # is squeezed out gently instead of being shot off the table
+                       'contype="2" conaffinity="2" solref="0.05 1" solimp="0.5 0.9 0.01" friction="0.2 0.005 0.0001"/>'
+                       '</body>')
         return "\n".join(xml)
 
     # -- spec ----------------------------------------------------------------------------------
@@ -182,12 +185,15 @@ class CandyPushExpert:
         self.noise = HumanNoise(rng, 2, tremor_std=0.001)
         self.v_push = float(rng.uniform(0.08, 0.12))
         self.v_move = float(rng.uniform(0.15, 0.22))
+        self.reset()
+
+    def reset(self) -> None:
         self.active: int | None = None
         self.pushing = False
         self.last: np.ndarray | None = None
-
-    def reset(self) -> None:
-        self.active, self.pushing, self.last = None, False, None
+        self.waypoint: np.ndarray | None = None
+        self.wp_ticks = 0
+        self.approach_ticks = 0
 
     def _spot(self, c: np.ndarray) -> np.ndarray:
         return np.array([np.clip(c[0], GOAL_CENTER[0] - 0.03, GOAL_CENTER[0] + 0.03), GOAL_CENTER[1] - 0.015])
@@ -206,6 +212,7 @@ class CandyPushExpert:
                 self.last = self.last + np.array([0.0, 0.3 / self.control_hz]) * 0.2
                 return self.last.astype(np.float32)
             self.active = min(todo, key=lambda i: np.linalg.norm(cs[i] - GOAL_CENTER))
+            self.waypoint, self.approach_ticks = None, 0
         if self.noise.hesitating():
             return self.last.astype(np.float32)
         c = cs[self.active]
@@ -219,13 +226,23 @@ class CandyPushExpert:
         if self.pushing and (lateral > 0.011 or along < 0.012 or np.linalg.norm(rel) > self.contact + 0.03):
             self.pushing = False  # slipped off: re-approach
         if not self.pushing and np.linalg.norm(p - behind) < 0.01 and along > 0:
-            self.pushing = True
+            self.pushing, self.waypoint, self.approach_ticks = True, None, 0
         if self.pushing:
             step = self.v_push * speed / self.control_hz
             target = c - d * self.contact + d * step
         else:
             goal = c - d * (self.contact + 0.012)
-            target = self._route(p, goal, cs)
+            self.approach_ticks += 1
+            if self.waypoint is not None:  # keep a chosen detour until reached (no dithering between two)
+                self.wp_ticks += 1
+                if np.linalg.norm(p - self.waypoint) < 0.008 or self.wp_ticks > 25:
+                    self.waypoint = None
+            if self.waypoint is None:
+                # after 6 s of failed approaches go straight: nudging a candy aside beats circling forever
+                wp = goal if self.approach_ticks % 80 > 60 else self._route(p, goal, cs)
+                if wp is not goal:
+                    self.waypoint, self.wp_ticks = wp, 0
+            target = goal if self.waypoint is None else self.waypoint
             v = self.v_move * speed / self.control_hz
             delta = target - p
             n = np.linalg.norm(delta)
@@ -245,5 +262,9 @@ class CandyPushExpert:
         to_goal = goal - p
         n = np.array([-to_goal[1], to_goal[0]])
         n /= max(np.linalg.norm(n), 1e-9)
-        side = 1.0 if np.dot(p - c, n) >= 0 else -1.0
-        return c + side * n * (self.contact + 0.02)
+        first = 1.0 if np.dot(p - c, n) >= 0 else -1.0
+        for side in (first, -first):  # the nearer side first, unless another candy sits there
+            wp = c + side * n * (self.contact + 0.02)
+            if all(np.linalg.norm(wp - o) >= clear for o in cs):
+                return wp
+        return goal

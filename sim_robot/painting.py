@@ -5,7 +5,7 @@ or heart), its size (5-8 cm radius / half-width) and its centre at random. Paint
 brush tip is at or below the canvas surface, with a footprint that widens as the brush is pressed
 (radius 2 mm + press depth, at most 8 mm), into a 1 mm/pixel mask; the target is the shape's contour
 drawn 10 mm wide in the same mask. Metric: IoU (%) of painted vs target mask, jerk, time.
-The episode ends (terminated) once 90% of the target stroke is painted and the brush is lifted
+The episode ends (terminated) once 85% of the target stroke is painted and the brush is lifted
 1 cm clear of the canvas; success = terminated with IoU >= 60%.
 
 Convention the expert follows (so a policy can learn it): start at the shape's far point (+x from its
@@ -34,7 +34,7 @@ MASK_N = int(round(2 * CANVAS_HALF / PX))
 STROKE_WIDTH = 0.010
 BRUSH_LEN = 0.13
 MAX_PRESS = 0.006
-DONE_COVERAGE = 0.9
+DONE_COVERAGE = 0.85
 SUCCESS_IOU = 60.0
 
 
