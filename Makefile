@@ -1,0 +1,30 @@
+# Two commands for a fresh machine (README): `make demo` runs the product, `make test` runs the suite.
+# Both create .venv/ and install what they need on first use.
+PY := .venv/bin/python
+STAMP := .venv/.installed-all
+
+.PHONY: demo test venv bench clean
+
+$(STAMP): pyproject.toml
+	python3 -m venv .venv
+	.venv/bin/pip install --quiet --upgrade pip
+	.venv/bin/pip install --quiet -e '.[all]'
+	touch $(STAMP)
+
+venv: $(STAMP)
+
+demo: $(STAMP)
+	MUJOCO_GL=$${MUJOCO_GL:-egl} $(PY) -m sim_robot.demo
+
+test: $(STAMP)
+	MUJOCO_GL=$${MUJOCO_GL:-egl} $(PY) -m pytest -q
+
+bench: $(STAMP)
+	$(PY) bench/train_step.py
+	$(PY) bench/sim_speed.py
+	$(PY) bench/serve_latency.py
+	$(PY) bench/robot_loop.py
+	$(PY) bench/inference.py
+
+clean:
+	rm -rf .venv .pytest_cache
