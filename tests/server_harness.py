@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import json
-import socket
 import threading
 import time
 from pathlib import Path
@@ -14,14 +13,9 @@ import uvicorn
 from server.app import create_app
 from server.bundle import Bundle, read_bundle, write_bundle
 from server.config import Settings
+from sim_robot.demo import free_port
 
 REPO = Path(__file__).resolve().parents[1]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def copy_bundle(src: Path, models_dir: Path, version: str | None = None) -> Path:

@@ -5,7 +5,6 @@ tests/test_e2e_zenoh.py. Peers only, multicast scouting off, explicit tcp/127.0.
 from __future__ import annotations
 
 import json
-import socket
 import subprocess
 import sys
 import time
@@ -17,16 +16,9 @@ zenoh = pytest.importorskip("zenoh")
 
 from client import PolicyRejected, PolicyTimeout, PolicyUnavailable, ZenohPolicyClient  # noqa: E402
 from client import wire  # noqa: E402
+from sim_robot.demo import free_port  # noqa: E402
 
 OBS = {"agent_pos": np.zeros((2, 2), np.float32)}
-
-
-def free_port() -> int:
-    s = socket.socket()
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
 
 
 def ok_reply(req):
