@@ -74,3 +74,16 @@ def tiny_torch_policy(tiny_run):
     from training.export import load_policy
 
     return load_policy(tiny_run)[0]
+
+
+@pytest.fixture(scope="session")
+def ur5_bundle(tmp_path_factory) -> Path:
+    """A tiny DP-AG trained in this session on scripted-expert UR5 candy_push demos, exported to <models>/candy_tiny/1."""
+    root = tmp_path_factory.mktemp("ur5")
+    data = root / "candy_push.zarr"
+    run_module("sim_robot.collect", "--task", "candy_push", "--episodes", "4", "--out", str(data), "--seed", "0")
+    run_module("training.train", "--data", str(data), "--out", str(root / "run"), "--algo", "dpag", "--epochs", "2",
+               "--num-inference-steps", "10", "--task", "candy_push", *TINY_TRAIN_ARGS)
+    out = root / "models" / "candy_tiny" / "1"
+    run_module("training.export", str(root / "run"), "--out", str(out))
+    return out

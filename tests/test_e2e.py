@@ -426,22 +426,9 @@ def test_sim_robot_run_cli_refuses_a_model_that_does_not_fit_the_task(server, me
 
 
 @pytest.fixture(scope="module")
-def ur5_server(tmp_path_factory):
-    """A server for a bundle with candy_push's obs spec and random linear weights (tests/server_tiny_bundle)."""
-    import server_tiny_bundle as stb
-    import sim_robot
-
-    env = sim_robot.make("candy_push")
-    spec, old = env.obs_spec, stb.OBS_SPEC
-    env.close()
-    assert env.action_dim == stb.ACTION_DIM
-    stb.OBS_SPEC = spec
-    try:
-        models = tmp_path_factory.mktemp("ur5models")
-        stb.make_tiny_bundle(models, name="candy_random")
-    finally:
-        stb.OBS_SPEC = old
-    s = ServerProcess(models, tmp_path_factory.mktemp("ur5srv")).start()
+def ur5_server(ur5_bundle, tmp_path_factory):
+    """A server for the tiny DP-AG trained in this session on UR5 candy_push demos (conftest.ur5_bundle)."""
+    s = ServerProcess(ur5_bundle.parent.parent, tmp_path_factory.mktemp("ur5srv")).start()
     try:
         yield s.wait_ready()
     finally:
