@@ -1,7 +1,7 @@
 """Closed-loop UR5 episodes against a policy server, through client.ActionChunker and a policy client.
 
     python -m sim_robot.run --server http://127.0.0.1:8000 --task candy_push --episodes 5 [--transport zenoh]
-                            [--model NAME] [--render out.mp4] [--pace wall|sync]
+                            [--model NAME] [--render out.mp4] [--pace wall|sync] [--json OUT.json]
 
 Time. With ``--pace wall`` (the default) the loop runs at ``control_hz`` of wall-clock time, as a robot
 does: each tick asks the chunker for an action (never waiting longer than part of a tick), steps the
@@ -16,10 +16,16 @@ With ``--pace sync`` simulated time stops while a chunk is computed (Diffusion P
 The model's metadata (obs spec, n_obs_steps, n_action_steps) comes from the server over HTTP
 (``--server``) for either transport; with ``--transport zenoh`` predictions go over Zenoh
 (``--zenoh-connect``, default ``tcp/127.0.0.1:7447``).
+
+``--json OUT.json`` also writes the run machine-readably: ``{"model", "task", "pace", "transport", "args",
+"episodes": [per-episode row + "metrics": the env's metrics + "ee_xy": the end-effector xy at every
+control tick, reset included],
+"summary", "latency"}`` (NaN written as null).
 """
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import sys
 import time
@@ -225,7 +231,50 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--zenoh-connect", action="append", default=None, metavar="ENDPOINT",
                    help="Zenoh endpoint to connect to (repeatable; default tcp/127.0.0.1:7447)")
     p.add_argument("--zenoh-prefix", default="dpag")
+    p.add_argument("--json", default=None, metavar="OUT.json",
+                   help="also write per-episode metrics, each episode's end-effector xy path, summary and latency")
     return p
+
+
+class PathRecorder:
+    """The env, recording the end-effector xy (``ee_pos[:2]``) of every observation reset/step returns."""
+
+    def __init__(self, env):
+        self._env = env
+        self.path: list[list[float]] = []
+
+    def __getattr__(self, name):
+        return getattr(self._env, name)
+
+    def reset(self, *a, **kw):
+        obs, info = self._env.reset(*a, **kw)
+        self.path = [self._xy(obs)]
+        return obs, info
+
+    def step(self, action):
+        out = self._env.step(action)
+        self.path.append(self._xy(out[0]))
+        return out
+
+    @staticmethod
+    def _xy(obs) -> list[float]:
+        return [float(v) for v in np.asarray(obs["ee_pos"])[:2]] if "ee_pos" in obs else []
+
+
+def _jsonable(v):
+    if isinstance(v, dict):
+        return {str(k): _jsonable(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_jsonable(x) for x in v]
+    if isinstance(v, (np.floating, float)):
+        return None if not math.isfinite(float(v)) else float(v)
+    if isinstance(v, (np.integer,)):
+        return int(v)
+    if isinstance(v, np.bool_):
+        return bool(v)
+    if isinstance(v, np.ndarray):
+        return _jsonable(v.tolist())
+    return v
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -253,6 +302,9 @@ def main(argv: list[str] | None = None) -> int:
     if images:
         env_kw["image_size"] = int(meta.obs_spec[images[0]]["shape"][0])
     env = sim_robot.make(args.task, images=bool(images), **env_kw)
+    if args.json:
+        env = PathRecorder(env)
+    paths = []
     try:
         check_spec(env.obs_spec, meta.obs_spec, env.action_dim, meta.action_dim)
     except ValueError as e:
@@ -285,6 +337,8 @@ def main(argv: list[str] | None = None) -> int:
                     latency.record(t)
                 frames += out.pop("frames", [])
                 rows.append(episode_row(i, seed, out, latency=ep.summary()))
+            if args.json:
+                paths.append((env.path, loop.metrics if args.pace == "wall" else out))
             print(format_rows(rows[-1:]).splitlines()[-1] if i else format_rows(rows), flush=True)
     except PolicyError as e:
         print(f"episode failed: {e}", file=sys.stderr)
@@ -302,6 +356,13 @@ def main(argv: list[str] | None = None) -> int:
     if args.render:
         write_video(frames, args.render, env.control_hz)
         print(f"wrote {args.render} ({len(frames)} frames)")
+    if args.json:
+        doc = {"model": meta.name, "task": args.task, "pace": args.pace, "transport": args.transport,
+               "args": vars(args), "episodes": [{**r, "metrics": m, "ee_xy": p} for r, (p, m) in zip(rows, paths)],
+               "summary": s, "latency": latency.summary()}
+        with open(args.json, "w") as f:
+            json.dump(_jsonable(doc), f)
+        print(f"wrote {args.json}")
     return 0
 
 

@@ -1,0 +1,776 @@
+"""DP vs DP-AG on the simulated UR5: collect, train, export, serve, evaluate in closed loop, tabulate, plot.
+
+    python -m training.evaluate --tasks painting,candy_push,peg_in_hole,candy_push_dynamic --seeds 3 \\
+                                --episodes 50 --out results/          # the full protocol
+    python -m training.evaluate --quick --out results/quick            # the reduced protocol (< 20 min, 2 cores)
+
+Diffusion Policy's "workspace" pattern: every part runs through its own CLI as a subprocess, so this module
+imports nothing from sim_robot/, server/ (beyond the import rule) or client/:
+
+1. ``python -m sim_robot.collect`` per task (scripted-expert demonstrations, OUT/data/TASK.zarr);
+2. per task, method and training seed ``python -m training.train`` (OUT/runs/TASK/VARIANT/sSEED), DP and DP-AG
+   with identical data, seeds, architecture, optimiser and epochs (only ``--algo`` and the DP-AG loss
+   settings of an ablation differ);
+3. ``python -m training.export`` (OUT/models/NAME/1);
+4. ``uvicorn server.app:app`` on 127.0.0.1 serving that one bundle (ready when ``/readyz`` answers 200), and
+   ``python -m sim_robot.run --pace sync --json`` (OUT/evals/NAME.json): every checkpoint is evaluated through
+   the served ONNX bundle, on the same episode seeds for every checkpoint;
+5. OUT/results.md and results.csv (mean +- sample std over training seeds of success, average jerk, IoU, time to
+   complete, final validation action MSE and epochs to a fixed validation MSE), runs.csv (one row per run),
+   and PNGs: success_jerk.png, val_mse.png (validation action MSE against epoch, the paper's convergence plot),
+   trajectories.png (end-effector paths of DP and DP-AG side by side), ablation.png.
+
+Ablations (on --ablation-task, DP-AG with one setting changed from gamma 1, tau 0.8, lambda_KL 1,
+lambda_cont 1, lambda_LH 0, preset paper): gamma {0, 0.5, 2, 5}, tau {0.2, 1.5}, lambda_KL {0, 10}, likelihood
+instead of (lambda_cont 0, lambda_LH 1) and beside (lambda_LH 1) the contrastive loss, and the reference preset.
+
+Resuming: everything found finished in OUT is reused (demos, runs, bundles, evaluations); an interrupted
+training continues with ``--resume``. Settings are recorded in OUT/plan.json; a second call with different
+training settings refuses to mix them in one OUT.
+"""
+from __future__ import annotations
+
+import argparse
+import concurrent.futures as cf
+import csv
+import json
+import math
+import os
+import shlex
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import urllib.error
+import urllib.request
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+REPO = Path(__file__).resolve().parents[1]
+TASKS = ("painting", "candy_push", "peg_in_hole", "candy_push_dynamic")
+METHODS = ("dp", "dpag")
+
+# variant name -> train CLI flags on top of the shared ones. "dp" and "dpag" are the compared methods.
+BASE_VARIANTS = {"dp": ["--algo", "dp"], "dpag": ["--algo", "dpag", "--preset", "paper"]}
+ABLATIONS = {
+    "gamma": {f"dpag-gamma{g:g}": ["--gamma", str(g)] for g in (0.0, 0.5, 2.0, 5.0)},
+    "tau": {f"dpag-tau{t:g}": ["--tau", str(t)] for t in (0.2, 1.5)},
+    "kl": {f"dpag-kl{k:g}": ["--lambda-kl", str(k)] for k in (0.0, 10.0)},
+    "loss": {"dpag-lh": ["--lambda-cont", "0", "--lambda-lh", "1"],
+             "dpag-contlh": ["--lambda-cont", "1", "--lambda-lh", "1"]},
+    "preset": {"dpag-reference": ["--preset", "reference"]},
+}
+# what each ablation variant is, for the table (the dpag row is the reference point of every group)
+ABLATION_LABELS = {"dp": "DP", "dpag": "DP-AG (gamma 1, tau 0.8, lambda_KL 1, contrastive, paper)",
+                   **{f"dpag-gamma{g:g}": f"gamma = {g:g}" for g in (0.0, 0.5, 2.0, 5.0)},
+                   **{f"dpag-tau{t:g}": f"tau = {t:g}" for t in (0.2, 1.5)},
+                   **{f"dpag-kl{k:g}": f"lambda_KL = {k:g}" for k in (0.0, 10.0)},
+                   "dpag-lh": "likelihood instead of contrastive (lambda_cont 0, lambda_LH 1)",
+                   "dpag-contlh": "contrastive + likelihood (lambda_cont 1, lambda_LH 1)",
+                   "dpag-reference": "reference preset (released code)"}
+
+FULL = dict(tasks=",".join(TASKS), seeds=3, episodes=50, demos=100, epochs=100, batch_size=256, ablations="all",
+            val_every=1, val_batches=2)
+QUICK = dict(tasks=",".join(TASKS), seeds=1, episodes=5, demos=20, epochs=6, batch_size=64, ablations="none",
+             val_every=1, val_batches=1)
+# settings that change what a run learns: an OUT holds runs of one setting only
+PLAN_KEYS = ("demos", "epochs", "batch_size", "lr", "warmup_steps", "num_inference_steps", "val_every",
+             "val_batches", "demo_seed", "down_dims")
+
+
+# ---------------------------------------------------------------------------------------------- aggregation
+def mean_std(values) -> tuple[float, float, int]:
+    """Mean and sample standard deviation (ddof 1; 0 for a single value) over the finite values, and their count."""
+    v = np.asarray([x for x in values if x is not None and np.isfinite(x)], dtype=float)
+    if v.size == 0:
+        return float("nan"), float("nan"), 0
+    return float(v.mean()), float(v.std(ddof=1)) if v.size > 1 else 0.0, int(v.size)
+
+
+def fmt_ms(values, digits: int = 1) -> str:
+    m, s, n = mean_std(values)
+    if n == 0:
+        return "-"
+    return f"{m:.{digits}f} ± {s:.{digits}f}"
+
+
+def epochs_to_threshold(val_curve: list[tuple[int, float]], threshold: float) -> int | None:
+    """First epoch (1-based: epochs of training done) whose validation MSE is <= threshold; None if never."""
+    for epoch, mse in sorted(val_curve):
+        if np.isfinite(mse) and mse <= threshold:
+            return int(epoch)
+    return None
+
+
+def fmt_epochs(reached: list[int | None]) -> str:
+    """'m ± s' over the seeds that reached the threshold; '(k/n seeds)' when not all did; 'not reached' if none."""
+    hit = [e for e in reached if e is not None]
+    if not hit:
+        return "not reached"
+    txt = fmt_ms(hit, 1)
+    return txt if len(hit) == len(reached) else f"{txt} ({len(hit)}/{len(reached)} seeds)"
+
+
+def read_val_curve(metrics_csv: Path) -> list[tuple[int, float]]:
+    """(epochs done, val_action_mse) for every validated epoch of a training run's metrics.csv."""
+    out = []
+    with open(metrics_csv) as f:
+        for r in csv.DictReader(f):
+            v = r.get("val_action_mse", "")
+            if v not in ("", "nan", None):
+                out.append((int(r["epoch"]) + 1, float(v)))
+    return out
+
+
+@dataclass
+class RunResult:
+    """One (task, variant, training seed): its closed-loop evaluation and its validation curve."""
+    task: str
+    variant: str
+    seed: int
+    success: float  # % of episodes
+    avg_jerk: float
+    iou: float
+    time_to_complete: float  # mean over successful episodes (NaN when none)
+    val_curve: list[tuple[int, float]] = field(default_factory=list)
+    paths: list[tuple[list, bool]] = field(default_factory=list)  # (ee xy path, success) per episode
+
+    @property
+    def final_val(self) -> float:
+        return self.val_curve[-1][1] if self.val_curve else float("nan")
+
+
+def load_run(task: str, variant: str, seed: int, eval_json: Path, metrics_csv: Path) -> RunResult:
+    doc = json.loads(eval_json.read_text())
+    eps = doc["episodes"]
+    f = lambda k: [float(e[k]) if e.get(k) is not None else float("nan") for e in eps]
+    return RunResult(task, variant, seed, success=100.0 * float(np.mean([bool(e["success"]) for e in eps])),
+                     avg_jerk=mean_std(f("avg_jerk"))[0], iou=mean_std(f("iou"))[0],
+                     time_to_complete=mean_std(f("time_to_complete"))[0], val_curve=read_val_curve(metrics_csv),
+                     paths=[(e.get("ee_xy") or [], bool(e["success"])) for e in eps])
+
+
+def thresholds(results: list[RunResult], factor: float, fixed: float | None) -> dict[str, float]:
+    """Per task: the fixed value, or factor x the mean over seeds of DP's final validation MSE."""
+    out = {}
+    for task in dict.fromkeys(r.task for r in results):
+        if fixed is not None:
+            out[task] = fixed
+        else:
+            m = mean_std([r.final_val for r in results if r.task == task and r.variant == "dp"])[0]
+            out[task] = factor * m
+    return out
+
+
+def aggregate(results: list[RunResult], thr: dict[str, float]) -> list[dict]:
+    """One row per (task, variant), in first-seen order: mean/std/n of every metric over training seeds."""
+    groups: dict[tuple[str, str], list[RunResult]] = {}
+    for r in results:
+        groups.setdefault((r.task, r.variant), []).append(r)
+    rows = []
+    for (task, variant), rs in groups.items():
+        rs = sorted(rs, key=lambda r: r.seed)
+        t = thr.get(task, float("nan"))
+        reached = [epochs_to_threshold(r.val_curve, t) if np.isfinite(t) else None for r in rs]
+        row = {"task": task, "variant": variant, "seeds": len(rs), "threshold": t, "epochs_to_threshold": reached}
+        for key in ("success", "avg_jerk", "iou", "time_to_complete", "final_val"):
+            m, s, n = mean_std([getattr(r, key) for r in rs])
+            row[key] = (m, s, n)
+        rows.append(row)
+    return rows
+
+
+def _cell(row: dict, key: str, digits: int) -> str:
+    m, s, n = row[key]
+    return "-" if n == 0 else f"{m:.{digits}f} ± {s:.{digits}f}"
+
+
+TABLE_COLS = [("success", "success %", 1), ("avg_jerk", "avg jerk (m/s³)", 1), ("iou", "IoU %", 1),
+              ("time_to_complete", "time to complete (s)", 2), ("final_val", "final val action MSE", 4)]
+
+
+def markdown_table(rows: list[dict], first: tuple[str, str] = ("task", "method"), label=None) -> str:
+    head = [first[0], first[1], "seeds"] + [h for _, h, _ in TABLE_COLS] + ["epochs to val MSE <= threshold",
+                                                                          "threshold"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        name = label(r["variant"]) if label else {"dp": "DP", "dpag": "DP-AG"}.get(r["variant"], r["variant"])
+        cells = [r["task"], name, str(r["seeds"])] + [_cell(r, k, d) for k, _, d in TABLE_COLS]
+        cells += [fmt_epochs(r["epochs_to_threshold"]), f"{r['threshold']:.4f}"]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def write_csv(rows: list[dict], path: Path) -> None:
+    fields = ["task", "variant", "seeds"]
+    for k, _, _ in TABLE_COLS:
+        fields += [f"{k}_mean", f"{k}_std", f"{k}_n"]
+    fields += ["threshold", "epochs_to_threshold_mean", "epochs_to_threshold_std", "seeds_reaching_threshold",
+               "epochs_to_threshold_per_seed"]
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fields)
+        w.writeheader()
+        for r in rows:
+            d = {"task": r["task"], "variant": r["variant"], "seeds": r["seeds"], "threshold": r["threshold"]}
+            for k, _, _ in TABLE_COLS:
+                d[f"{k}_mean"], d[f"{k}_std"], d[f"{k}_n"] = r[k]
+            m, s, n = mean_std([e for e in r["epochs_to_threshold"] if e is not None])
+            d.update(epochs_to_threshold_mean=m, epochs_to_threshold_std=s, seeds_reaching_threshold=n,
+                     epochs_to_threshold_per_seed=" ".join("-" if e is None else str(e)
+                                                           for e in r["epochs_to_threshold"]))
+            w.writerow(d)
+
+
+def write_runs_csv(results: list[RunResult], thr: dict[str, float], path: Path) -> None:
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["task", "variant", "seed", "success_%", "avg_jerk", "iou", "time_to_complete",
+                    "final_val_action_mse", "epochs_to_threshold"])
+        for r in results:
+            e = epochs_to_threshold(r.val_curve, thr[r.task]) if np.isfinite(thr.get(r.task, np.nan)) else None
+            w.writerow([r.task, r.variant, r.seed, r.success, r.avg_jerk, r.iou, r.time_to_complete, r.final_val,
+                        "" if e is None else e])
+
+
+def verdicts(rows: list[dict]) -> list[str]:
+    """Plain statements per task: does DP-AG beat DP on success (and on epochs to the threshold)?"""
+    by = {(r["task"], r["variant"]): r for r in rows}
+    out = []
+    for task in dict.fromkeys(r["task"] for r in rows):
+        dp, ag = by.get((task, "dp")), by.get((task, "dpag"))
+        if dp is None or ag is None:
+            continue
+        (sd, ssd, _), (sa, ssa, _) = dp["success"], ag["success"]
+        if sa > sd + max(ssd, ssa):
+            word = "DP-AG beats DP on success"
+        elif sa > sd:
+            word = "DP-AG is ahead of DP on success by less than one std (not a clear win)"
+        elif sa == sd:
+            word = "DP-AG does not beat DP on success (equal)"
+        else:
+            word = "DP-AG does not beat DP on success"
+        e_dp = [e for e in dp["epochs_to_threshold"] if e is not None]
+        e_ag = [e for e in ag["epochs_to_threshold"] if e is not None]
+        conv = (f"epochs to val MSE <= {dp['threshold']:.4f}: DP {fmt_epochs(dp['epochs_to_threshold'])}, "
+                f"DP-AG {fmt_epochs(ag['epochs_to_threshold'])}")
+        if e_dp and e_ag:
+            conv += f" (DP-AG/DP = {np.mean(e_ag) / np.mean(e_dp):.2f})"
+        out.append(f"{task}: {word} ({sa:.1f} ± {ssa:.1f} % vs {sd:.1f} ± {ssd:.1f} %); "
+                   f"final val MSE DP-AG {ag['final_val'][0]:.4f} vs DP {dp['final_val'][0]:.4f}; {conv}.")
+    return out
+
+
+# ---------------------------------------------------------------------------------------------- plots
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+COLORS = {"dp": "tab:blue", "dpag": "tab:orange"}
+
+
+def plot_success_jerk(rows: list[dict], path: Path) -> None:
+    plt = _plt()
+    tasks = list(dict.fromkeys(r["task"] for r in rows if r["variant"] in METHODS))
+    by = {(r["task"], r["variant"]): r for r in rows}
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    x = np.arange(len(tasks))
+    for ax, key, ylabel in ((axes[0], "success", "success rate (%)"), (axes[1], "avg_jerk", "average jerk (m/s³)")):
+        for i, method in enumerate(METHODS):
+            vals = [by[(t, method)][key] if (t, method) in by else (np.nan, np.nan, 0) for t in tasks]
+            ax.bar(x + (i - 0.5) * 0.38, [v[0] for v in vals], 0.38, yerr=[v[1] for v in vals], capsize=3,
+                   label={"dp": "DP", "dpag": "DP-AG"}[method], color=COLORS[method])
+        ax.set_xticks(x, tasks, rotation=15), ax.set_ylabel(ylabel), ax.grid(alpha=0.3, axis="y")
+    axes[0].legend()
+    fig.suptitle("DP vs DP-AG, closed loop through the served bundle (mean ± std over training seeds)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_val_mse(results: list[RunResult], thr: dict[str, float], path: Path,
+                 variants: tuple[str, ...] = METHODS, title: str = "validation action MSE vs epoch",
+                 tasks: list[str] | None = None) -> None:
+    plt = _plt()
+    tasks = tasks or list(dict.fromkeys(r.task for r in results if r.variant in variants))
+    fig, axes = plt.subplots(1, max(1, len(tasks)), figsize=(4.2 * max(1, len(tasks)), 3.6), squeeze=False)
+    cmap = plt.get_cmap("tab20")
+    for ax, task in zip(axes[0], tasks):
+        for i, v in enumerate(variants):
+            curves = [dict(r.val_curve) for r in results if r.task == task and r.variant == v and r.val_curve]
+            if not curves:
+                continue
+            epochs = sorted(set.intersection(*(set(c) for c in curves)))
+            arr = np.array([[c[e] for e in epochs] for c in curves])
+            m, s = arr.mean(0), arr.std(0, ddof=1) if len(arr) > 1 else np.zeros(len(epochs))
+            color = COLORS.get(v, cmap(i % 20))
+            ax.plot(epochs, m, label={"dp": "DP", "dpag": "DP-AG"}.get(v, v), color=color, marker="o", ms=2.5)
+            ax.fill_between(epochs, np.maximum(m - s, 1e-6), m + s, color=color, alpha=0.2)
+        if np.isfinite(thr.get(task, np.nan)):
+            ax.axhline(thr[task], color="gray", ls="--", lw=1, label=f"threshold {thr[task]:.3g}")
+        ax.set_yscale("log"), ax.set_xlabel("epoch"), ax.set_title(task), ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    axes[0][0].set_ylabel("val action MSE (normalised)")
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_trajectories(results: list[RunResult], path: Path, n_episodes: int = 3) -> None:
+    plt = _plt()
+    tasks = list(dict.fromkeys(r.task for r in results if r.variant in METHODS))
+    fig, axes = plt.subplots(max(1, len(tasks)), 2, figsize=(8, 3.6 * max(1, len(tasks))), squeeze=False)
+    for row, task in zip(axes, tasks):
+        for ax, method in zip(row, METHODS):
+            rs = sorted((r for r in results if r.task == task and r.variant == method), key=lambda r: r.seed)
+            if not rs:
+                ax.set_axis_off()
+                continue
+            for k, (xy, ok) in enumerate(rs[0].paths[:n_episodes]):
+                if len(xy) and len(xy[0]):
+                    a = np.asarray(xy)
+                    line, = ax.plot(a[:, 0], a[:, 1], ls="-" if ok else "--", lw=1.2,
+                                    label=f"episode {k} ({'success' if ok else 'fail'})")
+                    ax.plot(a[0, 0], a[0, 1], "o", color=line.get_color(), ms=4)
+            ax.set_title(f"{task}: {'DP' if method == 'dp' else 'DP-AG'} (seed {rs[0].seed})", fontsize=9)
+            ax.set_aspect("equal", "datalim"), ax.grid(alpha=0.3), ax.legend(fontsize=6)
+            ax.set_xlabel("x (m)"), ax.set_ylabel("y (m)")
+    fig.suptitle("end-effector xy at 10 Hz, same episode seeds for both methods (o = start)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_ablation(rows: list[dict], path: Path) -> None:
+    plt = _plt()
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4))
+    names = [r["variant"] for r in rows]
+    x = np.arange(len(rows))
+    for ax, key, ylabel in ((axes[0], "success", "success rate (%)"), (axes[1], "final_val", "final val MSE")):
+        ax.bar(x, [r[key][0] for r in rows], yerr=[r[key][1] for r in rows], capsize=3,
+               color=[COLORS.get(n, "tab:gray") for n in names])
+        ax.set_xticks(x, names, rotation=40, ha="right", fontsize=8), ax.set_ylabel(ylabel)
+        ax.grid(alpha=0.3, axis="y")
+    fig.suptitle(f"DP-AG ablations on {rows[0]['task']}" if rows else "ablations")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+# ---------------------------------------------------------------------------------------------- orchestration
+def child_env() -> dict:
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1",
+           "PYTHONUNBUFFERED": "1"}
+    env.setdefault("MUJOCO_GL", "egl")
+    env["PYTHONPATH"] = str(REPO) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    return env
+
+
+def run_logged(cmd: list[str], log: Path, env: dict | None = None) -> None:
+    """Run a child to completion, stdout+stderr appended to log; raise naming the command and the log's tail."""
+    log.parent.mkdir(parents=True, exist_ok=True)
+    with open(log, "ab") as f:
+        f.write(("$ " + shlex.join(cmd) + "\n").encode())
+        f.flush()
+        rc = subprocess.call(cmd, cwd=REPO, env=env or child_env(), stdout=f, stderr=subprocess.STDOUT)
+    if rc != 0:
+        tail = log.read_text(errors="replace")[-2000:]
+        raise RuntimeError(f"{shlex.join(cmd)} exited with {rc} (log {log}):\n{tail}")
+
+
+def free_port() -> int:
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+class Server:
+    """``uvicorn server.app:app`` on 127.0.0.1:<free port> serving one models dir (HTTP only)."""
+
+    def __init__(self, models_dir: Path, log: Path):
+        self.port = free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.models_dir, self.log = models_dir, log
+        self.proc: subprocess.Popen | None = None
+
+    def __enter__(self) -> "Server":
+        env = {**child_env(), "DPAG_MODELS_DIR": str(self.models_dir), "DPAG_ORT_INTRA_THREADS": "1",
+               "DPAG_ZENOH": "0", "DPAG_LOG_LEVEL": "warning"}
+        self.log.parent.mkdir(parents=True, exist_ok=True)
+        with open(self.log, "ab") as f:
+            self.proc = subprocess.Popen([sys.executable, "-m", "uvicorn", "server.app:app", "--host", "127.0.0.1",
+                                          "--port", str(self.port), "--log-level", "warning"],
+                                         cwd=REPO, env=env, stdout=f, stderr=subprocess.STDOUT)
+        try:
+            self.wait_ready()
+        except BaseException:
+            self.stop()
+            raise
+        return self
+
+    def wait_ready(self, timeout_s: float = 180.0) -> None:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"server exited with {self.proc.returncode}: "
+                                   f"{self.log.read_text(errors='replace')[-2000:]}")
+            try:
+                with urllib.request.urlopen(self.url + "/readyz", timeout=2) as r:
+                    if r.status == 200:
+                        return
+            except (urllib.error.URLError, ConnectionError, TimeoutError, OSError):
+                pass
+            time.sleep(0.2)
+        raise RuntimeError(f"server not ready within {timeout_s:.0f} s (log {self.log})")
+
+    def stop(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(20)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(10)
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+
+@dataclass
+class Unit:
+    task: str
+    variant: str
+    seed: int
+
+    @property
+    def name(self) -> str:
+        return f"{self.task}_{self.variant}_s{self.seed}"
+
+
+class Workspace:
+    """OUT's layout and the subprocess steps; every step skips itself when its product is already there."""
+
+    def __init__(self, args):
+        self.a = args
+        self.out = Path(args.out)
+        self.py = sys.executable
+
+    def data(self, task: str) -> Path:
+        return self.out / "data" / f"{task}.zarr"
+
+    def run_dir(self, u: Unit) -> Path:
+        return self.out / "runs" / u.task / u.variant / f"s{u.seed}"
+
+    def bundle(self, u: Unit) -> Path:
+        return self.out / "models" / u.name / "1"
+
+    def eval_json(self, u: Unit) -> Path:
+        return self.out / "evals" / f"{u.name}.json"
+
+    def log(self, name: str) -> Path:
+        return self.out / "logs" / f"{name}.log"
+
+    # --- steps
+    def collect(self, task: str) -> bool:
+        done = self.data(task).with_suffix(".done.json")
+        want = {"task": task, "episodes": self.a.demos, "seed": self.a.demo_seed}
+        if done.exists() and json.loads(done.read_text()) == want:
+            return False
+        run_logged([self.py, "-m", "sim_robot.collect", "--task", task, "--episodes", str(self.a.demos),
+                    "--out", str(self.data(task)), "--seed", str(self.a.demo_seed)], self.log(f"collect_{task}"))
+        done.write_text(json.dumps(want))
+        return True
+
+    def train_cmd(self, u: Unit) -> list[str]:
+        a = self.a
+        variant_flags = BASE_VARIANTS.get(u.variant) or BASE_VARIANTS["dpag"] + ABLATION_FLAGS[u.variant]
+        cmd = [self.py, "-m", "training.train", "--data", str(self.data(u.task)), "--out", str(self.run_dir(u)),
+               *variant_flags, "--seed", str(u.seed), "--epochs", str(a.epochs), "--batch-size", str(a.batch_size),
+               "--lr", str(a.lr), "--warmup-steps", str(a.warmup_steps),
+               "--num-inference-steps", str(a.num_inference_steps), "--val-steps", str(a.num_inference_steps),
+               "--val-every", str(a.val_every), "--val-batches", str(a.val_batches),
+               "--checkpoint-every", str(max(1, min(10, a.epochs))), "--task", u.task]
+        if a.down_dims:
+            cmd += ["--down-dims", *map(str, a.down_dims)]
+        return cmd
+
+    def train(self, u: Unit) -> bool:
+        rd = self.run_dir(u)
+        latest = rd / "checkpoints" / "latest.pt"
+        metrics = rd / "metrics.csv"
+        if latest.exists() and metrics.exists():
+            with open(metrics) as f:
+                done_epochs = sum(1 for _ in csv.DictReader(f))
+            if done_epochs >= self.a.epochs:
+                return False
+            drop_rows_after_checkpoint(metrics, latest)
+            cmd = self.train_cmd(u) + ["--resume"]
+        else:
+            cmd = self.train_cmd(u)
+        run_logged(cmd, self.log(f"train_{u.name}"))
+        if not self.a.keep_checkpoints:  # latest.pt is what export needs; epoch_NNNN.pt are 80 MB each
+            for p in (rd / "checkpoints").glob("epoch_*.pt"):
+                p.unlink()
+        return True
+
+    def export(self, u: Unit) -> bool:
+        if (self.bundle(u) / "model.json").exists():
+            return False
+        run_logged([self.py, "-m", "training.export", str(self.run_dir(u)), "--out", str(self.bundle(u)),
+                    "--default-steps", str(self.a.num_inference_steps)], self.log(f"export_{u.name}"))
+        return True
+
+    def evaluate(self, u: Unit) -> bool:
+        ej = self.eval_json(u)
+        if ej.exists() and len(json.loads(ej.read_text())["episodes"]) == self.a.episodes:
+            return False
+        ej.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory(prefix="dpag-eval-") as tmp:
+            serve = Path(tmp) / "models"
+            serve.mkdir()
+            (serve / u.name).symlink_to(self.bundle(u).parent.resolve(), target_is_directory=True)
+            with Server(serve, self.log(f"server_{u.name}")) as server:
+                cmd = [self.py, "-m", "sim_robot.run", "--server", server.url, "--model", u.name, "--task", u.task,
+                       "--episodes", str(self.a.episodes), "--seed", str(self.a.eval_seed), "--pace", "sync",
+                       "--num-inference-steps", str(self.a.num_inference_steps), "--json", str(ej) + ".part"]
+                if self.a.time_limit is not None:
+                    cmd += ["--time-limit", str(self.a.time_limit)]
+                run_logged(cmd, self.log(f"eval_{u.name}"))
+        os.replace(str(ej) + ".part", ej)
+        return True
+
+
+def drop_rows_after_checkpoint(metrics_csv: Path, latest: Path) -> None:
+    """Before a resume: forget the metrics.csv rows of epochs after the checkpoint (training appends them again)."""
+    import torch
+
+    last = int(torch.load(latest, map_location="cpu", weights_only=True)["epoch"])
+    with open(metrics_csv) as f:
+        lines = f.readlines()
+    keep = lines[:1] + [ln for ln in lines[1:] if ln.strip() and int(ln.split(",", 1)[0]) <= last]
+    if len(keep) != len(lines):
+        metrics_csv.write_text("".join(keep))
+
+
+ABLATION_FLAGS = {k: v for group in ABLATIONS.values() for k, v in group.items()}
+
+
+def ablation_variants(spec: str) -> list[str]:
+    if spec in ("", "none"):
+        return []
+    groups = list(ABLATIONS) if spec == "all" else [g.strip() for g in spec.split(",") if g.strip()]
+    unknown = [g for g in groups if g not in ABLATIONS]
+    if unknown:
+        raise SystemExit(f"--ablations: unknown group(s) {unknown}; choose from {list(ABLATIONS)}, 'all' or 'none'")
+    return [v for g in groups for v in ABLATIONS[g]]
+
+
+def plan_units(tasks: list[str], seeds: int, ablation_task: str | None, ablations: list[str]) -> list[Unit]:
+    """DP and DP-AG side by side, seed by seed, task by task; ablations (one task) after the main comparison."""
+    units = [Unit(t, m, s) for s in range(seeds) for t in tasks for m in METHODS]
+    if ablations:
+        units += [Unit(ablation_task, v, s) for s in range(seeds) for v in ablations]
+    return units
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(prog="python -m training.evaluate", description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", required=True, type=Path, help="workspace: data/, runs/, models/, evals/, logs/, results")
+    p.add_argument("--quick", action="store_true",
+                   help=f"reduced protocol (< 20 min on 2 cores): {QUICK}; explicit flags still override")
+    p.add_argument("--tasks", default=None, help=f"comma-separated (default: all four: {','.join(TASKS)})")
+    p.add_argument("--seeds", type=int, default=None, help="training seeds 0..N-1 (full 3, quick 1)")
+    p.add_argument("--episodes", type=int, default=None, help="closed-loop episodes per checkpoint (full 50, quick 5)")
+    p.add_argument("--demos", type=int, default=None, help="expert demonstrations per task (full 100, quick 20)")
+    p.add_argument("--epochs", type=int, default=None, help="training epochs, both methods (full 100, quick 6)")
+    p.add_argument("--batch-size", type=int, default=None, help="full 256, quick 64")
+    p.add_argument("--lr", type=float, default=1e-3, help="AdamW lr, both methods (DP's 1e-4 underfits in a CPU budget)")
+    p.add_argument("--warmup-steps", type=int, default=100)
+    p.add_argument("--num-inference-steps", type=int, default=16, help="DDIM steps for validation and serving")
+    p.add_argument("--val-every", type=int, default=None)
+    p.add_argument("--val-batches", type=int, default=None)
+    p.add_argument("--down-dims", type=int, nargs="+", default=None, help="U-Net widths (default the small (64,128,256))")
+    p.add_argument("--ablations", default=None,
+                   help=f"'all', 'none' or groups from {list(ABLATIONS)} (full: all, quick: none)")
+    p.add_argument("--ablation-task", default="candy_push")
+    p.add_argument("--mse-threshold", type=float, default=None,
+                   help="fixed validation MSE threshold (default: --threshold-factor x DP's final val MSE, per task)")
+    p.add_argument("--threshold-factor", type=float, default=2.0)
+    p.add_argument("--time-limit", type=float, default=None, help="episode time limit (s) for evaluation; default task's")
+    p.add_argument("--demo-seed", type=int, default=0, help="first demonstration seed")
+    p.add_argument("--eval-seed", type=int, default=100_000, help="first evaluation episode seed (same for every model)")
+    p.add_argument("--jobs", type=int, default=2, help="children run at once (each single-threaded)")
+    p.add_argument("--keep-checkpoints", action="store_true", help="keep checkpoints/epoch_NNNN.pt (80 MB each)")
+    a = p.parse_args(argv)
+    preset = QUICK if a.quick else FULL
+    for k, v in preset.items():
+        if getattr(a, k) is None:
+            setattr(a, k, v)
+    a.task_list = [t.strip() for t in a.tasks.split(",") if t.strip()]
+    bad = [t for t in a.task_list if t not in TASKS]
+    if bad or not a.task_list:
+        p.error(f"--tasks: unknown {bad or 'empty'}; choose from {','.join(TASKS)}")
+    if a.ablation_task not in TASKS:
+        p.error(f"--ablation-task {a.ablation_task!r} is not one of {','.join(TASKS)}")
+    for k in ("seeds", "episodes", "demos", "epochs", "batch_size", "jobs", "val_every", "val_batches"):
+        if getattr(a, k) < 1:
+            p.error(f"--{k.replace('_', '-')} must be >= 1, got {getattr(a, k)}")
+    if a.demos < 2:
+        p.error("--demos must be >= 2 (one episode is held out for validation)")
+    return a
+
+
+def check_plan(a, out: Path) -> None:
+    plan = {k: getattr(a, k) for k in PLAN_KEYS}
+    path = out / "plan.json"
+    if path.exists():
+        old = json.loads(path.read_text())
+        diff = {k: (old.get(k), plan[k]) for k in PLAN_KEYS if old.get(k) != plan[k]}
+        if diff:
+            raise SystemExit(f"{out} holds runs made with other settings {{setting: (there, now)}} = {diff}; "
+                             "use another --out or the same settings")
+    out.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(plan, indent=2))
+
+
+def execute(ws: Workspace, units: list[Unit], tasks: list[str], jobs: int) -> list[str]:
+    """Run the plan with `jobs` children at once; returns the failures (each stops only its own chain)."""
+    total = len(tasks) + 3 * len(units)
+    bar = tqdm(total=total, desc="evaluate", unit="step", dynamic_ncols=True)
+    lock = threading.Lock()
+    failures: list[str] = []
+    ran = []
+
+    def step(label: str, fn, *x):
+        t0 = time.time()
+        did = fn(*x)
+        with lock:
+            bar.update(1)
+            bar.set_postfix_str(label)
+            if did:
+                ran.append(label)
+                tqdm.write(f"[{time.strftime('%H:%M:%S')}] {label} done in {time.time() - t0:.0f} s")
+
+    def chain(u: Unit, collected: cf.Future):
+        collected.result()
+        for name, fn in (("train", ws.train), ("export", ws.export), ("eval", ws.evaluate)):
+            step(f"{name} {u.name}", fn, u)
+
+    with cf.ThreadPoolExecutor(max_workers=jobs) as pool:  # FIFO: every collect starts before any chain
+        coll = {t: pool.submit(step, f"collect {t}", ws.collect, t) for t in tasks}
+        futs = {pool.submit(chain, u, coll[u.task]): u for u in units}
+        for f in cf.as_completed(list(futs)):
+            if f.exception() is not None:
+                u = futs[f]
+                msg = f"{u.name}: {f.exception()}"
+                failures.append(msg)
+                tqdm.write("FAILED " + msg)
+    bar.close()
+    return failures, len(ran), total
+
+
+def record_wall(out: Path, wall_s: float, ran: int) -> tuple[float, int]:
+    """Accumulate the wall time of the calls that ran something in OUT/timing.json: (total s, such calls)."""
+    path = out / "timing.json"
+    t = json.loads(path.read_text()) if path.exists() else {"wall_s": 0.0, "calls": 0}
+    if ran:
+        t = {"wall_s": t["wall_s"] + wall_s, "calls": t["calls"] + 1}
+        path.write_text(json.dumps(t))
+    return t["wall_s"], t["calls"]
+
+
+def report(ws: Workspace, units: list[Unit], a, wall_txt: str) -> str:
+    results = []
+    for u in units:
+        ej, mc = ws.eval_json(u), ws.run_dir(u) / "metrics.csv"
+        if ej.exists() and mc.exists():
+            results.append(load_run(u.task, u.variant, u.seed, ej, mc))
+    if not results:
+        return "no finished evaluation to report"
+    thr = thresholds(results, a.threshold_factor, a.mse_threshold)
+    rows = aggregate(results, thr)
+    main_rows = [r for r in rows if r["variant"] in METHODS and r["task"] in a.task_list]
+    abl = [r for r in rows if r["task"] == a.ablation_task]
+    if not any(r["variant"] not in METHODS for r in abl):  # no ablation variant finished: no ablation table
+        abl = []
+    write_csv(rows, ws.out / "results.csv")
+    write_runs_csv(results, thr, ws.out / "runs.csv")
+    plot_success_jerk(main_rows, ws.out / "success_jerk.png")
+    plot_val_mse(results, thr, ws.out / "val_mse.png", tasks=a.task_list)
+    plot_trajectories(results, ws.out / "trajectories.png")
+    pngs = ["success_jerk.png", "val_mse.png", "trajectories.png"]
+    if abl:
+        plot_ablation(abl, ws.out / "ablation.png")
+        plot_val_mse(results, thr, ws.out / "ablation_val_mse.png", tuple(r["variant"] for r in abl),
+                     f"ablations on {a.ablation_task}: validation action MSE vs epoch", [a.ablation_task])
+        pngs += ["ablation.png", "ablation_val_mse.png"]
+    thr_txt = (f"fixed {a.mse_threshold:g}" if a.mse_threshold is not None else
+               f"{a.threshold_factor:g} x DP's final validation action MSE (mean over seeds) per task")
+    cmd = "python -m training.evaluate " + shlex.join(sys.argv[1:]) if a.argv is None else \
+        "python -m training.evaluate " + shlex.join(a.argv)
+    text = [
+        "# DP vs DP-AG on the simulated UR5", "",
+        f"Command: `{cmd}`  ", f"Wall time: {wall_txt}.  ",
+        f"Protocol: {a.demos} expert demos per task, {a.seeds} training seed(s), {a.epochs} epochs, batch "
+        f"{a.batch_size}, AdamW lr {a.lr:g} with {a.warmup_steps} warm-up steps and cosine decay, EMA, "
+        f"U-Net down_dims {tuple(a.down_dims) if a.down_dims else '(64, 128, 256)'}, low-dim observations; "
+        f"identical for DP and DP-AG. Validation: DDIM-{a.num_inference_steps} sampled-chunk action MSE "
+        f"(normalised) on held-out episodes every {a.val_every} epoch(s). Closed loop: {a.episodes} episodes per "
+        f"checkpoint (seeds {a.eval_seed}..{a.eval_seed + a.episodes - 1}, the same for every checkpoint), "
+        f"`sim_robot.run --pace sync` through the served ONNX bundle, DDIM-{a.num_inference_steps}.  ",
+        f"Threshold for 'epochs to val MSE': {thr_txt}. Cells: mean ± sample std over training seeds "
+        "(± 0 with one seed); time to complete averages successful episodes only; jerk in m/s³.", "",
+        "## DP vs DP-AG", "", markdown_table(main_rows), "", *[f"- {v}" for v in verdicts(main_rows)], ""]
+    if abl:
+        text += [f"## Ablations on {a.ablation_task} (DP-AG, one setting changed)", "",
+                 markdown_table(abl, ("task", "variant"), lambda v: ABLATION_LABELS.get(v, v)), ""]
+    text += ["Plots: " + ", ".join(pngs), ""]
+    md = "\n".join(text)
+    (ws.out / "results.md").write_text(md)
+    return md
+
+
+def main(argv=None) -> int:
+    a = parse_args(argv)
+    a.argv = argv
+    out = a.out
+    check_plan(a, out)
+    abl = ablation_variants(a.ablations)
+    tasks = list(a.task_list)
+    if abl and a.ablation_task not in tasks:
+        tasks.append(a.ablation_task)
+    units = plan_units(a.task_list, a.seeds, a.ablation_task, abl)
+    if abl and a.ablation_task not in a.task_list:  # the ablations' reference points
+        units = [Unit(a.ablation_task, m, s) for s in range(a.seeds) for m in METHODS] + units
+    ws = Workspace(a)
+    print(f"plan: {len(tasks)} task(s) x {a.demos} demos; {len(units)} trainings ({a.epochs} epochs each), "
+          f"exports and {a.episodes}-episode evaluations; {a.jobs} at once; logs in {out / 'logs'}", flush=True)
+    t0 = time.time()
+    failures, ran, total = execute(ws, units, tasks, a.jobs)
+    wall, calls = record_wall(out, time.time() - t0, ran)
+    md = report(ws, units, a, f"{wall / 60:.1f} min with {a.jobs} jobs over {calls} call(s) that ran steps "
+                              f"(this call: {(time.time() - t0) / 60:.1f} min, {total - ran} of {total} steps reused)")
+    print("\n" + md)
+    print(f"wrote {out / 'results.md'}, {out / 'results.csv'}, {out / 'runs.csv'} and the PNGs in {out}")
+    if failures:
+        print(f"{len(failures)} chain(s) failed:\n" + "\n".join(failures), file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
