@@ -280,3 +280,32 @@ def test_ddp_two_processes_finish_with_identical_weights(tmp_path, reaching_zarr
     assert set(digests) == {"rank 0", "rank 1"}, proc.stdout
     assert digests["rank 0"] == digests["rank 1"]
     assert json.loads((tmp_path / "ddp" / "config.json").read_text())["world_size"] == 2
+
+
+@pytest.mark.parametrize("algo_args", [
+    ("--algo", "dp"),
+    # DP-AG's VJP-evolved latent trained by the likelihood term (Appendix H.2). With the contrastive and KL
+    # terms at their default weight 1, this budget is not enough: see the README's DP vs DP-AG section.
+    ("--algo", "dpag", "--lambda-cont", "0", "--lambda-kl", "0", "--lambda-lh", "1"),
+], ids=["dp", "dpag-likelihood"])
+def test_policy_overfits_a_tiny_dataset(tmp_path, algo_args):
+    from conftest import write_reaching_zarr
+    from training.train import main as train_main, validation_mse
+
+    data = write_reaching_zarr(tmp_path / "eight.zarr", n_episodes=8)
+    out = tmp_path / "run"
+    # ~1,000 steps: the high-noise steps must be learnt precisely before sampled chunks land near the data
+    train_main(["--data", str(data), "--out", str(out), *algo_args, "--epochs", "120", "--val-ratio", "0",
+                "--val-every", "120", "--val-batches", "1", "--batch-size", "32", "--lr", "3e-3",
+                "--betas", "0.9", "0.999", "--warmup-steps", "10", "--down-dims", "16", "32", "64",
+                "--lowdim-hidden", "64", "--checkpoint-every", "120"])
+    final = float((out / "metrics.csv").read_text().splitlines()[-1].split(",")[8])
+    # the same model at initialisation (train.py seeds before building it), scored the same way
+    saved = json.loads((out / "config.json").read_text())
+    torch.manual_seed(saved["train"]["seed"])
+    untrained = DiffusionPolicy(PolicyConfig.from_dict(saved["policy"]))
+    d, ends = data_lib.read_replay_buffer(str(data))
+    untrained.set_normalizer(data_lib.normalizer_stats(d, untrained.cfg.obs_spec))
+    ds = data_lib.SequenceDataset(d, ends, np.arange(len(ends)), list(untrained.cfg.obs_spec), 16, 2, 8)
+    initial = validation_mse(untrained.eval(), ds, 32, 1, 10, "cpu")
+    assert final < initial / 10, f"action MSE {initial:.4f} -> {final:.4f}"
