@@ -172,7 +172,7 @@ def test_dpag_loss_composition_and_presets():
     paper = DiffusionPolicy(tiny_cfg(lambda_cont=1.0, lambda_kl=1.0, lambda_lh=0.5))
     torch.manual_seed(5)
     loss, t = paper(batch)
-    assert float(loss) == pytest.approx(float(t["loss_dp"] + t["loss_cont"] + t["loss_kl"] + 0.5 * t["loss_lh"]), rel=1e-6)
+    assert loss.item() == pytest.approx((t["loss_dp"] + t["loss_cont"] + t["loss_kl"] + 0.5 * t["loss_lh"]).item(), rel=1e-6)
     assert paper.mu_head is not None and paper.logvar_head is not None
     ref = DiffusionPolicy(tiny_cfg(preset="reference"))
     assert ref.mu_head is None  # mu = h in the released code
