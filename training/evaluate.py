@@ -291,6 +291,7 @@ def plot_success_jerk(rows: list[dict], path: Path) -> None:
             ax.bar(x + (i - 0.5) * 0.38, [v[0] for v in vals], 0.38, yerr=[v[1] for v in vals], capsize=3,
                    label={"dp": "DP", "dpag": "DP-AG"}[method], color=COLORS[method])
         ax.set_xticks(x, tasks, rotation=15), ax.set_ylabel(ylabel), ax.grid(alpha=0.3, axis="y")
+    axes[0].set_ylim(0, 100)
     axes[0].legend()
     fig.suptitle("DP vs DP-AG, closed loop through the served bundle (mean ± std over training seeds)")
     fig.tight_layout()
