@@ -304,7 +304,7 @@ def plot_val_mse(results: list[RunResult], thr: dict[str, float], path: Path,
                  tasks: list[str] | None = None) -> None:
     plt = _plt()
     tasks = tasks or list(dict.fromkeys(r.task for r in results if r.variant in variants))
-    fig, axes = plt.subplots(1, max(1, len(tasks)), figsize=(4.2 * max(1, len(tasks)), 3.6), squeeze=False)
+    fig, axes = plt.subplots(1, max(1, len(tasks)), figsize=(max(6.0, 4.2 * len(tasks)), 3.6), squeeze=False)
     cmap = plt.get_cmap("tab20")
     for ax, task in zip(axes[0], tasks):
         for i, v in enumerate(variants):
