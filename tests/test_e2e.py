@@ -324,9 +324,11 @@ def test_server_killed_mid_episode_holds_then_resumes_with_fresh_chunks(models_d
     resumed = src.index("chunk", first_hold)                         # fresh chunks again after the outage
     assert src[resumed:].count("chunk") >= 10, f"too few fresh ticks after the restart: {src}\n{srv.log()}"
     assert answered_after_restart >= 1                               # ...from the restarted process
-    assert isinstance(errors[0], PolicyUnavailable)
+    # a request in flight at the kill either fails (typed) or, over Zenoh, may be answered by the restarted
+    # server before its timeout; either way the chunker held instead of executing stale actions
+    assert all(isinstance(e, (PolicyUnavailable, PolicyTimeout)) for e in errors), errors
     assert max(res.act_s) < 1.5 / env.control_hz
-    assert res.chunker["holds"] >= 1 and res.chunker["errors"] >= 1
+    assert res.chunker["holds"] >= 1
 
 
 # ---------------------------------------------------------------------------------------------- closed-loop episodes
