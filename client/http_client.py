@@ -83,11 +83,7 @@ class PolicyClient:
         reply = _decode(status, headers, data)
         if status != 200:
             raise error_from_body(status, reply, retry_after_s=_retry_after(headers))
-        actions = parse_response(reply, req["request_id"])
-        self.last_response = reply
-        self.last_timing = Timing.from_reply(rtt, reply.get("timing"))
-        self.stats.record(self.last_timing)
-        return actions
+        return accept_response(self, reply, req["request_id"], rtt)
 
     def info(self) -> dict:
         """The model's metadata (``GET /v1/models/{name}``; without a model name, ``GET /v1/models``)."""
@@ -248,8 +244,9 @@ def build_request(obs: dict, *, seed=None, num_inference_steps=None, obs_timesta
     return req
 
 
-def parse_response(reply: Any, request_id: str | None) -> np.ndarray:
-    """Validate a predict response and return its actions."""
+def accept_response(client: Any, reply: Any, request_id: str | None, rtt: float) -> np.ndarray:
+    """Validate a predict response, record it on ``client`` (last_response, last_timing, stats) and return its
+    actions; one definition for every transport's client."""
     if not isinstance(reply, dict):
         raise PolicyServerError(f"predict reply is a {type(reply).__name__}, not a map", code="bad_response")
     if "error" in reply:
@@ -263,6 +260,9 @@ def parse_response(reply: Any, request_id: str | None) -> np.ndarray:
     rid = reply.get("request_id")
     if request_id is not None and rid is not None and rid != request_id:
         raise PolicyServerError(f"reply is for request {rid!r}, sent {request_id!r}", code="bad_response")
+    client.last_response = reply
+    client.last_timing = Timing.from_reply(rtt, reply.get("timing"))
+    client.stats.record(client.last_timing)
     return actions
 
 

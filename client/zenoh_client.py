@@ -29,7 +29,7 @@ import numpy as np
 
 from . import wire
 from .errors import PolicyServerError, PolicyTimeout, PolicyUnavailable, error_from_body
-from .http_client import build_request, parse_response
+from .http_client import accept_response, build_request
 from .stats import LatencyStats, Timing
 
 _POLL_S = 0.01
@@ -133,11 +133,7 @@ class ZenohPolicyClient:
             except self._zenoh.ZError as e:  # the session failed under us: typed, never a bare zenoh error
                 raise PolicyUnavailable(f"Zenoh error on {self.key}: {e}; not resent", code="connection_lost") from None
             rtt = time.perf_counter() - t0
-        actions = parse_response(reply, req["request_id"])
-        self.last_response = reply
-        self.last_timing = Timing.from_reply(rtt, reply.get("timing"))
-        self.stats.record(self.last_timing)
-        return actions
+        return accept_response(self, reply, req["request_id"], rtt)
 
     def info(self) -> dict:
         """What Zenoh knows: the key used, whether a server matches it, live server replicas, last reply's model."""
