@@ -289,27 +289,34 @@ def test_slow_server_loop_keeps_its_period_and_executes_no_stale_action(server, 
 
 @pytest.mark.parametrize("transport", ["http", "zenoh"])
 def test_server_killed_mid_episode_holds_then_resumes_with_fresh_chunks(models_dir, meta, tmp_path, transport):
-    """SIGKILL the real server 1 s into a 10 Hz closed-loop episode (sim_robot.run.run_wall_episode) and restart it
-    on the same port(s): the chunker holds the last target (typed error reported, loop never blocked beyond a
-    tick), then the episode goes on with fresh chunks from the new server process and completes."""
+    """SIGKILL the real server 1 s into a 10 Hz closed-loop episode (sim_robot.run.run_wall_episode), keep it down
+    until the chunker has held the last target for ``held_ticks`` ticks, then restart it on the same port(s): the
+    loop never blocks beyond a tick, any reported error is typed, and the episode goes on with fresh chunks from
+    the new server process and completes. The outage is decided by the chunker's state, not by how fast the
+    server boots, so the test cannot pass or fail by timing."""
     from sim_robot.run import run_wall_episode
 
     srv = ServerProcess(models_dir, tmp_path, zenoh=transport == "zenoh").start().wait_ready()
-    env = episode_env(meta, time_limit=10.0)
+    env = episode_env(meta, time_limit=20.0)
     if transport == "http":
         client = PolicyClient(srv.url, model=meta["name"], timeout_s=2, max_retries=2)
     else:
         client = zenoh_client(srv, meta, timeout_s=2)
     ch = ActionChunker(client, meta["n_action_steps"], env.control_hz, n_obs_steps=meta["n_obs_steps"])
     errors: list = []
-    kill_tick = 10
+    kill_tick, held_ticks = 10, 5
+    outage = {"holds": 0, "restart_tick": None}
 
     def on_tick(k, ep, chunker):
         if k == kill_tick:
             srv.kill()
-            srv.start()                                   # boots while the episode goes on
-        if k > kill_tick and chunker.last_error is not None and not errors:
+        if k > kill_tick and chunker.last_error is not None:
             errors.append(chunker.last_error)
+        if k > kill_tick and outage["restart_tick"] is None:
+            outage["holds"] += chunker.last_step.source == "hold"
+            if outage["holds"] >= held_ticks:
+                srv.start()                                   # boots while the episode goes on
+                outage["restart_tick"] = k
 
     try:
         res = run_wall_episode(env, ch, seed=0, on_tick=on_tick)
@@ -319,16 +326,16 @@ def test_server_killed_mid_episode_holds_then_resumes_with_fresh_chunks(models_d
         client.close()
         srv.stop()
     src = res.sources
-    assert res.ticks == 100 and "avg_jerk" in res.metrics           # the episode completed
-    first_hold = src.index("hold", kill_tick)
-    resumed = src.index("chunk", first_hold)                         # fresh chunks again after the outage
-    assert src[resumed:].count("chunk") >= 10, f"too few fresh ticks after the restart: {src}\n{srv.log()}"
+    assert res.ticks == 200 and "avg_jerk" in res.metrics           # the episode completed
+    restart = outage["restart_tick"]
+    assert restart is not None, f"the chunker never held while the server was down: {src}"
+    assert src[kill_tick + 1:restart + 1].count("hold") == held_ticks
+    assert "chunk" not in src[src.index("hold", kill_tick):restart + 1]   # no chunk while no server existed
+    assert src[restart:].count("chunk") >= 10, f"too few fresh ticks after the restart: {src}\n{srv.log()}"
     assert answered_after_restart >= 1                               # ...from the restarted process
-    # a request in flight at the kill either fails (typed) or, over Zenoh, may be answered by the restarted
-    # server before its timeout; either way the chunker held instead of executing stale actions
+    # a request in flight at the restart may be answered by the new process, so an error need not surface
     assert all(isinstance(e, (PolicyUnavailable, PolicyTimeout)) for e in errors), errors
     assert max(res.act_s) < 1.5 / env.control_hz
-    assert res.chunker["holds"] >= 1
 
 
 # ---------------------------------------------------------------------------------------------- closed-loop episodes
