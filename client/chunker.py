@@ -8,10 +8,9 @@ observation ``{key: array of the per-step shape}``. The chunker
 * asks the policy for a chunk in a background thread as soon as the current chunk has ``prefetch_ticks`` or
   fewer actions left (``prefetch_ticks=0``: only once it has run out), one request in flight at a time;
 * aligns a chunk by ticks: the chunk answering the observation of tick ``k`` serves ticks
-  ``k .. k + n_action_steps - 1`` with rows ``action_offset + (t - k)`` of ``actions`` (``action_offset``
-  defaults to ``n_obs_steps - 1``: Diffusion Policy's action row of the newest observation), so the actions
-  that went stale while the request was in flight are dropped, and a chunk that arrives after its window
-  is dropped whole;
+  ``k .. k + n_action_steps - 1`` with the rows ``client.protocol.executed_rows`` names (row
+  ``n_obs_steps - 1`` for tick ``k``, the rule every loop shares), so the actions that went stale while the
+  request was in flight are dropped, and a chunk that arrives after its window is dropped whole;
 * without ensembling switches to the newest chunk as soon as it arrives; with ``ensemble_m`` set it blends
   every chunk that covers the tick with ACT's temporal-ensembling weights ``w_i = exp(-m * i)``
   (``i = 0`` the oldest chunk);
@@ -36,6 +35,8 @@ from dataclasses import dataclass
 from typing import Any, Callable
 
 import numpy as np
+
+from .protocol import executed_rows
 
 
 @dataclass(frozen=True)
@@ -77,7 +78,6 @@ class ActionChunker:
         control_hz: float,
         *,
         n_obs_steps: int = 1,
-        action_offset: int | None = None,
         prefetch_ticks: int | None = None,
         ensemble_m: float | None = None,
         max_wait_s: float | None = None,
@@ -98,9 +98,6 @@ class ActionChunker:
         self.control_hz = float(control_hz)
         self.period_s = 1.0 / self.control_hz
         self.n_obs_steps = int(n_obs_steps)
-        self.action_offset = self.n_obs_steps - 1 if action_offset is None else int(action_offset)
-        if self.action_offset < 0:
-            raise ValueError(f"action_offset must be >= 0, got {action_offset}")
         self.prefetch_ticks = self.n_action_steps // 2 if prefetch_ticks is None else int(prefetch_ticks)
         if not 0 <= self.prefetch_ticks < self.n_action_steps:
             raise ValueError(f"prefetch_ticks must be in [0, n_action_steps={self.n_action_steps}), "
@@ -289,12 +286,9 @@ class ActionChunker:
 
     def _make_chunk(self, obs_tick: int, actions) -> _Chunk:
         a = np.asarray(actions)
-        if a.ndim != 2 or a.shape[0] <= self.action_offset:
-            raise ValueError(f"policy returned actions of shape {a.shape}; expected (horizon, action_dim) with "
-                             f"horizon > action_offset={self.action_offset}")
         if not np.issubdtype(a.dtype, np.number) or not np.all(np.isfinite(a)):
             raise ValueError("policy returned non-finite or non-numeric actions; refusing to execute them")
-        rows = a[self.action_offset:self.action_offset + self.n_action_steps].astype(np.float64)
+        rows = executed_rows(a, self.n_obs_steps, self.n_action_steps).astype(np.float64)
         self._next_cid += 1
         return _Chunk(cid=self._next_cid, obs_tick=obs_tick, actions=rows)
 

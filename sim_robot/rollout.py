@@ -8,14 +8,17 @@ tick-based controller (e.g. client.ActionChunker's `act(obs)` once per tick) reu
         ep.tick(some_policy_action(ep.obs_stack()))
     ep.metrics
 
-`run_episode` is the chunked loop (Diffusion Policy style): ask the policy for a chunk, execute its
-first `n_action_steps` actions, ask again.
+`run_episode` is the chunked loop (Diffusion Policy style): ask the policy for a chunk, execute the
+`n_action_steps` rows that `client.protocol.executed_rows` names (from row `n_obs_steps - 1`, the newest
+observation's action), ask again.
 """
 from __future__ import annotations
 
 from collections import deque
 
 import numpy as np
+
+from client.protocol import executed_rows
 
 from .base import UR5Env
 
@@ -75,9 +78,9 @@ def run_episode(env: UR5Env, policy, seed: int | None = None, n_obs_steps: int =
     ep = Episode(env, seed=seed, n_obs_steps=n_obs_steps, record_frames=record_frames, frame_size=frame_size)
     while not ep.done:
         chunk = np.asarray(policy.predict(ep.obs_stack()))
-        if chunk.ndim != 2 or chunk.shape[1] != env.action_dim or len(chunk) < 1:
+        if chunk.ndim != 2 or chunk.shape[1] != env.action_dim:
             raise ValueError(f"policy.predict must return (horizon, {env.action_dim}), got shape {chunk.shape}")
-        for a in chunk[:n_action_steps]:
+        for a in executed_rows(chunk, n_obs_steps, n_action_steps):
             if ep.tick(a):
                 break
     out = ep.metrics
@@ -88,8 +91,9 @@ def run_episode(env: UR5Env, policy, seed: int | None = None, n_obs_steps: int =
 
 
 class ExpertPolicy:
-    """A task's scripted expert behind the chunk-policy interface (horizon 1: it is a feedback
-    controller, so run it with n_action_steps=1). It reads the latest observation of the stack."""
+    """A task's scripted expert behind the chunk-policy interface. It is a feedback controller, so its chunk
+    holds one action, at the newest observation's row (``n_obs_steps - 1``, the rows before are never run):
+    run it with n_action_steps=1. It reads the latest observation of the stack."""
 
     def __init__(self, env: UR5Env, seed: int | None = None):
         self.env = env
@@ -100,5 +104,7 @@ class ExpertPolicy:
         self.expert = self.env.make_expert(self.seed)
 
     def predict(self, obs: dict) -> np.ndarray:
+        n_obs_steps = len(next(iter(obs.values())))
         latest = {k: np.asarray(v)[-1] for k, v in obs.items()}
-        return np.asarray(self.expert.act(latest), dtype=np.float32)[None]
+        action = np.asarray(self.expert.act(latest), dtype=np.float32)
+        return np.repeat(action[None], n_obs_steps, axis=0)
