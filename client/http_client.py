@@ -257,6 +257,9 @@ def accept_response(client: Any, reply: Any, request_id: str | None, rtt: float)
     if not isinstance(actions, np.ndarray) or actions.ndim != 2:
         raise PolicyServerError(f"predict reply has no (horizon, action_dim) 'actions' array "
                                 f"(got {type(actions).__name__} {getattr(actions, 'shape', '')})", code="bad_response")
+    if actions.dtype.kind != "f" or not np.isfinite(actions).all():
+        raise PolicyServerError(f"predict reply carries non-finite or non-float actions (dtype {actions.dtype}); "
+                                "refusing to hand them to the robot", code="non_finite_actions")
     rid = reply.get("request_id")
     if request_id is not None and rid is not None and rid != request_id:
         raise PolicyServerError(f"reply is for request {rid!r}, sent {request_id!r}", code="bad_response")

@@ -17,6 +17,7 @@ import logging
 import math
 import threading
 import time
+import urllib.parse
 from contextlib import asynccontextmanager
 from typing import Any
 
@@ -126,6 +127,14 @@ def _encode(obj: dict, fmt: str, status: int = 200, headers: dict | None = None)
                     headers=headers)
 
 
+_HEADER_SAFE = "".join(chr(c) for c in range(0x20, 0x7F) if chr(c) != "%")
+
+
+def header_safe(rid: str) -> str:
+    """A request_id as an HTTP header value: printable ASCII as it is, anything else percent-encoded (UTF-8)."""
+    return urllib.parse.quote(rid, safe=_HEADER_SAFE)
+
+
 def _error(e: ApiError, fmt: str, rid: str | None = None) -> Response:
     headers = {}
     if e.retry_after_s is not None:
@@ -133,6 +142,21 @@ def _error(e: ApiError, fmt: str, rid: str | None = None) -> Response:
     if e.status == 401:
         headers["WWW-Authenticate"] = "Bearer"
     return _encode(e.body(rid), fmt, e.status, headers)
+
+
+ZENOH_OPEN_WARNING = ("DPAG_API_KEY protects HTTP only: Zenoh predict is open to any peer that reaches its "
+                      "endpoint, because the Zenoh config sets no authentication (transport.auth.usrpwd or TLS)")
+
+
+def zenoh_auth_configured(config_path: str | None) -> bool:
+    """True when the Zenoh config file sets user/password authentication or a TLS endpoint."""
+    if not config_path:
+        return False
+    try:
+        text = open(config_path, encoding="utf-8").read()
+    except OSError:
+        return False
+    return "usrpwd" in text or "tls/" in text
 
 
 def _check_key(request: Request, key: str | None, what: str) -> None:
@@ -194,6 +218,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     metrics = Metrics()
     registry = Registry(s, metrics)
     zt = ZenohTransport(s, registry, metrics) if s.zenoh else None
+    zenoh_open_despite_key = bool(s.zenoh and s.api_key and not zenoh_auth_configured(s.zenoh_config))
     reload_lock = threading.Lock()
 
     @asynccontextmanager
@@ -207,10 +232,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         models = ", ".join(f"{m['name']}/{m['version']}" for m in summ["models"]) or "none"
         zenoh_txt = (f"zenoh {'up' if zt.up else 'FAILED: ' + str(zt.error)} (prefix {s.zenoh_prefix}, "
                      f"server_id {s.server_id}, config {s.zenoh_config or 'built-in loopback peer'})") if zt else "zenoh off"
-        log.info("dpag server: models [%s] from %s, default %s; transports: http, %s; predict auth %s, admin auth %s; "
-                 "batching max %d / %.1f ms, queue %d", models, s.models_dir, summ["default_model"], zenoh_txt,
-                 "ON" if s.api_key else "OFF (open)", "ON" if s.admin_key else "OFF (open)", s.max_batch_size,
-                 s.max_queue_delay_ms, s.queue_capacity)
+        admin_txt = "ON" if s.admin_key else ("ON (the API key)" if s.api_key else "OFF (open)")
+        log.info("dpag server: models [%s] from %s, default %s; transports: http, %s; HTTP predict auth %s, admin "
+                 "auth %s; batching max %d / %.1f ms, queue %d", models, s.models_dir, summ["default_model"], zenoh_txt,
+                 "ON" if s.api_key else "OFF (open)", admin_txt, s.max_batch_size, s.max_queue_delay_ms,
+                 s.queue_capacity)
+        if zenoh_open_despite_key:
+            log.warning("WARNING: %s", ZENOH_OPEN_WARNING)
         for err in summ["errors"]:
             log.warning("model load problem: %s", err)
         try:
@@ -255,6 +283,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def readyz():
         problems = ready_problems()
         detail = {**registry.summary(), "zenoh": None if zt is None else {"up": zt.up, "error": zt.error}}
+        if zenoh_open_despite_key:
+            detail["zenoh"]["warning"] = ZENOH_OPEN_WARNING
         if problems:
             return _error(ApiError(503, "not_ready", "; ".join(problems), detail), "json")
         return {"ready": True, **detail}
@@ -285,11 +315,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             budget = s.request_timeout_ms
             if (h := request.headers.get(TIMEOUT_HEADER)) is not None:
                 try:
-                    budget = min(budget, float(h))
+                    asked = float(h)
                 except ValueError:
                     raise ApiError(400, "bad_request", f"header X-DPAG-Timeout-Ms {h[:40]!r} is not a number") from None
-                if not math.isfinite(budget) or budget < 0:
-                    raise ApiError(400, "bad_request", f"header X-DPAG-Timeout-Ms {h[:40]!r} must be >= 0")
+                if not math.isfinite(asked) or asked < 0:
+                    raise ApiError(400, "bad_request",
+                                   f"header X-DPAG-Timeout-Ms {h[:40]!r} must be a finite number of ms >= 0")
+                budget = min(budget, asked)
             deadline = time.monotonic() + budget / 1000.0
             obj = _decode(await _read_body(request, s.max_body_bytes), fmt, s)
             if isinstance(obj, dict) and isinstance(obj.get("request_id"), str):
@@ -297,7 +329,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             entry, job, fut = service.submit(registry, name, obj, "http", deadline)
             rid = job.request_id
             res = await service.wait(fut)
-            resp = _encode(service.response(entry, job, res, t0), fmt, headers={"X-Request-ID": rid})
+            resp = _encode(service.response(entry, job, res, t0), fmt, headers={"X-Request-ID": header_safe(rid)})
             status = 200
         except ApiError as e:
             resp, status = _error(e, fmt, rid), e.status
@@ -326,7 +358,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
               responses={401: _err_doc("missing or wrong admin key")})
     async def reload(request: Request):
         try:
-            _check_key(request, s.admin_key, "admin")
+            _check_key(request, s.admin_key or s.api_key, "admin")
         except ApiError as e:
             return _error(e, "json")
 

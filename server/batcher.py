@@ -163,6 +163,7 @@ class Batcher:
                 j.future.set_exception(ApiError(500, "inference_failed", f"inference failed: {type(e).__name__}"))
             return
         dt = time.perf_counter() - t0
+        finite = np.isfinite(actions).reshape(len(live), -1).all(axis=1)
         self._last_batch_s = dt
         self._overlap = len(live) > 1 or bool(self._q)
         self.metrics.inference.labels(self.name).observe(dt)
@@ -170,4 +171,8 @@ class Batcher:
         for i, j in enumerate(live):
             q = now - j.enqueued
             self.metrics.queue_wait.labels(self.name, j.transport).observe(q)
+            if not finite[i]:  # no response ever carries a non-finite action (DESIGN.md §4)
+                j.future.set_exception(ApiError(422, "non_finite_actions", "the model produced non-finite actions "
+                                                "for this observation; nothing to execute"))
+                continue
             j.future.set_result(Result(actions[i].copy(), q, dt, len(live)))

@@ -137,6 +137,15 @@ def validate_meta(meta: Mapping, *, require_files: bool = True) -> None:
     act = _field(norm, "action", "normalizer")
     _floats(_field(act, "scale", "normalizer.action"), a, "normalizer.action.scale", nonzero=True)
     _floats(_field(act, "offset", "normalizer.action"), a, "normalizer.action.offset")
+    obs_norm = norm.get("obs", {})
+    if not isinstance(obs_norm, Mapping):
+        raise BundleError("field normalizer.obs must be an object")
+    for k, v in obs_norm.items():
+        if k not in spec or spec[k]["image"]:
+            raise BundleError(f"normalizer.obs names {k!r}, which is not a low-dim key of obs_spec")
+        n = math.prod(spec[k]["shape"])
+        _floats(_field(v, "scale", f"normalizer.obs.{k}"), n, f"normalizer.obs.{k}.scale", nonzero=True)
+        _floats(_field(v, "offset", f"normalizer.obs.{k}"), n, f"normalizer.obs.{k}.offset")
     if not isinstance(_field(meta, "training", w), Mapping):
         raise BundleError("field training must be an object")
     if require_files:

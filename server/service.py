@@ -24,6 +24,7 @@ from server.registry import ModelEntry, Registry
 REQUEST_FIELDS = ("obs", "request_id", "obs_timestamp", "seed", "num_inference_steps")
 MAX_SEED = 2**64 - 1
 MAX_REQUEST_ID = 128
+MAX_NORMALIZED_OBS = 1e6  # normalised units: the training data spans [-1, 1]
 
 
 def _describe(v: Any) -> str:
@@ -76,6 +77,15 @@ def _to_array(key: str, value: Any, dtype: np.dtype, want: tuple[int, ...]) -> n
     return np.ascontiguousarray(arr)
 
 
+def _check_in_range(key: str, arr: np.ndarray, norm: dict) -> None:
+    """Refuse a low-dim observation whose normalised value would overflow the network (NaN actions otherwise)."""
+    x = arr.reshape(arr.shape[0], -1).astype(np.float64) * np.asarray(norm["scale"]) + np.asarray(norm["offset"])
+    worst = float(np.abs(x).max()) if x.size else 0.0
+    if worst > MAX_NORMALIZED_OBS:
+        raise invalid(f"obs[{key!r}]: a value normalises to {worst:.3g}, beyond +-{MAX_NORMALIZED_OBS:g} (the "
+                      "training data spans +-1); the network would overflow", key=key, limit=MAX_NORMALIZED_OBS)
+
+
 def build_job(obj: Any, entry: ModelEntry, transport: str, deadline: float, *, extra_fields: tuple[str, ...] = ()) -> Job:
     """Validate one decoded request against ``entry``'s spec; raise ApiError(422) naming the problem."""
     b = entry.bundle
@@ -87,8 +97,10 @@ def build_job(obj: Any, entry: ModelEntry, transport: str, deadline: float, *, e
     rid = obj.get("request_id")
     if rid is None:
         rid = uuid.uuid4().hex
-    elif not isinstance(rid, str) or not 0 < len(rid) <= MAX_REQUEST_ID:
-        raise invalid(f"request_id must be a string of 1..{MAX_REQUEST_ID} characters, got {_describe(rid)}")
+    elif not isinstance(rid, str) or not 0 < len(rid) <= MAX_REQUEST_ID or not rid.isprintable():
+        what = (_describe(rid) if not isinstance(rid, str) else
+                f"{len(rid)} characters" if not 0 < len(rid) <= MAX_REQUEST_ID else "a control character")
+        raise invalid(f"request_id must be a string of 1..{MAX_REQUEST_ID} printable characters, got {what}")
     obs = obj.get("obs")
     if not isinstance(obs, dict):
         raise invalid(f"field 'obs' must be a map of observation key -> array, got "
@@ -101,6 +113,8 @@ def build_job(obj: Any, entry: ModelEntry, transport: str, deadline: float, *, e
         raise invalid(f"obs: {' and '.join(parts)}; model {b.name!r} expects {sorted(spec)}",
                       missing=missing, unexpected=extra, expected=sorted(spec))
     arrays = {k: _to_array(k, obs[k], np.dtype(s["dtype"]), (b.n_obs_steps, *s["shape"])) for k, s in spec.items()}
+    for k, norm in b.meta["normalizer"].get("obs", {}).items():
+        _check_in_range(k, arrays[k], norm)
     seed = obj.get("seed")
     if seed is None:
         seed = secrets.randbits(63)

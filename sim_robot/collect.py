@@ -7,7 +7,7 @@ concatenated on axis 0 (low-dim float32 (T, D), images uint8 (T, H, W, 3)); meta
 the exclusive end index of each episode. Only successful episodes are kept; seeds seed, seed+1, ...
 are tried until --episodes have succeeded (at most 2 * episodes + 20 tries). Step t stores the
 observation the expert saw and the action it took from it. The root attrs record the task,
-control rate, obs_spec and action_dim.
+control rate, obs_spec, action_dim and `seeds_tried` [first, end) (evaluations use seeds outside it).
 """
 from __future__ import annotations
 
@@ -39,7 +39,7 @@ def expert_episode(env, seed: int) -> tuple[dict[str, list], list, dict]:
     return obs_log, actions, ep.metrics
 
 
-def write_zarr(path: str, episodes: list[tuple[dict[str, list], list]], env) -> None:
+def write_zarr(path: str, episodes: list[tuple[dict[str, list], list]], env, seeds_tried: tuple[int, int]) -> None:
     root = zarr.open_group(path, mode="w")
     data = root.require_group("data")
     meta = root.require_group("meta")
@@ -53,7 +53,7 @@ def write_zarr(path: str, episodes: list[tuple[dict[str, list], list]], env) -> 
     data.array("action", act, chunks=(min(len(act), 4096), act.shape[1]), overwrite=True)
     meta.array("episode_ends", ends, dtype=np.int64, overwrite=True)
     root.attrs.update({"task": env.name, "control_hz": env.control_hz, "obs_spec": json.loads(json.dumps(spec)),
-                       "action_dim": env.action_dim})
+                       "action_dim": env.action_dim, "seeds_tried": list(seeds_tried)})
 
 
 def collect(task: str, episodes: int, out: str, images: bool = False, seed: int = 0,
@@ -79,7 +79,7 @@ def collect(task: str, episodes: int, out: str, images: bool = False, seed: int 
     if len(kept) < episodes:
         raise RuntimeError(f"{task}: only {len(kept)} of {len(all_metrics)} expert episodes succeeded "
                            f"(wanted {episodes})")
-    write_zarr(out, kept, env)
+    write_zarr(out, kept, env, (seed, s))
     return summarize(all_metrics)
 
 

@@ -69,16 +69,23 @@ class SequenceDataset(torch.utils.data.Dataset):
     def __len__(self) -> int:
         return len(self.windows)
 
-    def _steps(self, i: int, length: int) -> np.ndarray:
-        w, s, end = self.windows[i]
-        return np.clip(np.arange(w, w + length), s, end - 1)
+    def _steps(self, idx: np.ndarray, length: int) -> np.ndarray:
+        """(len(idx), length) buffer indices of windows ``idx``, clipped to each episode (the padding)."""
+        w, s, end = self.windows[idx].T
+        return np.clip(w[:, None] + np.arange(length), s[:, None], end[:, None] - 1)
 
-    def __getitem__(self, i: int) -> dict:
-        obs_idx = self._steps(i, self.n_obs_steps)
+    def batch(self, idx) -> dict:
+        """Windows ``idx`` stacked: obs {key: (B, n_obs_steps, *shape)}, action (B, horizon, action_dim)."""
+        idx = np.asarray(idx, dtype=np.int64).reshape(-1)
+        obs_idx = self._steps(idx, self.n_obs_steps)
         return {
             "obs": {k: torch.from_numpy(self.data[k][obs_idx]) for k in self.obs_keys},
-            "action": torch.from_numpy(self.data["action"][self._steps(i, self.horizon)].astype(np.float32)),
+            "action": torch.from_numpy(self.data["action"][self._steps(idx, self.horizon)].astype(np.float32)),
         }
+
+    def __getitem__(self, i: int) -> dict:
+        b = self.batch([i])
+        return {"obs": {k: v[0] for k, v in b["obs"].items()}, "action": b["action"][0]}
 
 
 def normalizer_stats(data: dict[str, np.ndarray], obs_spec: dict) -> dict:

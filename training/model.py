@@ -369,10 +369,10 @@ class EMA:
     @torch.no_grad()
     def update(self, model: nn.Module) -> None:
         d = self.decay()
-        for ema_p, p in zip(self.model.parameters(), model.parameters()):
-            ema_p.mul_(d).add_(p.detach(), alpha=1 - d)
-        for ema_b, b in zip(self.model.buffers(), model.buffers()):
-            ema_b.copy_(b)
+        ema_params = list(self.model.parameters())
+        torch._foreach_mul_(ema_params, d)
+        torch._foreach_add_(ema_params, [p.detach() for p in model.parameters()], alpha=1 - d)
+        torch._foreach_copy_(list(self.model.buffers()), list(model.buffers()))
         self.step += 1
 
     def state_dict(self) -> dict:

@@ -59,14 +59,6 @@ def weights_digest(model: torch.nn.Module) -> str:
     return h.hexdigest()
 
 
-def collate(dataset: data_lib.SequenceDataset, idx) -> dict:
-    items = [dataset[int(i)] for i in idx]
-    return {
-        "obs": {k: torch.stack([it["obs"][k] for it in items]) for k in items[0]["obs"]},
-        "action": torch.stack([it["action"] for it in items]),
-    }
-
-
 @torch.no_grad()
 def validation_mse(policy: DiffusionPolicy, dataset, batch_size: int, n_batches: int, steps: int, device) -> float:
     """Action MSE (normalised units, whole horizon) of chunks sampled with fixed noise on held-out windows."""
@@ -76,7 +68,7 @@ def validation_mse(policy: DiffusionPolicy, dataset, batch_size: int, n_batches:
     idx = torch.randperm(len(dataset), generator=gen)[: batch_size * n_batches]
     errs = []
     for chunk in idx.split(batch_size):
-        b = to_device(collate(dataset, chunk), device)
+        b = to_device(dataset.batch(chunk.numpy()), device)
         cfg = policy.cfg
         n = 1 if steps < cfg.num_train_timesteps else cfg.num_train_timesteps
         noise = torch.randn(len(chunk), n, cfg.horizon, cfg.action_dim, generator=gen).to(device)
@@ -135,7 +127,26 @@ def parse_args(argv=None):
     p.add_argument("--crop", type=int, nargs=2, default=None, help="image crop H W (default 84 84)")
     p.add_argument("--val-steps", type=int, default=10, help="denoising steps for validation sampling (DDIM)")
     p.add_argument("--task", default=None, help="task name recorded in the bundle's training summary")
-    return p.parse_args(argv)
+    p.add_argument("--recipe", default=None,
+                   help="a task's recipe (name in training/recipes/ or a JSON path): its flags are the defaults, "
+                        "flags given here override them")
+    args = p.parse_args(argv)
+    if args.recipe is not None:
+        p.set_defaults(**recipe_flags(args.recipe))
+        args = p.parse_args(argv)
+    return args
+
+
+RECIPES = Path(__file__).resolve().parent / "recipes"
+
+
+def recipe_flags(name_or_path: str) -> dict:
+    """The ``flags`` of a recipe file, keyed by argparse dest (``down-dims`` -> ``down_dims``)."""
+    path = Path(name_or_path) if name_or_path.endswith(".json") else RECIPES / f"{name_or_path}.json"
+    if not path.exists():
+        known = sorted(q.stem for q in RECIPES.glob("*.json"))
+        raise SystemExit(f"no recipe {name_or_path!r}: known recipes are {known} (or give a .json path)")
+    return {k.replace("-", "_"): v for k, v in json.loads(path.read_text())["flags"].items()}
 
 
 def build_configs(args, obs_spec: dict, action_dim: int) -> tuple[PolicyConfig, TrainConfig]:
@@ -234,7 +245,7 @@ def main(argv=None) -> int:
         for idx in mine.split(tcfg.batch_size):
             if len(idx) < 2 and pcfg.algo == "dpag":
                 continue  # InfoNCE needs a batch of at least two
-            loss, terms = model(to_device(collate(train_set, idx), device))
+            loss, terms = model(to_device(train_set.batch(idx.numpy()), device))
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()

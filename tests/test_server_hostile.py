@@ -1,0 +1,135 @@
+"""Regression tests for the hostile-input findings (issue "Robustness"): each once gave a 5xx, a dropped
+connection, an accepted nonsense header, NaN actions with status 200, or an open admin route."""
+from __future__ import annotations
+
+import math
+import urllib.parse
+
+import httpx
+import numpy as np
+import pytest
+
+from client import PolicyClient, PolicyServerError
+from client import wire
+from client.http_client import accept_response
+from server.bundle import read_bundle
+from server.config import Settings
+from server_harness import ServerThread, models_dir, obs_for, source_bundle  # noqa: F401 (fixtures)
+
+MP = {"content-type": "application/msgpack"}
+
+
+def settings(models_dir, **kw) -> Settings:
+    return Settings(**{**dict(models_dir=models_dir, max_queue_delay_ms=0.0, ort_intra_threads=1,
+                              log_level="warning"), **kw})
+
+
+@pytest.fixture()
+def bundle(models_dir):
+    name = next(p for p in models_dir.iterdir()).name
+    return read_bundle(next((models_dir / name).iterdir()))
+
+
+@pytest.fixture()
+def srv(models_dir):
+    with ServerThread(settings(models_dir)) as s:
+        yield s
+
+
+def lowdim_key(bundle) -> str:
+    return next(k for k, s in sorted(bundle.obs_spec.items()) if not s["image"])
+
+
+@pytest.mark.parametrize("fmt", ["msgpack", "json"])
+def test_request_id_never_breaks_the_reply(srv, bundle, fmt):
+    obs = obs_for(bundle)
+    with httpx.Client(base_url=srv.url, timeout=30) as c:
+        def send(rid):
+            body = {"obs": obs, "request_id": rid, "seed": 1}
+            if fmt == "json":
+                return c.post("/v1/predict", json={**body, "obs": {k: v.tolist() for k, v in obs.items()}})
+            return c.post("/v1/predict", content=wire.packb(body), headers=MP)
+
+        r = send("€ünïcode-id")                                          # printable, not Latin-1: served
+        assert r.status_code == 200 and urllib.parse.unquote(r.headers["x-request-id"]) == "€ünïcode-id"
+        assert r.headers["x-request-id"].isascii()
+        for rid in ("a\r\nX-Injected: 1", "nul\x00", "tab\tid", "x" * 129):
+            r = send(rid)
+            assert r.status_code == 422, (rid, r.status_code)
+            err = r.json()["error"] if fmt == "json" else wire.unpackb(r.content)["error"]
+            assert err["code"] == "invalid_request" and "request_id" in err["message"]
+            assert "x-injected" not in r.headers
+        assert c.get("/readyz").status_code == 200
+        metrics = c.get("/metrics").text
+        assert 'status="500"' not in metrics
+
+
+@pytest.mark.parametrize("value", [1e35, 3e38, -1e30])
+@pytest.mark.parametrize("fmt", ["msgpack", "json"])
+def test_huge_finite_observation_is_a_422_naming_the_key_not_nan_actions(srv, bundle, value, fmt):
+    key = lowdim_key(bundle)
+    obs = obs_for(bundle)
+    obs[key] = np.full_like(obs[key], value)
+    with httpx.Client(base_url=srv.url, timeout=30) as c:
+        if fmt == "json":
+            r = c.post("/v1/predict", json={"obs": {k: v.tolist() for k, v in obs.items()}})
+            err = r.json()["error"]
+        else:
+            r = c.post("/v1/predict", content=wire.packb({"obs": obs}), headers=MP)
+            err = wire.unpackb(r.content)["error"]
+    assert r.status_code == 422 and err["detail"]["key"] == key and "overflow" in err["message"]
+
+
+def test_timeout_header_must_be_a_finite_non_negative_number(srv, bundle):
+    body = wire.packb({"obs": obs_for(bundle)})
+    with httpx.Client(base_url=srv.url, timeout=30) as c:
+        for h in ("nan", "inf", "1e400", "-1", "soon"):
+            r = c.post("/v1/predict", content=body, headers={**MP, "x-dpag-timeout-ms": h})
+            assert r.status_code == 400, (h, r.status_code)
+            assert "X-DPAG-Timeout-Ms" in wire.unpackb(r.content)["error"]["message"]
+        assert c.post("/v1/predict", content=body, headers={**MP, "x-dpag-timeout-ms": "5000"}).status_code == 200
+
+
+def test_api_key_alone_also_guards_admin(models_dir, bundle):
+    with ServerThread(settings(models_dir, api_key="k-predict")) as s, httpx.Client(base_url=s.url, timeout=30) as c:
+        assert c.post("/v1/admin/reload").status_code == 401
+        assert c.post("/v1/admin/reload", headers={"authorization": "Bearer wrong"}).status_code == 401
+        assert c.post("/v1/admin/reload", headers={"authorization": "Bearer k-predict"}).status_code == 200
+
+
+def test_readyz_warns_when_zenoh_is_open_beside_an_api_key(models_dir, tmp_path):
+    from server_harness import zenoh_config
+    from sim_robot.demo import free_port
+
+    cfg = zenoh_config(tmp_path / "z.json5", listen=[f"tcp/127.0.0.1:{free_port()}"])
+    with ServerThread(settings(models_dir, api_key="k", zenoh=True, zenoh_config=str(cfg))) as s:
+        detail = httpx.get(s.url + "/readyz", timeout=30).json()
+    assert "Zenoh predict is open" in detail["zenoh"]["warning"]
+
+
+class _Client:
+    def __init__(self):
+        from client import LatencyStats
+
+        self.stats, self.last_response, self.last_timing = LatencyStats(10), None, None
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_clients_refuse_non_finite_actions_with_a_typed_error(bad):
+    actions = np.zeros((16, 2), np.float32)
+    actions[3, 1] = bad
+    with pytest.raises(PolicyServerError, match="non-finite") as e:
+        accept_response(_Client(), {"actions": actions, "request_id": "r"}, "r", 0.01)
+    assert e.value.code == "non_finite_actions"
+    assert math.isfinite(accept_response(_Client(), {"actions": np.zeros((16, 2), np.float32)}, None, 0.0).sum())
+
+
+def test_policy_client_raises_instead_of_returning_nan(srv, bundle, monkeypatch):
+    """End to end: even if the model produced NaN, the server answers 422 and the client raises."""
+    entry = srv.registry.entries[bundle.name]
+    real = entry.batcher.policy.predict
+    monkeypatch.setattr(entry.batcher.policy, "predict", lambda *a: real(*a) * np.float32("nan"))
+    with PolicyClient(srv.url, timeout_s=30, max_retries=0) as pc:
+        with pytest.raises(Exception) as e:
+            pc.predict(obs_for(bundle))
+    assert getattr(e.value, "status", None) == 422 and e.value.code == "non_finite_actions"
