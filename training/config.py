@@ -8,10 +8,12 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from dataclasses import dataclass, field
 
 PRESETS = ("paper", "reference")
 ALGOS = ("dp", "dpag")
+LOWDIM_ENCODERS = ("mlp", "identity")
 
 
 @dataclass
@@ -24,6 +26,12 @@ class PolicyConfig:
     n_action_steps: int = 8  # actions executed per chunk
 
     # --- observation encoders ---
+    # low-dim keys: "mlp" (a Mish MLP per observation step) or "identity" (the normalised values themselves,
+    # Diffusion Policy's low-dim policy and the released DP-AG hybrid policy)
+    lowdim_encoder: str = "mlp"
+    # a low-dim dimension whose demonstrated range is narrower than this (in its own units) is normalised as if
+    # it spanned this range; 0 is Diffusion Policy's limits normaliser (any range >= 1e-4 becomes [-1, 1])
+    obs_min_range: float = 0.0
     lowdim_hidden: int = 256  # MLP hidden width for the concatenated low-dimensional keys
     lowdim_feature_dim: int = 64  # MLP output width per observation step
     image_feature_dim: int = 64  # ResNet-18 + spatial-softmax output width per image key and step
@@ -41,6 +49,9 @@ class PolicyConfig:
     beta_schedule: str = "squaredcos_cap_v2"
     clip_sample_range: float = 1.0
     num_inference_steps: int = 100  # default at inference; == num_train_timesteps -> DDPM, fewer -> DDIM
+    # the sampler uses sample_eps_scale * eps_theta (1: the ordinary sampler; the released DP-AG code's sampler
+    # passes its noise/0.4-trained output, about 2.5 eps, to the scheduler: a lower-temperature sampler)
+    sample_eps_scale: float = 1.0
 
     # --- DP-AG ---
     algo: str = "dpag"  # "dp" switches every DP-AG addition off
@@ -55,6 +66,8 @@ class PolicyConfig:
     def __post_init__(self):
         if self.algo not in ALGOS:
             raise ValueError(f"algo must be one of {ALGOS}, got {self.algo!r}")
+        if self.lowdim_encoder not in LOWDIM_ENCODERS:
+            raise ValueError(f"lowdim_encoder must be one of {LOWDIM_ENCODERS}, got {self.lowdim_encoder!r}")
         if self.preset not in PRESETS:
             raise ValueError(f"preset must be one of {PRESETS}, got {self.preset!r}")
         if not self.obs_spec:
@@ -66,6 +79,8 @@ class PolicyConfig:
             )
         if self.horizon % (2 ** (len(self.down_dims) - 1)):
             raise ValueError(f"horizon={self.horizon} must be divisible by 2**(len(down_dims)-1)")
+        if not (self.sample_eps_scale > 0 and math.isfinite(self.sample_eps_scale)):
+            raise ValueError(f"sample_eps_scale must be a finite number > 0, got {self.sample_eps_scale}")
         if not 1 <= self.num_inference_steps <= self.num_train_timesteps:
             raise ValueError(f"num_inference_steps must be in [1, {self.num_train_timesteps}]")
         self.down_dims = tuple(self.down_dims)

@@ -88,10 +88,11 @@ class SequenceDataset(torch.utils.data.Dataset):
         return {"obs": {k: v[0] for k, v in b["obs"].items()}, "action": b["action"][0]}
 
 
-def normalizer_stats(data: dict[str, np.ndarray], obs_spec: dict) -> dict:
-    """Limits statistics for the action and every low-dim key, computed on the training data."""
+def normalizer_stats(data: dict[str, np.ndarray], obs_spec: dict, obs_min_range: float = 0.0) -> dict:
+    """Limits statistics for the action and every low-dim key, computed on the training data (a low-dim
+    dimension narrower than ``obs_min_range`` is widened to it, see ``limits_stats``)."""
     stats = {"action": limits_stats(data["action"])}
     for k, s in obs_spec.items():
         if not s["image"]:
-            stats[k] = limits_stats(data[k].reshape(len(data[k]), -1))
+            stats[k] = limits_stats(data[k].reshape(len(data[k]), -1), min_range=obs_min_range)
     return stats

@@ -60,7 +60,7 @@ def sample(
     b = x.shape[0]
     if num_steps == k:
         for t in range(k - 1, -1, -1):
-            eps = denoise(x, torch.full((b,), t, dtype=torch.long))
+            eps = denoise(x, torch.full((b,), t, dtype=torch.long, device=x.device))
             a_t, a_prev = float(ac[t]), float(ac[t - 1]) if t > 0 else 1.0
             b_t, b_prev = 1 - a_t, 1 - a_prev
             cur_a = a_t / a_prev
@@ -72,7 +72,7 @@ def sample(
         return x
     step = k // num_steps
     for t in range(step * (num_steps - 1), -1, -step):
-        eps = denoise(x, torch.full((b,), t, dtype=torch.long))
+        eps = denoise(x, torch.full((b,), t, dtype=torch.long, device=x.device))
         a_t = float(ac[t])
         a_prev = float(ac[t - step]) if t - step >= 0 else 1.0
         x0 = ((x - math.sqrt(1 - a_t) * eps) / math.sqrt(a_t)).clamp(-clip, clip)

@@ -174,6 +174,7 @@ class _NoisePred(torch.nn.Module):
         self.register_buffer("film_w", torch.cat([f.weight.detach() for f in films]).t().contiguous())
         self.register_buffer("film_b", torch.cat([f.bias.detach() for f in films]))
         self.film_sizes = [f.out_features for f in films]
+        self.eps_scale = float(policy.cfg.sample_eps_scale)  # baked in: the server's sampler stays the plain one
 
     def forward(self, sample, timestep, global_cond):
         cond = torch.cat([self.step_encoder(timestep), global_cond], dim=-1)
@@ -189,12 +190,17 @@ class _NoisePred(torch.nn.Module):
         for res1, res2, upsample in self.up:
             x = torch.cat([x, skips.pop()], dim=-1)
             x = upsample(res2(res1(x, next(films)), next(films)))
-        return self.final_conv(self.final_block(x))
+        eps = self.final_conv(self.final_block(x))
+        return eps if self.eps_scale == 1.0 else eps * self.eps_scale
 
 
-def load_policy(run_dir: Path, checkpoint: Path | None = None) -> tuple[DiffusionPolicy, dict]:
-    """The EMA policy of a run (eval mode) and the run's config.json."""
+def load_policy(run_dir: Path, checkpoint: Path | None = None,
+                sample_eps_scale: float | None = None) -> tuple[DiffusionPolicy, dict]:
+    """The EMA policy of a run (eval mode) and the run's config.json; ``sample_eps_scale`` overrides the
+    run's (an inference-time setting: the weights do not depend on it)."""
     config = json.loads((run_dir / "config.json").read_text())
+    if sample_eps_scale is not None:
+        config["policy"]["sample_eps_scale"] = float(sample_eps_scale)
     policy = DiffusionPolicy(PolicyConfig.from_dict(config["policy"]))
     state = torch.load(checkpoint or run_dir / "checkpoints" / "latest.pt", map_location="cpu", weights_only=True)
     policy.load_state_dict(state["ema"]["model"])
@@ -281,8 +287,8 @@ def bundle_meta(policy: DiffusionPolicy, config: dict, run_dir: Path, name: str,
 
 
 def export(run_dir: Path, out: Path, checkpoint: Path | None = None, default_steps: int | None = None,
-           tolerance: float = 1e-4) -> list[dict]:
-    policy, config = load_policy(run_dir, checkpoint)
+           tolerance: float = 1e-4, sample_eps_scale: float | None = None) -> list[dict]:
+    policy, config = load_policy(run_dir, checkpoint, sample_eps_scale)
     cfg = policy.cfg
     default_steps = default_steps or cfg.num_inference_steps
     ddim = default_steps if default_steps < cfg.num_train_timesteps else 10
@@ -318,8 +324,10 @@ def main(argv=None) -> int:
     p.add_argument("--default-steps", type=int, default=None,
                    help="denoising steps when a request names none (default: the run's num_inference_steps)")
     p.add_argument("--tolerance", type=float, default=1e-4)
+    p.add_argument("--sample-eps-scale", type=float, default=None,
+                   help="sampler's eps multiplier baked into noise_pred.onnx (default: the run's, normally 1)")
     a = p.parse_args(argv)
-    rows = export(a.run_dir, a.out, a.checkpoint, a.default_steps, a.tolerance)
+    rows = export(a.run_dir, a.out, a.checkpoint, a.default_steps, a.tolerance, a.sample_eps_scale)
     print(f"{'batch':>5} {'sampler':>8} {'steps':>5} {'max |ort - torch|':>18}")
     for r in rows:
         print(f"{r['batch']:>5} {r['sampler']:>8} {r['steps']:>5} {r['max_abs_diff']:>18.2e}")

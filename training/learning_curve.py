@@ -34,7 +34,7 @@ from tqdm import tqdm
 from training.evaluate import Server, child_env, run_logged
 from training.export import export
 
-STANDARD_METRICS = ("success", "avg_jerk", "time_to_complete", "episode_time")
+STANDARD_METRICS = ("success", "avg_jerk", "time_to_complete", "episode_time", "steps")
 BASE_FIELDS = ["epoch", "step", "train_minutes", "val_action_mse", "episodes", "success_rate_%", "success_ci95_lo",
                "success_ci95_hi", "avg_jerk", "time_to_complete"]
 
@@ -82,10 +82,10 @@ def check_held_out(run_dir: Path, seed: int, episodes: int) -> None:
 
 
 def evaluate_checkpoint(run_dir: Path, ckpt: Path, task: str, episodes: int, seed: int, steps: int | None,
-                        work: Path) -> dict:
+                        eps_scale: float | None, work: Path) -> dict:
     """Export, serve and run ``episodes`` sync-paced episodes; returns the per-checkpoint row (metrics part)."""
     models = work / ckpt.stem / "models"
-    export(run_dir, models / task / "1", ckpt, default_steps=steps)
+    export(run_dir, models / task / "1", ckpt, default_steps=steps, sample_eps_scale=eps_scale)
     eval_json = work / ckpt.stem / "eval.json"
     with Server(models, work / ckpt.stem / "server.log") as srv:
         run_logged([sys.executable, "-m", "sim_robot.run", "--server", srv.url, "--task", task, "--pace", "sync",
@@ -157,6 +157,8 @@ def parse_args(argv=None):
     p.add_argument("--episodes", type=int, default=20)
     p.add_argument("--seed", type=int, default=1000, help="first held-out episode seed")
     p.add_argument("--num-inference-steps", type=int, default=None, help="default: the run's")
+    p.add_argument("--sample-eps-scale", type=float, default=None, help="sampler eps multiplier (default: the run's)")
+    p.add_argument("--name", default=None, help="CSV/PNG stem (default: the task)")
     p.add_argument("--out", type=Path, default=Path("results/learning_curves"))
     p.add_argument("--watch", action="store_true", help="keep evaluating new checkpoints until the run's last epoch")
     p.add_argument("--poll-s", type=float, default=30.0)
@@ -167,10 +169,11 @@ def main(argv=None) -> int:
     a = parse_args(argv)
     check_held_out(a.run_dir, a.seed, a.episodes)
     a.out.mkdir(parents=True, exist_ok=True)
-    csv_path, png_path = a.out / f"{a.task}.csv", a.out / f"{a.task}.png"
+    stem = a.name or a.task
+    csv_path, png_path = a.out / f"{stem}.csv", a.out / f"{stem}.png"
     rows = read_rows(csv_path)
     last_epoch = json.loads((a.run_dir / "config.json").read_text())["train"]["epochs"]
-    title = f"{a.task}: {a.run_dir.name}"
+    title = f"{a.task}: {a.run_dir.name}" + (f", sampler eps x{a.sample_eps_scale:g}" if a.sample_eps_scale else "")
     with tempfile.TemporaryDirectory(prefix="curve-") as tmp:
         while True:
             done = {r["epoch"] for r in rows}
@@ -179,7 +182,7 @@ def main(argv=None) -> int:
                 prog = training_progress(a.run_dir)[epoch]
                 row = {"epoch": epoch, **prog,
                        **evaluate_checkpoint(a.run_dir, ckpt, a.task, a.episodes, a.seed, a.num_inference_steps,
-                                             Path(tmp))}
+                                             a.sample_eps_scale, Path(tmp))}
                 rows.append(row)
                 write_rows(rows, csv_path)
                 plot(rows, png_path, title)

@@ -23,10 +23,15 @@ from training.config import PolicyConfig
 # normalisation (Diffusion Policy's limits normaliser: each dimension to [-1, 1]; images [0, 255] -> [-1, 1])
 
 
-def limits_stats(x: np.ndarray, range_eps: float = 1e-4) -> dict:
-    """scale/offset with normalised = x * scale + offset mapping [min, max] to [-1, 1] per dimension."""
+def limits_stats(x: np.ndarray, range_eps: float = 1e-4, min_range: float = 0.0) -> dict:
+    """scale/offset with normalised = x * scale + offset mapping [min, max] to [-1, 1] per dimension.
+
+    A dimension narrower than ``min_range`` is widened to it about its centre, so it stays inside [-1, 1]
+    without being blown up to the full range (e.g. a 4 mm height wobble)."""
     x = x.reshape(-1, x.shape[-1]).astype(np.float64)
     lo, hi = x.min(0), x.max(0)
+    widen = np.maximum(min_range - (hi - lo), 0.0) / 2
+    lo, hi = lo - widen, hi + widen
     rng = hi - lo
     flat = rng < range_eps
     scale = np.where(flat, 1.0, 2.0 / np.where(flat, 1.0, rng))
@@ -152,13 +157,16 @@ class ObsEncoder(nn.Module):
         self.normalizer = Normalizer(lowdim)
         self.feature_dim = 0
         self.mlp = None
-        if lowdim:
+        if lowdim and cfg.lowdim_encoder == "mlp":
             self.mlp = nn.Sequential(
                 nn.Linear(sum(lowdim.values()), cfg.lowdim_hidden),
                 nn.Mish(),
                 nn.Linear(cfg.lowdim_hidden, cfg.lowdim_feature_dim),
             )
             self.feature_dim += cfg.lowdim_feature_dim
+        elif lowdim:
+            self.mlp = nn.Identity()
+            self.feature_dim += sum(lowdim.values())
         self.cnns = nn.ModuleDict()
         for k in cfg.image_keys:
             h, w, _ = spec[k]["shape"]
@@ -306,6 +314,8 @@ class DiffusionPolicy(nn.Module):
         cfg = self.cfg
         a0 = self.action_normalizer.normalize("action", batch["action"])
         h = self.obs_encoder(batch["obs"])  # static features (B, To, F)
+        if cfg.algo == "dpag" and not h.requires_grad:
+            h = h.requires_grad_()  # identity low-dim features: the VJP still needs d eps / d h
         noise = torch.randn_like(a0)
         t = torch.randint(0, cfg.num_train_timesteps, (a0.shape[0],), device=a0.device)
         a_k = diffusion.add_noise(a0, noise, t, self.alphas_cumprod)
@@ -350,7 +360,9 @@ class DiffusionPolicy(nn.Module):
             n = diffusion.n_noise(num_steps, cfg.num_train_timesteps)
             noise = torch.randn(cond.shape[0], n, cfg.horizon, cfg.action_dim, device=cond.device)
         ac = self.alphas_cumprod.double().cpu().numpy()
-        x = diffusion.sample(lambda x, t: self.unet(x, t, cond), noise, num_steps, ac, cfg.clip_sample_range)
+        scale = cfg.sample_eps_scale
+        eps = (lambda x, t: self.unet(x, t, cond)) if scale == 1.0 else (lambda x, t: scale * self.unet(x, t, cond))
+        x = diffusion.sample(eps, noise, num_steps, ac, cfg.clip_sample_range)
         return x if normalized else self.action_normalizer.unnormalize("action", x)
 
 

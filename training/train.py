@@ -27,7 +27,7 @@ import torch.distributed as dist
 from tqdm import tqdm
 
 from training import data as data_lib
-from training.config import ALGOS, PRESETS, PolicyConfig, TrainConfig
+from training.config import ALGOS, LOWDIM_ENCODERS, PRESETS, PolicyConfig, TrainConfig
 from training.model import EMA, DiffusionPolicy
 
 METRIC_FIELDS = ["epoch", "step", "lr", "loss", "loss_dp", "loss_cont", "loss_kl", "loss_lh", "val_action_mse", "seconds"]
@@ -121,9 +121,11 @@ def parse_args(argv=None):
                            nargs=2 if f.name == "betas" else None, default=None)
     for name in ("horizon", "n_obs_steps", "n_action_steps", "num_inference_steps", "lowdim_hidden"):
         p.add_argument("--" + name.replace("_", "-"), type=int, default=None)
-    for name in ("gamma", "tau", "lambda_cont", "lambda_kl", "lambda_lh"):
+    for name in ("gamma", "tau", "lambda_cont", "lambda_kl", "lambda_lh", "obs_min_range"):
         p.add_argument("--" + name.replace("_", "-"), type=float, default=None)
     p.add_argument("--down-dims", type=int, nargs="+", default=None)
+    p.add_argument("--lowdim-encoder", choices=LOWDIM_ENCODERS, default=None,
+                   help="low-dim keys through an MLP (default) or as they are (identity)")
     p.add_argument("--crop", type=int, nargs=2, default=None, help="image crop H W (default 84 84)")
     p.add_argument("--val-steps", type=int, default=10, help="denoising steps for validation sampling (DDIM)")
     p.add_argument("--task", default=None, help="task name recorded in the bundle's training summary")
@@ -152,7 +154,7 @@ def recipe_flags(name_or_path: str) -> dict:
 def build_configs(args, obs_spec: dict, action_dim: int) -> tuple[PolicyConfig, TrainConfig]:
     overrides = {k: getattr(args, k) for k in ("horizon", "n_obs_steps", "n_action_steps", "num_inference_steps",
                                                "lowdim_hidden", "gamma", "tau", "lambda_cont", "lambda_kl",
-                                               "lambda_lh", "down_dims") if getattr(args, k) is not None}
+                                               "lambda_lh", "down_dims", "lowdim_encoder", "obs_min_range") if getattr(args, k) is not None}
     if args.crop is not None:
         overrides["crop_shape"] = tuple(args.crop)
     pcfg = PolicyConfig(obs_spec=obs_spec, action_dim=action_dim, algo=args.algo, preset=args.preset, **overrides)
@@ -198,7 +200,7 @@ def main(argv=None) -> int:
 
     torch.manual_seed(tcfg.seed)
     policy = DiffusionPolicy(pcfg).to(device)
-    policy.set_normalizer(data_lib.normalizer_stats(data, pcfg.obs_spec))
+    policy.set_normalizer(data_lib.normalizer_stats(data, pcfg.obs_spec, pcfg.obs_min_range))
     ema = EMA(policy, tcfg.ema_power, tcfg.ema_max_decay)
     model = torch.nn.parallel.DistributedDataParallel(policy) if world > 1 else policy
     opt = torch.optim.AdamW(policy.parameters(), lr=tcfg.lr, betas=tcfg.betas, weight_decay=tcfg.weight_decay)
