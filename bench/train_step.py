@@ -1,6 +1,12 @@
-"""Median training-step time of DP-AG over DP, measured side by side (interleaved) in one run.
+"""Training-step time, measured side by side (interleaved) in one run.
 
-    python bench/train_step.py [--steps 20] [--threads N]
+    python bench/train_step.py [--steps 20] [--threads N] [--only NAME] [--data X.zarr]
+
+1. DP-AG over DP (below).
+2. ``--data X.zarr``: a whole DP step on real windows of a dataset (sample the batch, forward, backward, optimiser,
+   EMA), before and after the throughput work: per-sample collation + a per-parameter EMA loop + foreach AdamW
+   (before) against batched window indexing + a foreach EMA + fused AdamW (after), and the recipes' batch sizes
+   and U-Net widths in ms/step and samples/s.
 
 Two configurations: the low-dim default (candy_push-like keys, batch 256, U-Net (64, 128, 256)) and an image
 configuration (one 96x96 camera cropped to 84x84 + agent_pos, ResNet-18-GN encoder, batch 64). The paper
@@ -12,10 +18,11 @@ import argparse
 import statistics
 import time
 
+import numpy as np
 import torch
 
 from training.config import PolicyConfig
-from training.model import DiffusionPolicy
+from training.model import EMA, DiffusionPolicy
 
 CONFIGS = {
     "low-dim (batch 256)": (
@@ -35,12 +42,75 @@ def make_batch(spec: dict, batch: int, cfg: PolicyConfig) -> dict:
     return {"obs": obs, "action": torch.randn(batch, cfg.horizon, 2)}
 
 
+def collate_per_sample(dataset, idx) -> dict:
+    """The collation training used before batched indexing: one __getitem__ per window, then stack."""
+    items = [dataset[int(i)] for i in idx]
+    return {"obs": {k: torch.stack([it["obs"][k] for it in items]) for k in items[0]["obs"]},
+            "action": torch.stack([it["action"] for it in items])}
+
+
+class LoopEMA(EMA):
+    """The EMA update training used before the foreach version: one mul_/add_ per parameter."""
+
+    @torch.no_grad()
+    def update(self, model) -> None:
+        d = self.decay()
+        for ema_p, p in zip(self.model.parameters(), model.parameters()):
+            ema_p.mul_(d).add_(p.detach(), alpha=1 - d)
+        for ema_b, b in zip(self.model.buffers(), model.buffers()):
+            ema_b.copy_(b)
+        self.step += 1
+
+
+def dataset_steps(path: str, steps: int, warmup: int) -> None:
+    from training import data as data_lib
+
+    data, ends = data_lib.read_replay_buffer(path)
+    spec = data_lib.infer_obs_spec(data)
+    ds = data_lib.SequenceDataset(data, ends, np.arange(len(ends)), list(spec), 16, 2, 8)
+    variants = {  # name -> (down_dims, batch, before?)
+        "before: (64,128,256) b256": ((64, 128, 256), 256, True),
+        "after:  (64,128,256) b256": ((64, 128, 256), 256, False),
+        "after:  (32,64,128) b256": ((32, 64, 128), 256, False),
+        "after:  (32,64,128) b64": ((32, 64, 128), 64, False),
+    }
+    runs = {}
+    for name, (dims, batch, before) in variants.items():
+        torch.manual_seed(0)
+        pol = DiffusionPolicy(PolicyConfig(obs_spec=spec, action_dim=int(data["action"].shape[-1]), algo="dp",
+                                           down_dims=dims)).train()
+        pol.set_normalizer(data_lib.normalizer_stats(data, spec))
+        opt = torch.optim.AdamW(pol.parameters(), lr=1e-4, **({} if before else {"fused": True}))
+        runs[name] = (pol, opt, (LoopEMA if before else EMA)(pol), batch, before, [])
+    rng = np.random.default_rng(0)
+    for i in range(warmup + steps):
+        for name, (pol, opt, ema, batch, before, times) in runs.items():
+            idx = rng.integers(0, len(ds), batch)
+            t0 = time.perf_counter()
+            b = collate_per_sample(ds, idx) if before else ds.batch(idx)
+            loss, _ = pol(b)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            ema.update(pol)
+            if i >= warmup:
+                times.append(time.perf_counter() - t0)
+    base = statistics.median(runs["before: (64,128,256) b256"][5])
+    print(f"\nwhole DP step on {path} ({len(ds)} windows)")
+    print(f"{'variant':<28} {'ms/step':>9} {'samples/s':>10} {'vs before':>10}")
+    for name, (_, _, _, batch, _, times) in runs.items():
+        m = statistics.median(times)
+        print(f"{name:<28} {m * 1e3:>9.1f} {batch / m:>10.0f} {base / m:>9.2f}x")
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--steps", type=int, default=20, help="timed steps per algorithm and configuration")
     p.add_argument("--warmup", type=int, default=3)
     p.add_argument("--threads", type=int, default=torch.get_num_threads())
-    p.add_argument("--only", choices=list(CONFIGS), default=None)
+    p.add_argument("--only", choices=list(CONFIGS) + ["none"], default=None,
+                   help="one DP-AG/DP configuration ('none': skip them)")
+    p.add_argument("--data", default=None, help="a zarr dataset: also time whole DP steps before/after")
     a = p.parse_args()
     torch.set_num_threads(a.threads)
     print(f"torch {torch.__version__}, {a.threads} threads, {a.steps} timed steps each (interleaved DP / DP-AG)")
@@ -67,9 +137,12 @@ def main() -> None:
                     times[algo].append(time.perf_counter() - t0)
         dp, ag = statistics.median(times["dp"]), statistics.median(times["dpag"])
         rows.append((name, dp * 1e3, ag * 1e3, ag / dp))
-    print(f"\n{'configuration':<24} {'DP ms/step':>11} {'DP-AG ms/step':>14} {'DP-AG / DP':>11}")
-    for name, dp, ag, r in rows:
-        print(f"{name:<24} {dp:>11.1f} {ag:>14.1f} {r:>10.2f}x")
+    if rows:
+        print(f"\n{'configuration':<24} {'DP ms/step':>11} {'DP-AG ms/step':>14} {'DP-AG / DP':>11}")
+        for name, dp, ag, r in rows:
+            print(f"{name:<24} {dp:>11.1f} {ag:>14.1f} {r:>10.2f}x")
+    if a.data:
+        dataset_steps(a.data, a.steps, a.warmup)
 
 
 if __name__ == "__main__":

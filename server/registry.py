@@ -97,15 +97,16 @@ class Registry:
                 return None
             return entry.batcher.submit(job)
 
-    def _scan(self) -> tuple[dict[str, ModelEntry], set[str], list[str]]:
+    def _scan(self) -> tuple[dict[str, ModelEntry], set[str], list[str], set[tuple[str, str]]]:
         s = self.settings
         root = Path(s.models_dir)
         entries: dict[str, ModelEntry] = {}
         names: set[str] = set()
         errors: list[str] = []
+        failed: set[tuple[str, str]] = set()
         if not root.is_dir():
             errors.append(f"models directory {root} does not exist")
-            return entries, names, errors
+            return entries, names, errors, failed
         for name_dir in sorted(p for p in root.iterdir() if p.is_dir()):
             versions = sorted((p for p in name_dir.iterdir() if p.is_dir() and (p / MODEL_JSON).exists()),
                               key=lambda p: _version_key(p.name), reverse=True)
@@ -121,23 +122,37 @@ class Registry:
                     policy = OrtPolicy(bundle, intra_op_threads=s.ort_intra_threads, inter_op_threads=s.ort_inter_threads)
                 except BundleError as e:
                     errors.append(str(e))
+                    failed.add((name_dir.name, vdir.name))
                     log.error("not serving %s: %s", vdir, e)
                     continue
                 batcher = Batcher(bundle.name, policy, self.metrics, max_batch_size=s.max_batch_size,
                                   max_queue_delay_s=s.max_queue_delay_ms / 1000.0, capacity=s.queue_capacity)
                 entries[bundle.name] = ModelEntry(bundle, policy, batcher)
                 break
-        return entries, names, errors
+        return entries, names, errors, failed
 
     def load(self) -> dict:
-        """(Re)scan the models directory and swap the new set in atomically; returns a summary."""
-        entries, names, errors = self._scan()
+        """(Re)scan the models directory and swap the new set in atomically; returns a summary.
+
+        A served version that now fails verification keeps serving from memory (it was verified when it was
+        loaded), as Triton keeps a loaded version when its replacement fails; the reply and /readyz say so."""
+        entries, names, errors, failed = self._scan()
         with self._lock:
             old = self._entries
+            for name, e in old.items():
+                new = entries.get(name)
+                if (name, e.bundle.version) in failed and (
+                        new is None or _version_key(new.bundle.version) < _version_key(e.bundle.version)):
+                    if new is not None:
+                        new.batcher.close(0.0)
+                    entries[name] = e
+                    errors.append(f"kept serving {name}/{e.bundle.version} as loaded before: its files on disk "
+                                  "now fail verification (see above)")
             self._entries, self._names_found, self.errors = entries, names, errors
             self.loaded = True
-            for e in old.values():
-                e.batcher.close(RETIRE_DRAIN_S)
+            for name, e in old.items():
+                if entries.get(name) is not e:
+                    e.batcher.close(RETIRE_DRAIN_S)
         self.metrics.models_loaded.set(len(entries))
         for fn in self.listeners:
             fn(entries)

@@ -120,6 +120,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--episodes", type=int, default=3, help="episodes per transport")
     p.add_argument("--task", default=None, help="default: the task the served model was trained on")
     p.add_argument("--models-dir", type=Path, default=Path(os.environ.get("DPAG_MODELS_DIR", DEFAULT_MODELS)))
+    p.add_argument("--seed", type=int, default=1000,
+                   help="first episode seed (the embedded model's demonstrations used seeds below 1000)")
     a = p.parse_args(argv)
     with tempfile.TemporaryDirectory(prefix="dpag-demo-") as tmp:
         print(f"starting uvicorn server.app:app on {a.models_dir} (HTTP + Zenoh on 127.0.0.1) ...", flush=True)
@@ -134,12 +136,18 @@ def main(argv: list[str] | None = None) -> int:
             task = a.task or models[0].get("training", {}).get("task")
             print(f"server ready at {server.url}, Zenoh at {server.zenoh_endpoint}; serving "
                   f"{', '.join(m['name'] + '/' + m['version'] for m in models)}; task {task}\n", flush=True)
-            rc = 0
+            rc, wins = 0, {}
             for transport in ("http", "zenoh"):
-                print(f"=== {transport.upper()}: {a.episodes} closed-loop UR5 episodes ===", flush=True)
+                print(f"=== {transport.upper()}: {a.episodes} closed-loop UR5 episodes (held-out seeds "
+                      f"{a.seed}..{a.seed + a.episodes - 1}) ===", flush=True)
+                out = Path(tmp) / f"{transport}.json"
                 rc |= run_cli.main(["--server", server.url, "--transport", transport, "--task", task,
-                                    "--episodes", str(a.episodes), "--zenoh-connect", server.zenoh_endpoint])
+                                    "--episodes", str(a.episodes), "--seed", str(a.seed),
+                                    "--zenoh-connect", server.zenoh_endpoint, "--json", str(out)])
+                if out.exists():
+                    wins[transport] = sum(bool(e["success"]) for e in json.loads(out.read_text())["episodes"])
                 print(flush=True)
+            print("success: " + ", ".join(f"{t.upper()} {w}/{a.episodes}" for t, w in wins.items()), flush=True)
             return rc
         finally:
             server.stop()

@@ -133,3 +133,21 @@ def test_policy_client_raises_instead_of_returning_nan(srv, bundle, monkeypatch)
         with pytest.raises(Exception) as e:
             pc.predict(obs_for(bundle))
     assert getattr(e.value, "status", None) == 422 and e.value.code == "non_finite_actions"
+
+
+def test_reload_that_finds_the_served_bundle_corrupted_keeps_serving_it(models_dir, bundle):
+    obs = obs_for(bundle)
+    with ServerThread(settings(models_dir)) as s, httpx.Client(base_url=s.url, timeout=30) as c:
+        before = wire.unpackb(c.post("/v1/predict", content=wire.packb({"obs": obs, "seed": 3}), headers=MP).content)
+        onnx = bundle.path / "noise_pred.onnx"
+        data = bytearray(onnx.read_bytes())
+        data[len(data) // 2] ^= 0xFF
+        onnx.write_bytes(bytes(data))                                     # corrupted on disk while served
+        reply = c.post("/v1/admin/reload").json()
+        assert [m["version"] for m in reply["models"]] == [bundle.version]
+        assert any("sha256" in e for e in reply["errors"]) and any("kept serving" in e for e in reply["errors"])
+        after = c.post("/v1/predict", content=wire.packb({"obs": obs, "seed": 3}), headers=MP)
+        assert after.status_code == 200
+        np.testing.assert_array_equal(wire.unpackb(after.content)["actions"], before["actions"])
+        ready = c.get("/readyz")
+        assert ready.status_code == 200 and any("kept serving" in e for e in ready.json()["errors"])

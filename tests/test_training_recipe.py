@@ -88,3 +88,17 @@ def test_device_defaults_to_cuda_when_available(monkeypatch):
     assert train_cli.parse_args(args).device == "cuda"
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
     assert train_cli.parse_args(args).device == "cpu"
+
+
+def test_reader_refuses_an_object_array_before_decoding_it(tmp_path):
+    import numcodecs
+    import zarr
+
+    from training import data as data_lib
+
+    root = zarr.open(str(tmp_path / "pickled.zarr"), mode="w")
+    root["data/action"] = np.zeros((3, 2), np.float32)
+    root.create_dataset("data/agent_pos", shape=(3,), dtype=object, object_codec=numcodecs.Pickle())
+    root["meta/episode_ends"] = np.array([3], np.int64)
+    with pytest.raises(ValueError, match=r"data/agent_pos has dtype object.*only numeric"):
+        data_lib.read_replay_buffer(str(tmp_path / "pickled.zarr"))

@@ -24,6 +24,12 @@ def read_replay_buffer(path: str, keys: list[str] | None = None) -> tuple[dict[s
     missing = [k for k in names if k not in root["data"]]
     if missing:
         raise ValueError(f"{path}: data/ has no {missing}; it has {sorted(root['data'].keys())}")
+    for k in names:
+        arr = root["data"][k]
+        if arr.dtype.kind not in "biuf" or any(type(f).__name__ in ("Pickle", "JSON", "MsgPack")
+                                                for f in (arr.filters or [])):
+            raise ValueError(f"{path}: data/{k} has dtype {arr.dtype} (filters {arr.filters}); only numeric "
+                             "arrays are read (object arrays would be decoded by pickle or similar)")
     data = {k: np.asarray(root["data"][k][:]) for k in names}
     total = int(ends[-1]) if len(ends) else 0
     for k, v in data.items():

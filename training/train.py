@@ -203,7 +203,8 @@ def main(argv=None) -> int:
     policy.set_normalizer(data_lib.normalizer_stats(data, pcfg.obs_spec, pcfg.obs_min_range))
     ema = EMA(policy, tcfg.ema_power, tcfg.ema_max_decay)
     model = torch.nn.parallel.DistributedDataParallel(policy) if world > 1 else policy
-    opt = torch.optim.AdamW(policy.parameters(), lr=tcfg.lr, betas=tcfg.betas, weight_decay=tcfg.weight_decay)
+    opt = torch.optim.AdamW(policy.parameters(), lr=tcfg.lr, betas=tcfg.betas, weight_decay=tcfg.weight_decay,
+                            fused=True)
     per_rank = len(train_set) // world
     steps_per_epoch = max(1, math.ceil(per_rank / tcfg.batch_size))
     sched = torch.optim.lr_scheduler.LambdaLR(
