@@ -329,7 +329,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             entry, job, fut = service.submit(registry, name, obj, "http", deadline)
             rid = job.request_id
             res = await service.wait(fut)
-            resp = _encode(service.response(entry, job, res, t0), fmt, headers={"X-Request-ID": header_safe(rid)})
+            resp = _encode(service.response(entry, job.request_id, job.obs_timestamp, res, t0), fmt, headers={"X-Request-ID": header_safe(rid)})
             status = 200
         except ApiError as e:
             resp, status = _error(e, fmt, rid), e.status

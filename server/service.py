@@ -157,16 +157,18 @@ def submit(registry: Registry, name: str | None, obj: Any, transport: str, deadl
     raise ApiError(503, "not_ready", "the model set is being reloaded; try again", retry_after_s=1)
 
 
-def response(entry: ModelEntry, job: Job, res: Result, t_received: float) -> dict:
+def response(entry: ModelEntry, request_id: str, obs_timestamp: float | None, res: Result, t_received: float) -> dict:
+    """The predict response map. It takes the job's fields, not the job: a done-callback that held the job would
+    make a cycle (job -> future -> callback -> job) that keeps a retired model alive until a full GC."""
     out = {
         "actions": res.actions,
         "n_action_steps": entry.bundle.n_action_steps,
         "model": entry.bundle.name,
         "version": entry.bundle.version,
-        "request_id": job.request_id,
+        "request_id": request_id,
     }
-    if job.obs_timestamp is not None:
-        out["obs_timestamp"] = job.obs_timestamp
+    if obs_timestamp is not None:
+        out["obs_timestamp"] = obs_timestamp
     out["timing"] = {
         "queue_ms": res.queue_s * 1000.0,
         "inference_ms": res.inference_s * 1000.0,

@@ -147,24 +147,26 @@ class ZenohTransport:
             log.exception("zenoh query on %s failed", key)
             self._finish_err(query, ApiError(500, "internal", f"internal error: {type(e).__name__}"), name, rid, t0)
             return
+        rid, ts = job.request_id, job.obs_timestamp
+        del job  # the callback must not hold the job (see service.response)
 
         def done(f: Future) -> None:
             try:
                 res = f.result()
             except ApiError as e:
-                self._finish_err(query, e, name, job.request_id, t0)
+                self._finish_err(query, e, name, rid, t0)
                 return
             except BaseException as e:  # noqa: BLE001 - cancelled or inference crash
                 self._finish_err(query, ApiError(503, "cancelled", f"not computed: {type(e).__name__}"), name,
-                                 job.request_id, t0)
+                                 rid, t0)
                 return
             try:
-                query.reply(key, wire.packb(service.response(entry, job, res, t0)))
+                query.reply(key, wire.packb(service.response(entry, rid, ts, res, t0)))
             except Exception as e:  # noqa: BLE001 - the querier or the session went away
-                log.debug("zenoh reply for %s lost: %s", job.request_id, e)
+                log.debug("zenoh reply for %s lost: %s", rid, e)
             finally:
                 _drop(query)
-            self._record(name, 200, t0, job.request_id)
+            self._record(name, 200, t0, rid)
 
         fut.add_done_callback(done)
 
@@ -207,24 +209,26 @@ class ZenohTransport:
         with self._lock:
             prev = self._latest.get(robot)
             self._latest[robot] = fut
+        rid, ts = job.request_id, job.obs_timestamp
+        del job  # the callback must not hold the job (see service.response)
         if prev is not None and prev.cancel():
-            log.debug("robot %s: dropped a queued observation superseded by request %s", robot, job.request_id)
+            log.debug("robot %s: dropped a queued observation superseded by request %s", robot, rid)
 
         def done(f: Future) -> None:
             with self._lock:
                 if self._latest.get(robot) is f:
                     del self._latest[robot]
             if f.cancelled():
-                self._record(entry.name, "superseded", t0, job.request_id)
+                self._record(entry.name, "superseded", t0, rid)
                 return
             try:
                 res = f.result()
             except ApiError as e:
-                self._publish(out_key, e.body(job.request_id))
-                self._record(entry.name, e.status, t0, job.request_id, e.message)
+                self._publish(out_key, e.body(rid))
+                self._record(entry.name, e.status, t0, rid, e.message)
                 return
-            self._publish(out_key, service.response(entry, job, res, t0))
-            self._record(entry.name, 200, t0, job.request_id)
+            self._publish(out_key, service.response(entry, rid, ts, res, t0))
+            self._record(entry.name, 200, t0, rid)
 
         fut.add_done_callback(done)
 

@@ -151,3 +151,41 @@ def test_reload_that_finds_the_served_bundle_corrupted_keeps_serving_it(models_d
         np.testing.assert_array_equal(wire.unpackb(after.content)["actions"], before["actions"])
         ready = c.get("/readyz")
         assert ready.status_code == 200 and any("kept serving" in e for e in ready.json()["errors"])
+
+
+def test_a_model_retired_by_reload_is_freed_without_a_gc_pass_after_zenoh_traffic(models_dir, bundle, tmp_path):
+    """Reloads under Zenoh load once leaked 240-280 MB per 20: job -> future -> done-callback -> job kept every
+    retired model alive until a full garbage collection. With the cycle broken, reference counting frees it."""
+    import gc
+    import time
+    import weakref
+
+    import zenoh
+    from server_harness import zenoh_config
+    from sim_robot.demo import free_port
+
+    port = free_port()
+    cfg = zenoh_config(tmp_path / "s.json5", listen=[f"tcp/127.0.0.1:{port}"])
+    ccfg = zenoh_config(tmp_path / "c.json5", connect=[f"tcp/127.0.0.1:{port}"])
+    payload = wire.packb({"obs": obs_for(bundle), "seed": 1})
+    with ServerThread(settings(models_dir, zenoh=True, zenoh_config=str(cfg), zenoh_prefix="leak")) as s, \
+            zenoh.open(zenoh.Config.from_file(str(ccfg))) as z:
+        time.sleep(0.5)
+        gc.disable()
+        try:
+            old = s.registry.entries[bundle.name]
+            gone = weakref.ref(old.policy)
+            for i in range(5):
+                replies = list(z.get(f"leak/models/{bundle.name}/predict", payload=payload, timeout=10))
+                assert len(replies) == 1 and replies[0].ok is not None
+            batcher = old.batcher
+            del old
+            assert httpx.post(s.url + "/v1/admin/reload", timeout=30).status_code == 200
+            batcher.join(10)
+            del batcher
+            deadline = time.monotonic() + 5
+            while gone() is not None and time.monotonic() < deadline:
+                time.sleep(0.05)
+            assert gone() is None, [type(r).__name__ for r in gc.get_referrers(gone())]
+        finally:
+            gc.enable()

@@ -160,6 +160,8 @@ def parse_args(argv=None):
     p.add_argument("--sample-eps-scale", type=float, default=None, help="sampler eps multiplier (default: the run's)")
     p.add_argument("--name", default=None, help="CSV/PNG stem (default: the task)")
     p.add_argument("--out", type=Path, default=Path("results/learning_curves"))
+    p.add_argument("--every", type=int, default=1, help="evaluate checkpoints whose epoch is a multiple of this "
+                   "(and the last epoch)")
     p.add_argument("--watch", action="store_true", help="keep evaluating new checkpoints until the run's last epoch")
     p.add_argument("--poll-s", type=float, default=30.0)
     return p.parse_args(argv)
@@ -177,7 +179,8 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory(prefix="curve-") as tmp:
         while True:
             done = {r["epoch"] for r in rows}
-            todo = [(e, p) for e, p in checkpoints(a.run_dir) if e not in done]
+            todo = [(e, p) for e, p in checkpoints(a.run_dir)
+                    if e not in done and (e % a.every == 0 or e == last_epoch)]
             for epoch, ckpt in tqdm(todo, desc=f"{a.task} checkpoints", unit="ckpt"):
                 prog = training_progress(a.run_dir)[epoch]
                 row = {"epoch": epoch, **prog,
