@@ -219,9 +219,19 @@ class Bundle:
 
     def public_info(self) -> dict:
         """What GET /v1/models/{name} shows: model.json without the file hashes, plus the request shapes."""
-        info = {k: v for k, v in self.meta.items() if k != "files"}
+        info = {k: v for k, v in self.meta.items() if k != "files"}  # keeps manifest_sha256: what is served
         info["request_shapes"] = {k: [self.n_obs_steps, *s["shape"]] for k, s in self.obs_spec.items()}
         return info
+
+
+MANIFEST_DIGEST = "manifest_sha256"
+
+
+def manifest_digest(meta: Mapping) -> str:
+    """sha256 of model.json's content (canonical JSON: sorted keys, no whitespace) without this digest itself, so
+    a changed field (a normaliser offset, a step count) is caught like a changed graph file."""
+    body = {k: v for k, v in meta.items() if k != MANIFEST_DIGEST}
+    return hashlib.sha256(json.dumps(body, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
 
 
 def read_bundle(bundle_dir: os.PathLike | str) -> Bundle:
@@ -240,6 +250,13 @@ def read_bundle(bundle_dir: os.PathLike | str) -> Bundle:
         validate_meta(meta)
     except BundleError as e:
         raise BundleError(f"{path}: {e}") from None
+    recorded = meta.get(MANIFEST_DIGEST)
+    if recorded is None:
+        raise BundleError(f"{path}: {MODEL_JSON} has no {MANIFEST_DIGEST} (written before manifests were hashed; "
+                          "re-export it)")
+    if recorded != manifest_digest(meta):
+        raise BundleError(f"{path}: {MODEL_JSON} was changed after it was written: {MANIFEST_DIGEST} says "
+                          f"{recorded}, its content hashes to {manifest_digest(meta)}")
     for fname, entry in meta["files"].items():
         fp = path / fname
         if not fp.is_file():
@@ -283,6 +300,8 @@ def write_bundle(out_dir: os.PathLike | str, meta: Mapping, files: Mapping[str, 
                 shutil.copyfile(src, dst)
         hashes[fname] = {"sha256": sha256_file(dst)}
     meta["files"] = hashes
+    meta.pop(MANIFEST_DIGEST, None)
+    meta[MANIFEST_DIGEST] = manifest_digest(meta)
     tmp = out / (MODEL_JSON + ".tmp")
     tmp.write_text(json.dumps(meta, indent=2, sort_keys=False) + "\n", encoding="utf-8")
     os.replace(tmp, out / MODEL_JSON)

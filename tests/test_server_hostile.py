@@ -189,3 +189,19 @@ def test_a_model_retired_by_reload_is_freed_without_a_gc_pass_after_zenoh_traffi
             assert gone() is None, [type(r).__name__ for r in gc.get_referrers(gone())]
         finally:
             gc.enable()
+
+
+def test_an_edited_manifest_is_refused_and_its_digest_is_served(models_dir, bundle):
+    import json as _json
+
+    from server.bundle import BundleError, manifest_digest
+
+    with ServerThread(settings(models_dir)) as s:
+        info = httpx.get(f"{s.url}/v1/models/{bundle.name}", timeout=30).json()
+    assert info["manifest_sha256"] == manifest_digest(bundle.meta) == bundle.meta["manifest_sha256"]
+    mj = bundle.path / "model.json"
+    meta = _json.loads(mj.read_text())
+    meta["normalizer"]["action"]["offset"][0] += 1.0                  # served silently before
+    mj.write_text(_json.dumps(meta, indent=2))
+    with pytest.raises(BundleError, match="changed after it was written"):
+        read_bundle(bundle.path)

@@ -181,7 +181,7 @@ def main(argv=None) -> int:
             done = {r["epoch"] for r in rows}
             todo = [(e, p) for e, p in checkpoints(a.run_dir)
                     if e not in done and (e % a.every == 0 or e == last_epoch)]
-            for epoch, ckpt in tqdm(todo, desc=f"{a.task} checkpoints", unit="ckpt"):
+            for epoch, ckpt in tqdm(todo, desc=f"{a.task} checkpoints", unit="ckpt", disable=not todo):
                 prog = training_progress(a.run_dir)[epoch]
                 row = {"epoch": epoch, **prog,
                        **evaluate_checkpoint(a.run_dir, ckpt, a.task, a.episodes, a.seed, a.num_inference_steps,
