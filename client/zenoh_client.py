@@ -96,6 +96,7 @@ class ZenohPolicyClient:
         self._publisher = None
         self._subscriber = None
         self._replies: dict[str, Any] = {}
+        self.unanswered = 0  # streaming: observations that got no actions in time (dropped or superseded)
         self._waiting: set[str] = set()
         self._cv = threading.Condition()
         try:
@@ -106,7 +107,11 @@ class ZenohPolicyClient:
                 self.key = f"{self.prefix}/robots/{robot_id}/obs"
                 self.actions_key = f"{self.prefix}/robots/{robot_id}/actions"
                 self._subscriber = self._session.declare_subscriber(self.actions_key, self._on_actions)
-                self._publisher = self._session.declare_publisher(self.key)
+                # observations are latest-wins: under congestion an old one is dropped rather than queued
+                # behind a newer one (a robot wants its newest state computed); each drop shows up as an
+                # unanswered request (``unanswered``). express: sent at once, not batched.
+                self._publisher = self._session.declare_publisher(
+                    self.key, congestion_control=self._zenoh.CongestionControl.DROP, express=True)
         except Exception:
             self.close()
             raise
@@ -214,6 +219,7 @@ class ZenohPolicyClient:
                 while request_id not in self._replies:
                     left = deadline - time.monotonic()
                     if left <= 0:
+                        self.unanswered += 1
                         raise PolicyTimeout(f"no actions on {self.actions_key} for request {request_id} within "
                                             f"{self.timeout_s:.3f} s; not resent", code="client_timeout")
                     self._cv.wait(left)

@@ -42,7 +42,15 @@ def make_config(settings: Settings):
     cfg.insert_json5("mode", json.dumps("peer"))
     cfg.insert_json5("listen/endpoints", json.dumps([DEFAULT_LISTEN]))
     cfg.insert_json5("scouting/multicast/enabled", "false")
+    # the link refuses to reassemble a message above this, so a huge query never reaches Python (the body
+    # limit below it still answers 413 for a moderately oversized one)
+    cfg.insert_json5("transport/link/rx/max_message_size", str(zenoh_message_cap(settings)))
     return cfg
+
+
+def zenoh_message_cap(settings: Settings) -> int:
+    """Transport-level cap on one Zenoh message: twice the body limit."""
+    return 2 * settings.max_body_bytes
 
 
 class ZenohTransport:
@@ -233,11 +241,14 @@ class ZenohTransport:
         fut.add_done_callback(done)
 
     def _publish(self, key: str, msg: dict) -> None:
+        import zenoh
+
         s = self.session
         if s is None:
             return
         try:
-            s.put(key, wire.packb(msg))
+            # actions are reliable: block rather than drop under congestion (a robot waits for them)
+            s.put(key, wire.packb(msg), congestion_control=zenoh.CongestionControl.BLOCK, express=True)
         except Exception as e:  # noqa: BLE001 - session closing
             log.debug("zenoh publish on %s lost: %s", key, e)
 

@@ -205,3 +205,11 @@ def test_an_edited_manifest_is_refused_and_its_digest_is_served(models_dir, bund
     mj.write_text(_json.dumps(meta, indent=2))
     with pytest.raises(BundleError, match="changed after it was written"):
         read_bundle(bundle.path)
+
+
+def test_built_in_zenoh_config_caps_the_message_size_at_the_transport(models_dir):
+    from server.zenoh_transport import make_config, zenoh_message_cap
+
+    s = settings(models_dir, zenoh=True, max_body_bytes=1 << 20)
+    cap = int(make_config(s).get_json("transport/link/rx/max_message_size"))
+    assert cap == zenoh_message_cap(s) == 2 << 20
