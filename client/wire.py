@@ -38,6 +38,9 @@ _ALLOWED = frozenset(np.dtype(n) for n in ALLOWED_DTYPES)
 DEFAULT_MAX_BYTES = 8 * 1024 * 1024
 DEFAULT_MAX_ARRAYS = 64
 DEFAULT_MAX_ARRAY_BYTES = 8 * 1024 * 1024
+#: entries of any one map: a request has a handful of fields and at most DEFAULT_MAX_ARRAYS observation keys;
+#: msgpack refuses a longer map as it reads its header, before building it
+MAX_MAP_LEN = 1024
 _MAX_NDIM = 32
 
 _ND_KEYS = {"__ndarray__", "data", "dtype", "shape"}
@@ -224,6 +227,7 @@ def unpackb(
             object_hook=dec.object_hook,
             list_hook=dec.list_hook,
             ext_hook=_refuse_ext,
+            max_map_len=MAX_MAP_LEN,
         )
     except WireError:
         raise

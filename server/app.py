@@ -199,9 +199,15 @@ def _decode(body: bytes, fmt: str, s: Settings) -> Any:
         except wire.WireError as e:
             raise ApiError(400, "bad_request", f"undecodable msgpack body: {e}") from None
     try:
-        return json.loads(body)
+        return json.loads(body, object_pairs_hook=_bounded_object)
     except (ValueError, RecursionError) as e:
         raise ApiError(400, "bad_request", f"undecodable JSON body: {str(e)[:200]}") from None
+
+
+def _bounded_object(pairs: list) -> dict:
+    if len(pairs) > wire.MAX_MAP_LEN:
+        raise ValueError(f"a JSON object has {len(pairs)} keys, over the limit of {wire.MAX_MAP_LEN}")
+    return dict(pairs)
 
 
 def _setup_logging(level: str) -> None:
@@ -323,7 +329,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                                    f"header X-DPAG-Timeout-Ms {h[:40]!r} must be a finite number of ms >= 0")
                 budget = min(budget, asked)
             deadline = time.monotonic() + budget / 1000.0
-            obj = _decode(await _read_body(request, s.max_body_bytes), fmt, s)
+            body = await _read_body(request, s.max_body_bytes)
+            # msgpack decodes at memory speed with its limits checked as it reads; JSON parsing of a large
+            # body is slow Python work, so it runs off the event loop (health checks stay prompt)
+            obj = _decode(body, fmt, s) if fmt == "msgpack" else await asyncio.to_thread(_decode, body, fmt, s)
             if isinstance(obj, dict) and isinstance(obj.get("request_id"), str):
                 rid = obj["request_id"]
             entry, job, fut = service.submit(registry, name, obj, "http", deadline)

@@ -27,6 +27,14 @@ MAX_REQUEST_ID = 128
 MAX_NORMALIZED_OBS = 1e6  # normalised units: the training data spans [-1, 1]
 
 
+MAX_LISTED = 16  # names an error message lists before "... and N more" (error bodies stay a few KB)
+
+
+def _few(names: list[str]) -> list[str]:
+    names = [n[:64] for n in names]
+    return names if len(names) <= MAX_LISTED else names[:MAX_LISTED] + [f"... and {len(names) - MAX_LISTED} more"]
+
+
 def _describe(v: Any) -> str:
     if isinstance(v, np.ndarray):
         return f"array of dtype {v.dtype} and shape {list(v.shape)}"
@@ -91,7 +99,7 @@ def build_job(obj: Any, entry: ModelEntry, transport: str, deadline: float, *, e
     b = entry.bundle
     if not isinstance(obj, dict):
         raise invalid(f"the request must be a map with an 'obs' field, got {_describe(obj)}")
-    unknown = sorted(str(k) for k in obj if k not in REQUEST_FIELDS and k not in extra_fields)
+    unknown = _few(sorted(str(k) for k in obj if k not in REQUEST_FIELDS and k not in extra_fields))
     if unknown:
         raise invalid(f"unknown request field(s) {unknown}; allowed: {list(REQUEST_FIELDS)}", fields=unknown)
     rid = obj.get("request_id")
@@ -106,8 +114,8 @@ def build_job(obj: Any, entry: ModelEntry, transport: str, deadline: float, *, e
         raise invalid(f"field 'obs' must be a map of observation key -> array, got "
                       f"{'nothing' if obs is None else _describe(obs)}", expected=sorted(b.obs_spec))
     spec = b.obs_spec
-    missing = sorted(k for k in spec if k not in obs)
-    extra = sorted(str(k) for k in obs if k not in spec)
+    missing = _few(sorted(k for k in spec if k not in obs))
+    extra = _few(sorted(str(k) for k in obs if k not in spec))
     if missing or extra:
         parts = ([f"missing key(s) {missing}"] if missing else []) + ([f"unexpected key(s) {extra}"] if extra else [])
         raise invalid(f"obs: {' and '.join(parts)}; model {b.name!r} expects {sorted(spec)}",

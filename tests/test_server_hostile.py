@@ -213,3 +213,22 @@ def test_built_in_zenoh_config_caps_the_message_size_at_the_transport(models_dir
     s = settings(models_dir, zenoh=True, max_body_bytes=1 << 20)
     cap = int(make_config(s).get_json("transport/link/rx/max_message_size"))
     assert cap == zenoh_message_cap(s) == 2 << 20
+
+
+@pytest.mark.parametrize("fmt", ["msgpack", "json"])
+def test_a_map_with_a_million_keys_is_refused_at_decode_with_a_small_error(srv, bundle, fmt):
+    import json as _json
+
+    import msgpack
+
+    big = {f"k{i}": 0 for i in range(200_000)}
+    with httpx.Client(base_url=srv.url, timeout=60) as c:
+        if fmt == "msgpack":
+            r = c.post("/v1/predict", content=msgpack.packb({"obs": big}), headers=MP)
+        else:
+            r = c.post("/v1/predict", content=_json.dumps({"obs": big}).encode(),
+                       headers={"content-type": "application/json"})
+        assert r.status_code == 400 and len(r.content) < 4096, (r.status_code, len(r.content))
+        many = {f"k{i}": 0 for i in range(500)}                            # under the map limit: a 422, capped
+        r = c.post("/v1/predict", content=msgpack.packb({"obs": many}), headers=MP)
+        assert r.status_code == 422 and len(r.content) < 4096 and "more" in wire.unpackb(r.content)["error"]["message"]
