@@ -2,7 +2,7 @@
 
     python bench/serve_latency.py [BUNDLE_DIR] [--n 200] [--seconds 2] [--steps N]
 
-BUNDLE_DIR defaults to server/default_models/candy_push/1.  In one run:
+BUNDLE_DIR defaults to the embedded default bundle (server/default_models/<name>/<version>).  In one run:
 * latency p50/p99 at batch 1: bare onnxruntime in-process (OrtPolicy.predict with per-seed noise), over HTTP
   (msgpack, kept-alive connection) and over Zenoh (a querier on tcp/127.0.0.1) against a real
   `uvicorn server.app:app` subprocess, and the overhead each transport adds over bare onnxruntime;
@@ -182,7 +182,8 @@ def throughput(port, path, bundle, steps, clients, seconds):
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("bundle", nargs="?", default=str(REPO / "server" / "default_models" / "candy_push" / "1"))
+    embedded = sorted(p.parent for p in (REPO / "server" / "default_models").glob("*/*/model.json"))
+    ap.add_argument("bundle", nargs="?", default=str(embedded[0]) if embedded else None)
     ap.add_argument("--n", type=int, default=200, help="latency samples per path (bounded also by --seconds)")
     ap.add_argument("--seconds", type=float, default=2.0, help="time bound of each latency path / throughput cell")
     ap.add_argument("--steps", type=int, default=None, help="num_inference_steps (default: the bundle's default)")
