@@ -10,7 +10,11 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["executed_rows"]
+__all__ = ["DEFAULT_ZENOH_ENDPOINT", "DEFAULT_ZENOH_PREFIX", "executed_rows"]
+
+#: Zenoh key-expression prefix of every key (DESIGN.md §6) and the server's built-in loopback endpoint
+DEFAULT_ZENOH_PREFIX = "dpag"
+DEFAULT_ZENOH_ENDPOINT = "tcp/127.0.0.1:7447"
 
 
 def executed_rows(actions: np.ndarray, n_obs_steps: int, n_action_steps: int) -> np.ndarray:

@@ -30,6 +30,7 @@ import numpy as np
 from . import wire
 from .errors import PolicyServerError, PolicyTimeout, PolicyUnavailable, error_from_body
 from .http_client import accept_response, build_request
+from .protocol import DEFAULT_ZENOH_PREFIX
 from .stats import LatencyStats, Timing
 
 _POLL_S = 0.01
@@ -70,7 +71,7 @@ class ZenohPolicyClient:
     timeout_s: deadline of one call (waiting for a server included).
     """
 
-    def __init__(self, model: str | None = None, *, prefix: str = "dpag", robot_id: str | None = None,
+    def __init__(self, model: str | None = None, *, prefix: str = DEFAULT_ZENOH_PREFIX, robot_id: str | None = None,
                  connect: list[str] | None = None, mode: str = "peer", multicast_scouting: bool = False,
                  config=None, session=None, timeout_s: float = 5.0, stats_window: int = 1000):
         if not timeout_s > 0:

@@ -12,6 +12,8 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Mapping
 
+from client.protocol import DEFAULT_ZENOH_PREFIX
+
 DEFAULT_MODELS_DIR = Path(__file__).resolve().parent / "default_models"
 
 
@@ -35,7 +37,7 @@ class Settings:
     ort_inter_threads: int = 1
     zenoh: bool = False
     zenoh_config: Path | None = None
-    zenoh_prefix: str = "dpag"
+    zenoh_prefix: str = DEFAULT_ZENOH_PREFIX
     server_id: str = field(default_factory=lambda: f"{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:6]}")
     log_level: str = "info"
 

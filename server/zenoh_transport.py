@@ -22,6 +22,7 @@ import time
 from concurrent.futures import Future
 
 from client import wire
+from client.protocol import DEFAULT_ZENOH_ENDPOINT
 from server import service
 from server.config import Settings
 from server.errors import ApiError
@@ -30,7 +31,7 @@ from server.registry import ModelEntry, Registry
 
 log = logging.getLogger("dpag.server")
 
-DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
+DEFAULT_LISTEN = DEFAULT_ZENOH_ENDPOINT
 
 
 def make_config(settings: Settings):

@@ -36,6 +36,7 @@ import numpy as np
 
 import sim_robot
 from client import ActionChunker, LatencyStats, PolicyClient, PolicyError, ZenohPolicyClient
+from client.protocol import DEFAULT_ZENOH_ENDPOINT, DEFAULT_ZENOH_PREFIX
 from sim_robot.render import write_video
 from sim_robot.rollout import Episode, run_episode
 
@@ -229,8 +230,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--num-inference-steps", type=int, default=None)
     p.add_argument("--timeout-s", type=float, default=5.0)
     p.add_argument("--zenoh-connect", action="append", default=None, metavar="ENDPOINT",
-                   help="Zenoh endpoint to connect to (repeatable; default tcp/127.0.0.1:7447)")
-    p.add_argument("--zenoh-prefix", default="dpag")
+                   help=f"Zenoh endpoint to connect to (repeatable; default {DEFAULT_ZENOH_ENDPOINT})")
+    p.add_argument("--zenoh-prefix", default=DEFAULT_ZENOH_PREFIX)
     p.add_argument("--json", default=None, metavar="OUT.json",
                    help="also write per-episode metrics, each episode's end-effector xy path, summary and latency")
     return p
@@ -290,7 +291,7 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     if args.transport == "zenoh":
         policy = ZenohPolicyClient(meta.name, prefix=args.zenoh_prefix, timeout_s=args.timeout_s,
-                                   connect=args.zenoh_connect or ["tcp/127.0.0.1:7447"])
+                                   connect=args.zenoh_connect or [DEFAULT_ZENOH_ENDPOINT])
     else:
         policy = http
     images = [k for k, s in meta.obs_spec.items() if s.get("image")]
