@@ -10,6 +10,7 @@ Importable with onnxruntime + numpy only (training.export uses :func:`write_bund
 from __future__ import annotations
 
 import datetime as _dt
+import functools
 import hashlib
 import json
 import math
@@ -216,6 +217,12 @@ class Bundle:
     @property
     def max_steps(self) -> int:
         return self.meta["inference"]["max_steps"]
+
+    @functools.cached_property
+    def obs_limits(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        """Low-dim key -> (scale, offset) of its normaliser as float64 arrays (parsed once, not per request)."""
+        return {k: (np.asarray(v["scale"], dtype=np.float64), np.asarray(v["offset"], dtype=np.float64))
+                for k, v in self.meta["normalizer"].get("obs", {}).items()}
 
     def public_info(self) -> dict:
         """What GET /v1/models/{name} shows: model.json without the file hashes, plus the request shapes."""

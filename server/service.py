@@ -85,9 +85,9 @@ def _to_array(key: str, value: Any, dtype: np.dtype, want: tuple[int, ...]) -> n
     return np.ascontiguousarray(arr)
 
 
-def _check_in_range(key: str, arr: np.ndarray, norm: dict) -> None:
+def _check_in_range(key: str, arr: np.ndarray, scale: np.ndarray, offset: np.ndarray) -> None:
     """Refuse a low-dim observation whose normalised value would overflow the network (NaN actions otherwise)."""
-    x = arr.reshape(arr.shape[0], -1).astype(np.float64) * np.asarray(norm["scale"]) + np.asarray(norm["offset"])
+    x = arr.reshape(arr.shape[0], -1).astype(np.float64) * scale + offset
     worst = float(np.abs(x).max()) if x.size else 0.0
     if worst > MAX_NORMALIZED_OBS:
         raise invalid(f"obs[{key!r}]: a value normalises to {worst:.3g}, beyond +-{MAX_NORMALIZED_OBS:g} (the "
@@ -121,8 +121,8 @@ def build_job(obj: Any, entry: ModelEntry, transport: str, deadline: float, *, e
         raise invalid(f"obs: {' and '.join(parts)}; model {b.name!r} expects {sorted(spec)}",
                       missing=missing, unexpected=extra, expected=sorted(spec))
     arrays = {k: _to_array(k, obs[k], np.dtype(s["dtype"]), (b.n_obs_steps, *s["shape"])) for k, s in spec.items()}
-    for k, norm in b.meta["normalizer"].get("obs", {}).items():
-        _check_in_range(k, arrays[k], norm)
+    for k, (scale, offset) in b.obs_limits.items():
+        _check_in_range(k, arrays[k], scale, offset)
     seed = obj.get("seed")
     if seed is None:
         seed = secrets.randbits(63)
