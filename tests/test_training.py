@@ -153,7 +153,8 @@ def test_dpag_with_gamma_zero_and_extra_losses_off_is_dp_exactly():
     torch.manual_seed(3)
     dp = DiffusionPolicy(tiny_cfg(algo="dp"))
     torch.manual_seed(3)
-    ag = DiffusionPolicy(tiny_cfg(algo="dpag", gamma=0.0, lambda_cont=0.0, lambda_kl=0.0, lambda_lh=0.0))
+    ag = DiffusionPolicy(tiny_cfg(algo="dpag", gamma=0.0, lambda_cont=0.0, lambda_kl=0.0, lambda_lh=0.0,
+                                  dp_reduction="mean"))
     batch = random_batch()
     torch.manual_seed(11)
     loss_dp, _ = dp(batch)
@@ -282,12 +283,9 @@ def test_ddp_two_processes_finish_with_identical_weights(tmp_path, reaching_zarr
     assert json.loads((tmp_path / "ddp" / "config.json").read_text())["world_size"] == 2
 
 
-@pytest.mark.parametrize("algo_args", [
-    ("--algo", "dp"),
-    # DP-AG's VJP-evolved latent trained by the likelihood term (Appendix H.2). With the contrastive and KL
-    # terms at their default weight 1, this budget is not enough: see the README's DP vs DP-AG section.
-    ("--algo", "dpag", "--lambda-cont", "0", "--lambda-kl", "0", "--lambda-lh", "1"),
-], ids=["dp", "dpag-likelihood"])
+# DP-AG's learning on a tiny set is tested in test_dpag_fidelity.py (loss falls, the observation still matters),
+# at a fifth of the cost of this 1,000-step run with the double backward.
+@pytest.mark.parametrize("algo_args", [("--algo", "dp")], ids=["dp"])
 def test_policy_overfits_a_tiny_dataset(tmp_path, algo_args):
     from conftest import write_reaching_zarr
     from training.train import main as train_main, validation_mse

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 PRESETS = ("paper", "reference")
 ALGOS = ("dp", "dpag")
 LOWDIM_ENCODERS = ("mlp", "identity")
+REDUCTIONS = ("sum", "mean")
 
 
 @dataclass
@@ -53,6 +54,14 @@ class PolicyConfig:
     # passes its noise/0.4-trained output, about 2.5 eps, to the scheduler: a lower-temperature sampler)
     sample_eps_scale: float = 1.0
 
+    # the network is trained to predict target_scale * eps (the released DP-AG code trains on noise / 0.4, i.e.
+    # 2.5; with sample_eps_scale 1 its sampler then sees about 2.5 eps, as the released sampler does)
+    target_scale: float = 1.0
+    # L_DP over one chunk: "sum" over horizon x action_dim (the paper's Eq. 3, ||eps_theta - eps||^2) or "mean"
+    # (Diffusion Policy's and the released code's F.mse_loss); None takes the preset's reading (paper: sum,
+    # reference: mean; DP alone: mean). Under Adam it only sets L_DP's weight against the DP-AG terms: H x A.
+    dp_reduction: str | None = None
+
     # --- DP-AG ---
     algo: str = "dpag"  # "dp" switches every DP-AG addition off
     preset: str = "paper"
@@ -62,6 +71,9 @@ class PolicyConfig:
     lambda_kl: float = 1.0  # weight of the KL term
     lambda_lh: float = 0.0  # weight of the likelihood loss ||eps_theta(a^k, z~, k) - eps||^2 (Appendix H.2)
     logvar_clamp: tuple[float, float] = (-10.0, 2.0)
+    # KL over the latent: "sum" over its dims (Eq. 16) or "mean" over elements (released code); None: the preset's
+    kl_reduction: str | None = None
+    kl_stop_prior_grad: bool = False  # ablation: the paper preset's prior mean N(h, I) as a stop-gradient
 
     def __post_init__(self):
         if self.algo not in ALGOS:
@@ -79,8 +91,17 @@ class PolicyConfig:
             )
         if self.horizon % (2 ** (len(self.down_dims) - 1)):
             raise ValueError(f"horizon={self.horizon} must be divisible by 2**(len(down_dims)-1)")
-        if not (self.sample_eps_scale > 0 and math.isfinite(self.sample_eps_scale)):
-            raise ValueError(f"sample_eps_scale must be a finite number > 0, got {self.sample_eps_scale}")
+        for name in ("sample_eps_scale", "target_scale"):
+            v = getattr(self, name)
+            if not (v > 0 and math.isfinite(v)):
+                raise ValueError(f"{name} must be a finite number > 0, got {v}")
+        if self.dp_reduction is None:
+            self.dp_reduction = "sum" if self.algo == "dpag" and self.preset == "paper" else "mean"
+        if self.kl_reduction is None:
+            self.kl_reduction = "sum" if self.preset == "paper" else "mean"
+        for name in ("dp_reduction", "kl_reduction"):
+            if getattr(self, name) not in REDUCTIONS:
+                raise ValueError(f"{name} must be one of {REDUCTIONS}, got {getattr(self, name)!r}")
         if not 1 <= self.num_inference_steps <= self.num_train_timesteps:
             raise ValueError(f"num_inference_steps must be in [1, {self.num_train_timesteps}]")
         self.down_dims = tuple(self.down_dims)

@@ -285,6 +285,16 @@ class ConditionalUnet1D(nn.Module):
 # the policy
 
 
+def chunk_mse(pred: torch.Tensor, target: torch.Tensor, reduction: str) -> torch.Tensor:
+    """Squared error of (B, H, A) chunks, mean over the batch: "sum" over each chunk (the paper's
+    ||eps_theta - eps||^2) or "mean" over its elements (Diffusion Policy's F.mse_loss); they differ by H x A."""
+    if reduction == "mean":
+        return F.mse_loss(pred, target)
+    if reduction == "sum":
+        return (pred - target).pow(2).flatten(1).sum(1).mean()
+    raise ValueError(f"reduction must be 'sum' or 'mean', got {reduction!r}")
+
+
 class DiffusionPolicy(nn.Module):
     def __init__(self, cfg: PolicyConfig):
         super().__init__()
@@ -320,7 +330,8 @@ class DiffusionPolicy(nn.Module):
         t = torch.randint(0, cfg.num_train_timesteps, (a0.shape[0],), device=a0.device)
         a_k = diffusion.add_noise(a0, noise, t, self.alphas_cumprod)
         eps_k = self.unet(a_k, t, h.flatten(1))
-        loss_dp = F.mse_loss(eps_k, noise)
+        target = cfg.target_scale * noise
+        loss_dp = chunk_mse(eps_k, target, cfg.dp_reduction)
         terms = {"loss_dp": loss_dp}
         if cfg.algo == "dp":
             return loss_dp, terms
@@ -333,11 +344,12 @@ class DiffusionPolicy(nn.Module):
             g = F.normalize(g.detach(), dim=-1)
         z_tilde = mu + cfg.gamma * torch.exp(0.5 * logvar) * g
         eps_tilde = self.unet(a_k, t, z_tilde.flatten(1))
+        terms["loss_lh"] = chunk_mse(eps_tilde, target, cfg.dp_reduction)  # before the reference's stop-gradient
         if ref:
             eps_tilde = eps_tilde.detach()
         terms["loss_cont"] = losses.info_nce(eps_k, eps_tilde, cfg.tau, exclude_positive=not ref)
-        terms["loss_kl"] = losses.kl_to_prior(mu, logvar, None if ref else h, reduce="mean" if ref else "sum")
-        terms["loss_lh"] = F.mse_loss(eps_tilde, noise)
+        prior = None if ref else (h.detach() if cfg.kl_stop_prior_grad else h)
+        terms["loss_kl"] = losses.kl_to_prior(mu, logvar, prior, reduce=cfg.kl_reduction)
         loss = loss_dp
         for name, weight in (("loss_cont", cfg.lambda_cont), ("loss_kl", cfg.lambda_kl), ("loss_lh", cfg.lambda_lh)):
             if weight:

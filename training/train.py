@@ -27,7 +27,7 @@ import torch.distributed as dist
 from tqdm import tqdm
 
 from training import data as data_lib
-from training.config import ALGOS, LOWDIM_ENCODERS, PRESETS, PolicyConfig, TrainConfig
+from training.config import ALGOS, LOWDIM_ENCODERS, PRESETS, REDUCTIONS, PolicyConfig, TrainConfig
 from training.model import EMA, DiffusionPolicy
 
 METRIC_FIELDS = ["epoch", "step", "lr", "loss", "loss_dp", "loss_cont", "loss_kl", "loss_lh", "val_action_mse", "seconds"]
@@ -121,8 +121,14 @@ def parse_args(argv=None):
                            nargs=2 if f.name == "betas" else None, default=None)
     for name in ("horizon", "n_obs_steps", "n_action_steps", "num_inference_steps", "lowdim_hidden"):
         p.add_argument("--" + name.replace("_", "-"), type=int, default=None)
-    for name in ("gamma", "tau", "lambda_cont", "lambda_kl", "lambda_lh", "obs_min_range"):
+    for name in ("gamma", "tau", "lambda_cont", "lambda_kl", "lambda_lh", "obs_min_range", "target_scale",
+                 "sample_eps_scale"):
         p.add_argument("--" + name.replace("_", "-"), type=float, default=None)
+    for name in ("dp_reduction", "kl_reduction"):
+        p.add_argument("--" + name.replace("_", "-"), choices=REDUCTIONS, default=None,
+                       help="default: the preset's reading (README, preset table)")
+    p.add_argument("--kl-stop-prior-grad", action="store_true", default=None,
+                   help="ablation: the paper preset's KL prior mean as a stop-gradient")
     p.add_argument("--down-dims", type=int, nargs="+", default=None)
     p.add_argument("--lowdim-encoder", choices=LOWDIM_ENCODERS, default=None,
                    help="low-dim keys through an MLP (default) or as they are (identity)")
@@ -154,7 +160,9 @@ def recipe_flags(name_or_path: str) -> dict:
 def build_configs(args, obs_spec: dict, action_dim: int) -> tuple[PolicyConfig, TrainConfig]:
     overrides = {k: getattr(args, k) for k in ("horizon", "n_obs_steps", "n_action_steps", "num_inference_steps",
                                                "lowdim_hidden", "gamma", "tau", "lambda_cont", "lambda_kl",
-                                               "lambda_lh", "down_dims", "lowdim_encoder", "obs_min_range") if getattr(args, k) is not None}
+                                               "lambda_lh", "down_dims", "lowdim_encoder", "obs_min_range", "target_scale",
+                                               "sample_eps_scale", "dp_reduction", "kl_reduction",
+                                               "kl_stop_prior_grad") if getattr(args, k) is not None}
     if args.crop is not None:
         overrides["crop_shape"] = tuple(args.crop)
     pcfg = PolicyConfig(obs_spec=obs_spec, action_dim=action_dim, algo=args.algo, preset=args.preset, **overrides)
