@@ -9,7 +9,7 @@ Depends on numpy and msgpack only; ``ZenohPolicyClient`` imports zenoh when it i
 (``pip install dpag[zenoh]``).
 """
 
-from .chunker import ActionChunker, TickInfo
+from .chunker import ActionChunker, ModelChanged, TickInfo
 from .errors import PolicyError, PolicyRejected, PolicyServerError, PolicyTimeout, PolicyUnavailable
 from .http_client import PolicyClient
 from .stats import LatencyStats, Timing
@@ -18,6 +18,7 @@ from .zenoh_client import ZenohPolicyClient
 __all__ = [
     "ActionChunker",
     "LatencyStats",
+    "ModelChanged",
     "PolicyClient",
     "PolicyError",
     "PolicyRejected",

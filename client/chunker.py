@@ -13,11 +13,22 @@ observation ``{key: array of the per-step shape}``. The chunker
   request was in flight are dropped, and a chunk that arrives after its window is dropped whole;
 * without ensembling switches to the newest chunk as soon as it arrives; with ``ensemble_m`` set it blends
   every chunk that covers the tick with ACT's temporal-ensembling weights ``w_i = exp(-m * i)``
-  (``i = 0`` the oldest chunk);
-* when no chunk covers the tick (server unreachable, failing or late) holds the last commanded action (the
-  safe hold; ``hold_action`` — an array or ``callable(obs)`` — gives the target before any action was ever
-  commanded, else ``act`` returns ``None`` then), reports it (``holding``, ``last_error``, ``stats()``), keeps
-  asking with bounded backoff, and resumes with the first fresh chunk;
+  (``i = 0`` the oldest chunk); with ``blend_new`` set it folds them oldest first, ``a = (1 - w) a + w new``
+  (LeRobot's ``weighted_average`` aggregate is ``blend_new=0.7``);
+* with ``inpaint=True`` (real-time chunking) sends, with each request, the actions of the current chunk that
+  will still run before the answer can arrive (``prefix_actions``; d estimated from its own measured round
+  trips, in ticks, rounded up, at least 1, or ``prefix_ticks`` when given; at most what the chunk still covers
+  and ``n_action_steps - 1``).
+  The server fixes the answer's first d executed rows to them, so the switch to the new chunk has no jump;
+* when no chunk covers the tick (server unreachable, failing or late) falls back: ``fallback="hold"`` (the
+  default, position control) holds the last commanded action (``hold_action`` — an array or
+  ``callable(obs)`` — gives the target before any action was ever commanded, else ``act`` returns ``None``
+  then); ``fallback="zero"`` (velocity control) commands zeros of the action's size. It reports it
+  (``holding``, ``last_error``, ``stats()``), keeps asking with bounded backoff, and resumes with the first
+  fresh chunk;
+* refuses a chunk from another model or version than the episode's first (when the policy records
+  ``last_response`` with ``model``/``version``, as both clients do): a ``ModelChanged`` error, the fallback,
+  counted in ``stats()["model_changes_refused"]``, until ``reset()``;
 * never blocks longer than ``max_wait_s`` (< one period): when the tick has no action but a request is in
   flight, ``act`` waits up to ``max_wait_s`` for it, then holds.
 
@@ -36,7 +47,14 @@ from typing import Any, Callable
 
 import numpy as np
 
+from .errors import PolicyError
 from .protocol import executed_rows
+
+FALLBACKS = ("hold", "zero")
+
+
+class ModelChanged(PolicyError):
+    """A chunk came from another model or version than the episode started with; it is not executed."""
 
 
 @dataclass(frozen=True)
@@ -44,7 +62,8 @@ class TickInfo:
     """What one ``act`` call did.
 
     source: "chunk" (served from one chunk), "ensemble" (several chunks blended), "hold" (last target held),
-            or "none" (nothing to hold yet: ``act`` returned None).
+            "zero" (fallback="zero": zeros commanded), or "none" (nothing to fall back to yet: ``act`` returned
+            None).
     obs_tick / index: for "chunk", the tick whose observation produced the chunk and the step within the
             chunk's executed window (``tick - obs_tick``); for "ensemble" those of the newest chunk.
     waited_s: how long ``act`` waited for an in-flight answer; act_s: the whole call.
@@ -84,6 +103,10 @@ class ActionChunker:
         retry_backoff_s: tuple[float, float] = (0.05, 1.0),
         hold_action: np.ndarray | Callable[[dict], np.ndarray] | None = None,
         predict_kwargs: dict | None = None,
+        inpaint: bool = False,
+        prefix_ticks: int | None = None,
+        blend_new: float | None = None,
+        fallback: str = "hold",
     ):
         if not hasattr(policy, "predict"):
             raise TypeError(f"policy must have a predict(obs) method, got {type(policy).__name__}")
@@ -114,12 +137,28 @@ class ActionChunker:
         self.retry_backoff_s = (float(lo), float(hi))
         self.hold_action = hold_action
         self.predict_kwargs = dict(predict_kwargs or {})
+        if fallback not in FALLBACKS:
+            raise ValueError(f"fallback must be one of {FALLBACKS}, got {fallback!r}")
+        self.fallback = fallback
+        if blend_new is not None and not 0 < blend_new <= 1:
+            raise ValueError(f"blend_new must be in (0, 1] or None, got {blend_new}")
+        if blend_new is not None and self.ensemble_m is not None:
+            raise ValueError("ensemble_m and blend_new are alternative ways to blend; give one")
+        self.blend_new = None if blend_new is None else float(blend_new)
+        if inpaint and (self.ensemble_m is not None or self.blend_new is not None):
+            raise ValueError("inpaint and blending are alternatives: a blended action is not a chunk's prefix")
+        if prefix_ticks is not None and int(prefix_ticks) < 1:
+            raise ValueError(f"prefix_ticks must be >= 1 or None (estimate from round trips), got {prefix_ticks}")
+        self.inpaint = bool(inpaint)
+        self.prefix_ticks = None if prefix_ticks is None else int(prefix_ticks)
+        self._rtts: deque = deque(maxlen=8)  # seconds, the last round trips (kept across episodes)
+        self._action_dim: int | None = None  # known from the first chunk or action
 
         self._cond = threading.Condition()
         self._worker: threading.Thread | None = None
         self._closed = False
-        self._request: tuple | None = None  # (epoch, obs_tick, stacked_obs) waiting for the worker
-        self._result: tuple | None = None   # (epoch, obs_tick, actions | None, error | None)
+        self._request: tuple | None = None  # (epoch, obs_tick, stacked_obs, prefix | None) waiting for the worker
+        self._result: tuple | None = None   # (epoch, obs_tick, actions | None, error | None, source | None)
         self._busy_epoch: int | None = None  # epoch of the request the worker is running
         self._epoch = 0
         self._next_cid = 0
@@ -141,9 +180,10 @@ class ActionChunker:
         self.last_error: BaseException | None = None
         self.last_step: TickInfo | None = None
         self.hold_since_tick: int | None = None
-        self._counts = dict(ticks=0, chunk_ticks=0, ensemble_ticks=0, hold_ticks=0, none_ticks=0,
+        self._source: tuple | None = None  # (model, version) of the episode's first chunk
+        self._counts = dict(ticks=0, chunk_ticks=0, ensemble_ticks=0, hold_ticks=0, zero_ticks=0, none_ticks=0,
                             requests=0, chunks_received=0, chunks_stale=0, actions_dropped_stale=0,
-                            errors=0, holds=0, max_act_s=0.0)
+                            errors=0, holds=0, model_changes_refused=0, prefix_rows_sent=0, max_act_s=0.0)
         self._arrival_ticks: deque = deque(maxlen=1000)
 
     @property
@@ -181,7 +221,7 @@ class ActionChunker:
         c = dict(self._counts)
         ticks = max(c["ticks"], 1)
         c["fresh_fraction"] = (c["chunk_ticks"] + c["ensemble_ticks"]) / ticks
-        c["hold_fraction"] = (c["hold_ticks"] + c["none_ticks"]) / ticks
+        c["hold_fraction"] = (c["hold_ticks"] + c["zero_ticks"] + c["none_ticks"]) / ticks
         arr = np.asarray(self._arrival_ticks, dtype=np.float64)
         c["arrival_age_ticks_mean"] = float(arr.mean()) if arr.size else float("nan")
         c["arrival_age_ticks_max"] = int(arr.max()) if arr.size else 0
@@ -218,14 +258,15 @@ class ActionChunker:
                     self._maybe_submit(tick)
 
         if action is None:
-            action = self._hold_target(obs)
-            source = "hold" if action is not None else "none"
+            action = self._fallback_action(obs)
+            source = self.fallback if action is not None else "none"
             if self.hold_since_tick is None:
                 self.hold_since_tick = tick
                 self._counts["holds"] += 1
         else:
             self.hold_since_tick = None
             self._last_action = action
+            self._action_dim = len(action)
 
         self._counts["ticks"] += 1
         self._counts[f"{source}_ticks"] += 1
@@ -247,8 +288,11 @@ class ActionChunker:
         if self._tick != 0:
             raise RuntimeError("warmup() must come before the first act() of an episode (call reset() first)")
         self._push_obs(obs)
+        t0 = time.perf_counter()
         actions = self.policy.predict(self._stacked(), **self.predict_kwargs)
+        self._rtts.append(time.perf_counter() - t0)
         self._history.clear()
+        self._source = self._source_of_last_answer()
         chunk = self._make_chunk(0, actions)
         self._chunks = [chunk]
         self._counts["requests"] += 1
@@ -289,6 +333,7 @@ class ActionChunker:
         if not np.issubdtype(a.dtype, np.number) or not np.all(np.isfinite(a)):
             raise ValueError("policy returned non-finite or non-numeric actions; refusing to execute them")
         rows = executed_rows(a, self.n_obs_steps, self.n_action_steps).astype(np.float64)
+        self._action_dim = rows.shape[1]
         self._next_cid += 1
         return _Chunk(cid=self._next_cid, obs_tick=obs_tick, actions=rows)
 
@@ -298,10 +343,18 @@ class ActionChunker:
             res, self._result = self._result, None
         if res is None:
             return False
-        epoch, obs_tick, actions, err = res
+        epoch, obs_tick, actions, err, source = res
         if epoch != self._epoch:
             return False
         now = time.monotonic()
+        if err is None and source is not None:
+            if self._source is None:
+                self._source = source
+            elif source != self._source:
+                self._counts["model_changes_refused"] += 1
+                err = ModelChanged(f"chunk from model {source[0]!r} version {source[1]!r}; this episode started "
+                                   f"with {self._source[0]!r} version {self._source[1]!r}; refused until reset()",
+                                   code="model_changed")
         if err is None:
             try:
                 chunk = self._make_chunk(obs_tick, actions)
@@ -324,7 +377,7 @@ class ActionChunker:
             self._counts["actions_dropped_stale"] += len(chunk.actions)
             return False
         self._counts["actions_dropped_stale"] += age
-        if self.ensemble_m is None:
+        if self.ensemble_m is None and self.blend_new is None:
             self._chunks = [chunk]
         else:
             self._chunks.append(chunk)
@@ -346,8 +399,10 @@ class ActionChunker:
         with self._cond:
             if self._request is not None or self._busy_epoch is not None or self._result is not None:
                 return
-            self._request = (self._epoch, tick, self._stacked())
+            prefix = self._prefix(tick) if self.inpaint else None
+            self._request = (self._epoch, tick, self._stacked(), prefix)
             self._counts["requests"] += 1
+            self._counts["prefix_rows_sent"] += 0 if prefix is None else len(prefix)
             if self._worker is None:
                 self._worker = threading.Thread(target=self._run, name="ActionChunker", daemon=True)
                 self._worker.start()
@@ -360,32 +415,68 @@ class ActionChunker:
                     self._cond.wait()
                 if self._closed:
                     return
-                epoch, obs_tick, obs = self._request
+                epoch, obs_tick, obs, prefix = self._request
                 self._request = None
                 self._busy_epoch = epoch
-            actions, err = None, None
+            actions, err, source = None, None, None
+            kwargs = self.predict_kwargs if prefix is None else {**self.predict_kwargs, "prefix_actions": prefix}
+            t0 = time.perf_counter()
             try:
-                actions = self.policy.predict(obs, **self.predict_kwargs)
-            except Exception as e:  # noqa: BLE001 - any failure of the policy means: hold and report
+                actions = self.policy.predict(obs, **kwargs)
+                source = self._source_of_last_answer()
+            except Exception as e:  # noqa: BLE001 - any failure of the policy means: fall back and report
                 err = e
+            else:
+                self._rtts.append(time.perf_counter() - t0)
             with self._cond:
                 self._busy_epoch = None
                 if epoch == self._epoch:
-                    self._result = (epoch, obs_tick, actions, err)
+                    self._result = (epoch, obs_tick, actions, err, source)
                 self._cond.notify_all()
+
+    def _source_of_last_answer(self) -> tuple | None:
+        """(model, version) of the policy's last reply, when it records one (both clients do)."""
+        reply = getattr(self.policy, "last_response", None)
+        if isinstance(reply, dict) and "model" in reply:
+            return reply.get("model"), reply.get("version")
+        return None
+
+    def prefix_len(self, tick: int) -> int:
+        """Rows the request of ``tick`` fixes: the ticks its answer is expected to take (the slowest of the last
+        round trips, rounded up to ticks, at least 1), bounded by what the current chunk still covers and by
+        ``n_action_steps - 1`` (the new chunk keeps at least one action of its own)."""
+        if not self._chunks:
+            return 0
+        expected = self.prefix_ticks or max(1, math.ceil(max(self._rtts, default=self.period_s) / self.period_s))
+        return min(expected, self._remaining(tick), self.n_action_steps - 1)
+
+    def _prefix(self, tick: int) -> np.ndarray | None:
+        d = self.prefix_len(tick)
+        if d == 0:
+            return None
+        c = self._chunks[-1]
+        start = tick - c.obs_tick
+        return c.actions[start:start + d].astype(np.float32)
 
     def _action_for(self, tick: int):
         covering = [c for c in self._chunks if c.obs_tick <= tick < c.end_tick]
         if not covering:
             return None, None, None, 0
         newest = covering[-1]
-        if self.ensemble_m is None or len(covering) == 1:
+        if (self.ensemble_m is None and self.blend_new is None) or len(covering) == 1:
             return newest.actions[tick - newest.obs_tick], "chunk", newest, 1
+        if self.blend_new is not None:
+            a = covering[0].actions[tick - covering[0].obs_tick]
+            for c in covering[1:]:
+                a = (1 - self.blend_new) * a + self.blend_new * c.actions[tick - c.obs_tick]
+            return a, "ensemble", newest, len(covering)
         w = np.exp(-self.ensemble_m * np.arange(len(covering)))  # i = 0: the oldest chunk
         rows = np.stack([c.actions[tick - c.obs_tick] for c in covering])
         return (w[:, None] * rows).sum(0) / w.sum(), "ensemble", newest, len(covering)
 
-    def _hold_target(self, obs: dict) -> np.ndarray | None:
+    def _fallback_action(self, obs: dict) -> np.ndarray | None:
+        if self.fallback == "zero":
+            return None if self._action_dim is None else np.zeros(self._action_dim)
         if self._last_action is not None:
             return self._last_action
         h = self.hold_action

@@ -21,7 +21,6 @@ import select
 import socket
 import threading
 import time
-import uuid
 from typing import Any
 from urllib.parse import quote, urlsplit
 
@@ -29,10 +28,8 @@ import numpy as np
 
 from . import wire
 from .errors import PolicyError, PolicyServerError, PolicyTimeout, PolicyUnavailable, error_from_body
-from .stats import LatencyStats, Timing
-
-MSGPACK = "application/msgpack"
-TIMEOUT_HEADER = "X-DPAG-Timeout-Ms"
+from .protocol import MSGPACK, TIMEOUT_HEADER, accept_response, build_request
+from .stats import LatencyStats
 
 
 class PolicyClient:
@@ -73,17 +70,20 @@ class PolicyClient:
 
     # ------------------------------------------------------------------ public API
     def predict(self, obs: dict, *, seed: int | None = None, num_inference_steps: int | None = None,
-                obs_timestamp: float | None = None, request_id: str | None = None) -> np.ndarray:
-        """Send one observation (``{key: (n_obs_steps, *shape)}``), return the action chunk (float32)."""
+                obs_timestamp: float | None = None, request_id: str | None = None,
+                prefix_actions: np.ndarray | None = None) -> np.ndarray:
+        """Send one observation (``{key: (n_obs_steps, *shape)}``), return the action chunk (float32).
+
+        ``prefix_actions`` (d, action_dim): actions the robot will still execute; the answer continues them."""
         req = build_request(obs, seed=seed, num_inference_steps=num_inference_steps,
-                            obs_timestamp=obs_timestamp, request_id=request_id)
+                            obs_timestamp=obs_timestamp, request_id=request_id, prefix_actions=prefix_actions)
         path = f"/v1/models/{quote(self.model, safe='')}/predict" if self.model else "/v1/predict"
         body = wire.packb(req)
         status, headers, data, rtt = self._call("POST", path, body, idempotent=False)
         reply = _decode(status, headers, data)
         if status != 200:
             raise error_from_body(status, reply, retry_after_s=_retry_after(headers))
-        return accept_response(self, reply, req["request_id"], rtt)
+        return accept_response(self, reply, req, rtt)
 
     def info(self) -> dict:
         """The model's metadata (``GET /v1/models/{name}``; without a model name, ``GET /v1/models``)."""
@@ -221,52 +221,6 @@ class PolicyClient:
             last = PolicyTimeout(f"deadline of {self.timeout_s:.3f} s passed before {method} {url_path} was sent",
                                  code="client_timeout")
         raise last
-
-
-# ---------------------------------------------------------------------- shared request / response helpers
-def build_request(obs: dict, *, seed=None, num_inference_steps=None, obs_timestamp=None, request_id=None) -> dict:
-    """The predict request map of DESIGN §4 (shared by the HTTP and Zenoh clients)."""
-    if not isinstance(obs, dict) or not obs:
-        raise TypeError(f"obs must be a non-empty dict {{key: array (n_obs_steps, *shape)}}, got {type(obs).__name__}")
-    req: dict[str, Any] = {"obs": {str(k): np.ascontiguousarray(v) for k, v in obs.items()},
-                           "request_id": request_id or uuid.uuid4().hex}
-    if seed is not None:
-        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-            raise ValueError(f"seed must be a non-negative int, got {seed!r}")
-        req["seed"] = int(seed)
-    if num_inference_steps is not None:
-        if isinstance(num_inference_steps, bool) or not isinstance(num_inference_steps, (int, np.integer)) \
-                or num_inference_steps < 1:
-            raise ValueError(f"num_inference_steps must be an int >= 1, got {num_inference_steps!r}")
-        req["num_inference_steps"] = int(num_inference_steps)
-    if obs_timestamp is not None:
-        req["obs_timestamp"] = float(obs_timestamp)
-    return req
-
-
-def accept_response(client: Any, reply: Any, request_id: str | None, rtt: float) -> np.ndarray:
-    """Validate a predict response, record it on ``client`` (last_response, last_timing, stats) and return its
-    actions; one definition for every transport's client."""
-    if not isinstance(reply, dict):
-        raise PolicyServerError(f"predict reply is a {type(reply).__name__}, not a map", code="bad_response")
-    if "error" in reply:
-        raise error_from_body(None, reply)
-    actions = reply.get("actions")
-    if isinstance(actions, list):
-        actions = np.asarray(actions, dtype=np.float32)
-    if not isinstance(actions, np.ndarray) or actions.ndim != 2:
-        raise PolicyServerError(f"predict reply has no (horizon, action_dim) 'actions' array "
-                                f"(got {type(actions).__name__} {getattr(actions, 'shape', '')})", code="bad_response")
-    if actions.dtype.kind != "f" or not np.isfinite(actions).all():
-        raise PolicyServerError(f"predict reply carries non-finite or non-float actions (dtype {actions.dtype}); "
-                                "refusing to hand them to the robot", code="non_finite_actions")
-    rid = reply.get("request_id")
-    if request_id is not None and rid is not None and rid != request_id:
-        raise PolicyServerError(f"reply is for request {rid!r}, sent {request_id!r}", code="bad_response")
-    client.last_response = reply
-    client.last_timing = Timing.from_reply(rtt, reply.get("timing"))
-    client.stats.record(client.last_timing)
-    return actions
 
 
 def _decode(status: int, headers: dict, data: bytes) -> Any:

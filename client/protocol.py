@@ -5,16 +5,33 @@ observation (Diffusion Policy's convention: training windows start ``n_obs_steps
 A controller executes rows ``n_obs_steps - 1 ... n_obs_steps - 2 + n_action_steps``, shifted by the ticks
 that passed since the observation. :func:`executed_rows` is that rule; the synchronous evaluation loop
 (``sim_robot.rollout.run_episode``) and the wall-clock ``ActionChunker`` both call it.
+
+Prefix rows (real-time chunking). A request's ``prefix_actions`` (d, action_dim) are the actions the robot will
+still execute before the new chunk takes over; the answer's rows ``n_obs_steps - 1 ... n_obs_steps - 2 + d``
+(:func:`prefix_rows`, the first d executed rows) equal them exactly, and the rows after continue them.
+
+Requests and responses. :func:`build_request` makes the predict map of DESIGN.md §4 and
+:func:`accept_response` checks a reply; every client (HTTP, Zenoh) uses both.
 """
 from __future__ import annotations
 
+import uuid
+from typing import Any
+
 import numpy as np
 
-__all__ = ["DEFAULT_ZENOH_ENDPOINT", "DEFAULT_ZENOH_PREFIX", "executed_rows"]
+from .errors import PolicyServerError, error_from_body
+from .stats import Timing
+
+__all__ = ["DEFAULT_ZENOH_ENDPOINT", "DEFAULT_ZENOH_PREFIX", "MSGPACK", "TIMEOUT_HEADER", "accept_response",
+           "build_request", "executed_rows", "max_prefix_len", "prefix_rows"]
 
 #: Zenoh key-expression prefix of every key (DESIGN.md §6) and the server's built-in loopback endpoint
 DEFAULT_ZENOH_PREFIX = "dpag"
 DEFAULT_ZENOH_ENDPOINT = "tcp/127.0.0.1:7447"
+#: HTTP: the codec's content type, and the header carrying the time a client will still wait (DESIGN.md §5)
+MSGPACK = "application/msgpack"
+TIMEOUT_HEADER = "X-DPAG-Timeout-Ms"
 
 
 def executed_rows(actions: np.ndarray, n_obs_steps: int, n_action_steps: int) -> np.ndarray:
@@ -30,3 +47,68 @@ def executed_rows(actions: np.ndarray, n_obs_steps: int, n_action_steps: int) ->
         raise ValueError(f"a chunk of shape {a.shape} cannot hold rows {first}..{first + n_action_steps - 1} "
                          f"(n_obs_steps={n_obs_steps}, n_action_steps={n_action_steps})")
     return a[first:first + n_action_steps]
+
+
+def max_prefix_len(horizon: int, n_obs_steps: int) -> int:
+    """The longest ``prefix_actions`` a chunk can hold: every row from ``n_obs_steps - 1`` on."""
+    return horizon - n_obs_steps + 1
+
+
+def prefix_rows(n_obs_steps: int, d: int) -> slice:
+    """The rows of a chunk that a d-row prefix fixes: the first d of the rows that run."""
+    first = n_obs_steps - 1
+    return slice(first, first + d)
+
+
+def build_request(obs: dict, *, seed=None, num_inference_steps=None, obs_timestamp=None, request_id=None,
+                  prefix_actions=None) -> dict:
+    """The predict request map of DESIGN.md §4."""
+    if not isinstance(obs, dict) or not obs:
+        raise TypeError(f"obs must be a non-empty dict {{key: array (n_obs_steps, *shape)}}, got {type(obs).__name__}")
+    req: dict[str, Any] = {"obs": {str(k): np.ascontiguousarray(v) for k, v in obs.items()},
+                           "request_id": request_id or uuid.uuid4().hex}
+    if seed is not None:
+        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+            raise ValueError(f"seed must be a non-negative int, got {seed!r}")
+        req["seed"] = int(seed)
+    if num_inference_steps is not None:
+        if isinstance(num_inference_steps, bool) or not isinstance(num_inference_steps, (int, np.integer)) \
+                or num_inference_steps < 1:
+            raise ValueError(f"num_inference_steps must be an int >= 1, got {num_inference_steps!r}")
+        req["num_inference_steps"] = int(num_inference_steps)
+    if obs_timestamp is not None:
+        req["obs_timestamp"] = float(obs_timestamp)
+    if prefix_actions is not None:
+        prefix = np.ascontiguousarray(prefix_actions, dtype=np.float32)
+        if prefix.ndim != 2:
+            raise ValueError(f"prefix_actions must be (d, action_dim), got shape {prefix.shape}")
+        req["prefix_actions"] = prefix
+    return req
+
+
+def accept_response(client: Any, reply: Any, request: dict, rtt: float) -> np.ndarray:
+    """Validate a predict response to ``request``, record it on ``client`` (last_response, last_timing, stats)
+    and return its actions."""
+    if not isinstance(reply, dict):
+        raise PolicyServerError(f"predict reply is a {type(reply).__name__}, not a map", code="bad_response")
+    if "error" in reply:
+        raise error_from_body(None, reply)
+    actions = reply.get("actions")
+    if isinstance(actions, list):
+        actions = np.asarray(actions, dtype=np.float32)
+    if not isinstance(actions, np.ndarray) or actions.ndim != 2:
+        raise PolicyServerError(f"predict reply has no (horizon, action_dim) 'actions' array "
+                                f"(got {type(actions).__name__} {getattr(actions, 'shape', '')})", code="bad_response")
+    if actions.dtype.kind != "f" or not np.isfinite(actions).all():
+        raise PolicyServerError(f"predict reply carries non-finite or non-float actions (dtype {actions.dtype}); "
+                                "refusing to hand them to the robot", code="non_finite_actions")
+    rid, sent = reply.get("request_id"), request.get("request_id")
+    if sent is not None and rid is not None and rid != sent:
+        raise PolicyServerError(f"reply is for request {rid!r}, sent {sent!r}", code="bad_response")
+    if "prefix_actions" in request and reply.get("prefix_len") != len(request["prefix_actions"]):
+        raise PolicyServerError(f"sent a {len(request['prefix_actions'])}-row prefix, the reply says prefix_len "
+                                f"{reply.get('prefix_len')!r}: the server did not inpaint it", code="bad_response")
+    client.last_response = reply
+    client.last_timing = Timing.from_reply(rtt, reply.get("timing"))
+    client.stats.record(client.last_timing)
+    return actions

@@ -29,7 +29,7 @@ import numpy as np
 
 from . import wire
 from .errors import PolicyServerError, PolicyTimeout, PolicyUnavailable, error_from_body
-from .http_client import accept_response, build_request
+from .protocol import accept_response, build_request
 from .protocol import DEFAULT_ZENOH_PREFIX
 from .stats import LatencyStats, Timing
 
@@ -119,9 +119,10 @@ class ZenohPolicyClient:
 
     # ------------------------------------------------------------------ public API
     def predict(self, obs: dict, *, seed: int | None = None, num_inference_steps: int | None = None,
-                obs_timestamp: float | None = None, request_id: str | None = None) -> np.ndarray:
+                obs_timestamp: float | None = None, request_id: str | None = None,
+                prefix_actions: np.ndarray | None = None) -> np.ndarray:
         req = build_request(obs, seed=seed, num_inference_steps=num_inference_steps,
-                            obs_timestamp=obs_timestamp, request_id=request_id)
+                            obs_timestamp=obs_timestamp, request_id=request_id, prefix_actions=prefix_actions)
         if self._publisher is not None and self.model:
             req["model"] = self.model  # streaming: the server uses its default model without this field
         payload = wire.packb(req)
@@ -139,7 +140,7 @@ class ZenohPolicyClient:
             except self._zenoh.ZError as e:  # the session failed under us: typed, never a bare zenoh error
                 raise PolicyUnavailable(f"Zenoh error on {self.key}: {e}; not resent", code="connection_lost") from None
             rtt = time.perf_counter() - t0
-        return accept_response(self, reply, req["request_id"], rtt)
+        return accept_response(self, reply, req, rtt)
 
     def info(self) -> dict:
         """What Zenoh knows: the key used, whether a server matches it, live server replicas, last reply's model."""

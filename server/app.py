@@ -28,6 +28,7 @@ from fastapi.responses import JSONResponse, Response
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from client import wire
+from client.protocol import MSGPACK, TIMEOUT_HEADER
 from server import service
 from server.config import Settings
 from server.errors import ApiError
@@ -37,10 +38,8 @@ from server.zenoh_transport import ZenohTransport
 
 log = logging.getLogger("dpag.server")
 
-MSGPACK = "application/msgpack"
 MSGPACK_TYPES = frozenset({MSGPACK, "application/x-msgpack", "application/vnd.msgpack"})
 JSON = "application/json"
-TIMEOUT_HEADER = "x-dpag-timeout-ms"
 
 _WIRE_DOC = (
     "Body `application/msgpack` (openpi-client msgpack_numpy layout: an array is the map "
@@ -66,6 +65,9 @@ _REQUEST_SCHEMA = {
         "seed": {"type": "integer", "minimum": 0, "description": "same seed, same chunk, whatever the batch"},
         "num_inference_steps": {"type": "integer", "minimum": 1,
                                 "description": "DDIM steps; = num_train_timesteps is DDPM; at most inference.max_steps"},
+        "prefix_actions": dict(_ARRAY_SCHEMA, description="float (d, action_dim), env units, 0 <= d <= horizon - "
+                               "n_obs_steps + 1: actions the robot will still execute; the answer's rows n_obs_steps-1 "
+                               "... n_obs_steps-2+d equal them and the rest continue them (real-time chunking)"),
     },
 }
 _RESPONSE_SCHEMA = {
@@ -74,6 +76,7 @@ _RESPONSE_SCHEMA = {
         "actions": dict(_ARRAY_SCHEMA, description="float32 (horizon, action_dim), env units"),
         "n_action_steps": {"type": "integer"}, "model": {"type": "string"}, "version": {"type": "string"},
         "request_id": {"type": "string"}, "obs_timestamp": {"type": "number"},
+        "prefix_len": {"type": "integer", "description": "d of the request's prefix_actions (only when sent)"},
         "timing": {"type": "object", "properties": {k: {"type": "number"} for k in ("queue_ms", "inference_ms", "server_ms")}},
     },
 }

@@ -36,6 +36,7 @@ class Job:
     transport: str
     deadline: float  # time.monotonic()
     obs_timestamp: float | None = None
+    prefix: np.ndarray | None = None  # float32 (d, action_dim) to inpaint, env units, validated
     enqueued: float = 0.0  # time.monotonic() when queued
     future: Future = field(default_factory=Future)
 
@@ -46,6 +47,7 @@ class Result:
     queue_s: float
     inference_s: float
     batch_size: int
+    prefix_len: int | None = None  # d of the request's prefix_actions, when it sent one
 
 
 class Batcher:
@@ -156,7 +158,9 @@ class Batcher:
         try:
             obs = {k: np.stack([j.obs[k] for j in live]) for k in live[0].obs}
             noise = np.stack([sampler.draw_noise(j.seed, *self._noise_args, j.num_steps, self._k) for j in live])
-            actions = self.policy.predict(obs, noise, live[0].num_steps)
+            prefixes = [j.prefix for j in live]
+            actions = self.policy.predict(obs, noise, live[0].num_steps,
+                                          prefixes if any(p is not None and len(p) for p in prefixes) else None)
         except Exception as e:  # noqa: BLE001 - a failing graph must answer, not kill the worker
             log.exception("inference failed for model %s (batch of %d)", self.name, len(live))
             for j in live:
@@ -175,4 +179,5 @@ class Batcher:
                 j.future.set_exception(ApiError(422, "non_finite_actions", "the model produced non-finite actions "
                                                 "for this observation; nothing to execute"))
                 continue
-            j.future.set_result(Result(actions[i].copy(), q, dt, len(live)))
+            j.future.set_result(Result(actions[i].copy(), q, dt, len(live),
+                                       None if j.prefix is None else len(j.prefix)))

@@ -23,6 +23,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from client.protocol import prefix_rows
 from server import sampler
 
 FORMAT_VERSION = 1
@@ -391,7 +392,23 @@ class OrtPolicy:
         feeds = {k: np.ascontiguousarray(obs[k], dtype=dt) for k, dt in self._dtypes.items()}
         return self._enc.run(["global_cond"], feeds)[0]
 
-    def predict(self, obs: Mapping[str, np.ndarray], noise: np.ndarray, num_steps: int) -> np.ndarray:
+    def inpainting(self, prefixes: list[np.ndarray | None]) -> tuple[np.ndarray, np.ndarray]:
+        """(known, mask) for :func:`server.sampler.sample` from per-row prefixes (d, action_dim) in env units
+        (None or d = 0: nothing fixed): known float32 (B, H, A) normalised, mask bool (B, H, 1)."""
+        b = self.bundle
+        known = np.zeros((len(prefixes), b.horizon, b.action_dim), np.float32)
+        mask = np.zeros((len(prefixes), b.horizon, 1), bool)
+        for i, p in enumerate(prefixes):
+            if p is not None and len(p):
+                rows = prefix_rows(b.n_obs_steps, len(p))
+                known[i, rows] = p * self.scale + self.offset
+                mask[i, rows] = True
+        return known, mask
+
+    def predict(self, obs: Mapping[str, np.ndarray], noise: np.ndarray, num_steps: int,
+                prefixes: list[np.ndarray | None] | None = None) -> np.ndarray:
+        """``prefixes``: per batch row, None or the (d, action_dim) actions its chunk must start with (env
+        units); those rows of the answer are the prefix exactly, the rest are sampled around it."""
         cond = self.encode(obs)
         noise = np.asarray(noise, dtype=np.float32)
         if noise.shape[0] != cond.shape[0] or noise.shape[2:] != (self.bundle.horizon, self.bundle.action_dim):
@@ -403,5 +420,10 @@ class OrtPolicy:
         def eps_fn(x: np.ndarray, t: np.ndarray) -> np.ndarray:
             return self._eps.run(["eps"], {"sample": x, "timestep": t, "global_cond": cond})[0]
 
-        x = sampler.sample(eps_fn, noise, num_steps, self.ac, self.clip_sample, self.clip_range)
-        return ((x - self.offset) / self.scale).astype(np.float32, copy=False)
+        known, mask = self.inpainting(prefixes) if prefixes is not None else (None, None)
+        x = sampler.sample(eps_fn, noise, num_steps, self.ac, self.clip_sample, self.clip_range, known, mask)
+        actions = ((x - self.offset) / self.scale).astype(np.float32, copy=False)
+        for i, p in enumerate(prefixes or ()):
+            if p is not None and len(p):  # exactly the robot's values, not their normalised round trip
+                actions[i, prefix_rows(self.bundle.n_obs_steps, len(p))] = p
+        return actions

@@ -69,6 +69,13 @@ def timesteps(num_steps: int, num_train_timesteps: int) -> list[int]:
     return [i * step for i in range(int(num_steps))][::-1]
 
 
+def inpaint(x: np.ndarray, known: np.ndarray, mask: np.ndarray, x_t_noise: np.ndarray, a_t: float) -> np.ndarray:
+    """x_t with its known rows replaced by the known values forward-noised to level ``a_t`` (alpha-bar), using
+    the request's own x_T noise, so that the result is reproducible from the seed (``a_t = 1``: the values)."""
+    level = known if a_t >= 1.0 else math.sqrt(a_t) * known + math.sqrt(1.0 - a_t) * x_t_noise
+    return np.where(mask, level, x).astype(np.float32, copy=False)
+
+
 def sample(
     eps_fn: EpsFn,
     noise: np.ndarray,
@@ -76,10 +83,16 @@ def sample(
     ac: np.ndarray,
     clip_sample: bool = True,
     clip_range: float = 1.0,
+    known: np.ndarray | None = None,
+    mask: np.ndarray | None = None,
 ) -> np.ndarray:
     """Run the reverse process; ``noise`` is float32 (B, n_noise, H, A); returns normalised x_0 float32 (B, H, A).
 
     ``ac`` is :func:`alphas_cumprod` of the scheduler; ``num_steps == len(ac)`` is DDPM, fewer is DDIM (eta 0).
+    Inpainting (real-time chunking): ``known`` float32 (B, H, A) normalised values and ``mask`` bool (B, H, 1)
+    the rows they fix. Before every network call the masked rows of x_t are replaced by ``known`` noised to
+    that step's level (:func:`inpaint`), and after the last step by ``known`` itself. An all-False mask gives
+    the plain chunk bit for bit.
     """
     k = len(ac)
     check_steps(num_steps, k)
@@ -94,8 +107,16 @@ def sample(
     def clip(v: np.ndarray) -> np.ndarray:
         return np.clip(v, lo, hi) if clip_sample else v
 
+    if (known is None) != (mask is None):
+        raise ValueError("known and mask go together")
+    x_t_noise = noise[:, 0]
+
+    def impose(v: np.ndarray, a_t: float) -> np.ndarray:
+        return v if mask is None else inpaint(v, known, mask, x_t_noise, a_t)
+
     if is_ddpm(num_steps, k):
         for t in range(k - 1, -1, -1):
+            x = impose(x, float(ac[t]))
             eps = np.asarray(eps_fn(x, np.full((b,), t, dtype=np.int64)), dtype=np.float32)
             a_t = float(ac[t])
             a_prev = float(ac[t - 1]) if t > 0 else 1.0
@@ -112,6 +133,7 @@ def sample(
     else:
         step = k // int(num_steps)
         for t in timesteps(num_steps, k):
+            x = impose(x, float(ac[t]))
             eps = np.asarray(eps_fn(x, np.full((b,), t, dtype=np.int64)), dtype=np.float32)
             prev = t - step
             a_t = float(ac[t])
@@ -119,4 +141,4 @@ def sample(
             x0 = clip((x - math.sqrt(1.0 - a_t) * eps) / math.sqrt(a_t))
             eps = (x - math.sqrt(a_t) * x0) / math.sqrt(1.0 - a_t)
             x = math.sqrt(a_prev) * x0 + math.sqrt(1.0 - a_prev) * eps
-    return x.astype(np.float32, copy=False)
+    return impose(x, 1.0).astype(np.float32, copy=False)

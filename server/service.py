@@ -1,7 +1,7 @@
 """What every transport shares: request validation against the obs spec, queuing, and the response map.
 
 A predict request (DESIGN.md §4) is ``{"obs": {key: array}, "request_id"?, "obs_timestamp"?, "seed"?,
-"num_inference_steps"?}``; arrays are numpy arrays (msgpack) or nested lists (JSON), converted to the
+"num_inference_steps"?, "prefix_actions"?}``; arrays are numpy arrays (msgpack) or nested lists (JSON), converted to the
 spec dtype.  Every problem is an :class:`~server.errors.ApiError` (422 for content, naming the key, what
 was expected and what came).
 """
@@ -17,11 +17,12 @@ from typing import Any
 
 import numpy as np
 
+from client.protocol import max_prefix_len
 from server.batcher import Job, Result
 from server.errors import ApiError, invalid
 from server.registry import ModelEntry, Registry
 
-REQUEST_FIELDS = ("obs", "request_id", "obs_timestamp", "seed", "num_inference_steps")
+REQUEST_FIELDS = ("obs", "request_id", "obs_timestamp", "seed", "num_inference_steps", "prefix_actions")
 MAX_SEED = 2**64 - 1
 MAX_REQUEST_ID = 128
 MAX_NORMALIZED_OBS = 1e6  # normalised units: the training data spans [-1, 1]
@@ -149,8 +150,42 @@ def build_job(obj: Any, entry: ModelEntry, transport: str, deadline: float, *, e
                 or not math.isfinite(float(ts)):
             raise invalid(f"obs_timestamp must be a finite number, got {ts!r:.40}")
         ts = float(ts)
+    prefix = obj.get("prefix_actions")
+    if prefix is not None:
+        prefix = _prefix(prefix, b)
     return Job(obs=arrays, seed=seed, num_steps=steps, request_id=rid, transport=transport,
-               deadline=deadline, obs_timestamp=ts)
+               deadline=deadline, obs_timestamp=ts, prefix=prefix)
+
+
+def _prefix(value: Any, b) -> np.ndarray:
+    """``prefix_actions`` checked against the model: float (d, action_dim), d within the chunk, finite, and
+    inside what the action normaliser can represent."""
+    limit = max_prefix_len(b.horizon, b.n_obs_steps)
+    want = f"(d, {b.action_dim}) with 0 <= d <= {limit}"
+    expected = {"shape": ["d", b.action_dim], "max_d": limit}
+    if isinstance(value, list):
+        try:
+            value = np.asarray(value, dtype=np.float64) if value else np.zeros((0, b.action_dim))
+        except (ValueError, TypeError, OverflowError, RecursionError):
+            raise invalid(f"prefix_actions: not a rectangular array of numbers; expected {want}",
+                          key="prefix_actions", expected=expected) from None
+    if not isinstance(value, np.ndarray) or value.dtype.kind not in "iuf":
+        raise invalid(f"prefix_actions: expected a float array {want}, got {_describe(value)}", key="prefix_actions",
+                      expected=expected)
+    if value.ndim != 2 or value.shape[1] != b.action_dim or value.shape[0] > limit:
+        raise invalid(f"prefix_actions: expected shape {want}, got {list(value.shape)}", key="prefix_actions",
+                      expected=expected, got={"shape": list(value.shape)})
+    with np.errstate(over="ignore", invalid="ignore"):
+        prefix = value.astype(np.float32)
+    if not np.isfinite(prefix).all():
+        raise invalid("prefix_actions: non-finite value(s) (NaN, inf, or beyond float32); all must be finite",
+                      key="prefix_actions")
+    scale, offset = (np.asarray(b.meta["normalizer"]["action"][k], np.float64) for k in ("scale", "offset"))
+    worst = float(np.abs(prefix * scale + offset).max()) if prefix.size else 0.0
+    if worst > MAX_NORMALIZED_OBS:
+        raise invalid(f"prefix_actions: a value normalises to {worst:.3g}, beyond +-{MAX_NORMALIZED_OBS:g} (the "
+                      "demonstrated actions span +-1)", key="prefix_actions", limit=MAX_NORMALIZED_OBS)
+    return np.ascontiguousarray(prefix)
 
 
 def submit(registry: Registry, name: str | None, obj: Any, transport: str, deadline: float,
@@ -177,6 +212,8 @@ def response(entry: ModelEntry, request_id: str, obs_timestamp: float | None, re
     }
     if obs_timestamp is not None:
         out["obs_timestamp"] = obs_timestamp
+    if res.prefix_len is not None:
+        out["prefix_len"] = res.prefix_len
     out["timing"] = {
         "queue_ms": res.queue_s * 1000.0,
         "inference_ms": res.inference_s * 1000.0,

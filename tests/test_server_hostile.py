@@ -11,7 +11,7 @@ import pytest
 
 from client import PolicyClient, PolicyServerError
 from client import wire
-from client.http_client import accept_response
+from client.protocol import accept_response
 from server.bundle import read_bundle
 from server.config import Settings
 from server_harness import ServerThread, models_dir, obs_for, source_bundle  # noqa: F401 (fixtures)
@@ -119,9 +119,9 @@ def test_clients_refuse_non_finite_actions_with_a_typed_error(bad):
     actions = np.zeros((16, 2), np.float32)
     actions[3, 1] = bad
     with pytest.raises(PolicyServerError, match="non-finite") as e:
-        accept_response(_Client(), {"actions": actions, "request_id": "r"}, "r", 0.01)
+        accept_response(_Client(), {"actions": actions, "request_id": "r"}, {"request_id": "r"}, 0.01)
     assert e.value.code == "non_finite_actions"
-    assert math.isfinite(accept_response(_Client(), {"actions": np.zeros((16, 2), np.float32)}, None, 0.0).sum())
+    assert math.isfinite(accept_response(_Client(), {"actions": np.zeros((16, 2), np.float32)}, {}, 0.0).sum())
 
 
 def test_policy_client_raises_instead_of_returning_nan(srv, bundle, monkeypatch):

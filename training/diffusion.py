@@ -49,9 +49,23 @@ def sample(
     num_steps: int,
     ac: np.ndarray,
     clip: float = 1.0,
+    known: torch.Tensor | None = None,
+    mask: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """Run the reverse process. `denoise(x, t_batch) -> eps`; `noise` is (B, n_noise, H, A) (see `n_noise`)."""
+    """Run the reverse process. `denoise(x, t_batch) -> eps`; `noise` is (B, n_noise, H, A) (see `n_noise`).
+
+    `known` (B, H, A) and `mask` (B, H, 1) bool inpaint rows as `server.sampler.sample` does: before every
+    network call the masked rows of x_t are `known` noised to that step's level with the request's x_T noise,
+    and after the last step `known` itself."""
     k = len(ac)
+    x_t_noise = noise[:, 0]
+
+    def impose(v: torch.Tensor, a_t: float) -> torch.Tensor:
+        if mask is None:
+            return v
+        level = known if a_t >= 1.0 else math.sqrt(a_t) * known + math.sqrt(1 - a_t) * x_t_noise
+        return torch.where(mask, level, v)
+
     if not 1 <= num_steps <= k:
         raise ValueError(f"num_steps must be in [1, {k}], got {num_steps}")
     if noise.shape[1] != n_noise(num_steps, k):
@@ -60,6 +74,7 @@ def sample(
     b = x.shape[0]
     if num_steps == k:
         for t in range(k - 1, -1, -1):
+            x = impose(x, float(ac[t]))
             eps = denoise(x, torch.full((b,), t, dtype=torch.long, device=x.device))
             a_t, a_prev = float(ac[t]), float(ac[t - 1]) if t > 0 else 1.0
             b_t, b_prev = 1 - a_t, 1 - a_prev
@@ -69,13 +84,14 @@ def sample(
             x = (math.sqrt(a_prev) * cur_b / b_t) * x0 + (math.sqrt(cur_a) * b_prev / b_t) * x
             if t > 0:
                 x = x + math.sqrt(max(b_prev / b_t * cur_b, 1e-20)) * noise[:, k - t]
-        return x
+        return impose(x, 1.0)
     step = k // num_steps
     for t in range(step * (num_steps - 1), -1, -step):
+        x = impose(x, float(ac[t]))
         eps = denoise(x, torch.full((b,), t, dtype=torch.long, device=x.device))
         a_t = float(ac[t])
         a_prev = float(ac[t - step]) if t - step >= 0 else 1.0
         x0 = ((x - math.sqrt(1 - a_t) * eps) / math.sqrt(a_t)).clamp(-clip, clip)
         eps = (x - math.sqrt(a_t) * x0) / math.sqrt(1 - a_t)
         x = math.sqrt(a_prev) * x0 + math.sqrt(1 - a_prev) * eps
-    return x
+    return impose(x, 1.0)

@@ -362,9 +362,10 @@ class DiffusionPolicy(nn.Module):
     @torch.no_grad()
     def predict_action(
         self, obs: dict[str, torch.Tensor], noise: torch.Tensor | None = None, num_steps: int | None = None,
-        normalized: bool = False,
+        normalized: bool = False, known: torch.Tensor | None = None, mask: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """Sample an action chunk (B, horizon, A); `noise` (B, n_noise, H, A) fixes every random draw."""
+        """Sample an action chunk (B, horizon, A); `noise` (B, n_noise, H, A) fixes every random draw; `known`
+        (normalised, B x H x A) and `mask` (B x H x 1) inpaint rows as the server does (`diffusion.sample`)."""
         cfg = self.cfg
         num_steps = num_steps or cfg.num_inference_steps
         cond = self.global_cond(obs)
@@ -374,7 +375,7 @@ class DiffusionPolicy(nn.Module):
         ac = self.alphas_cumprod.double().cpu().numpy()
         scale = cfg.sample_eps_scale
         eps = (lambda x, t: self.unet(x, t, cond)) if scale == 1.0 else (lambda x, t: scale * self.unet(x, t, cond))
-        x = diffusion.sample(eps, noise, num_steps, ac, cfg.clip_sample_range)
+        x = diffusion.sample(eps, noise, num_steps, ac, cfg.clip_sample_range, known, mask)
         return x if normalized else self.action_normalizer.unnormalize("action", x)
 
 
