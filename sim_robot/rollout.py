@@ -10,10 +10,16 @@ tick-based controller (e.g. client.ActionChunker's `act(obs)` once per tick) reu
 
 `run_episode` is the chunked loop (Diffusion Policy style): ask the policy for a chunk, execute the
 `n_action_steps` rows that `client.protocol.executed_rows` names (from row `n_obs_steps - 1`, the newest
-observation's action), ask again.
+observation's action), ask again. The simulation waits for each chunk: the policy's quality without latency.
+
+`run_delayed_episode` runs a `client.ActionChunker` as a robot does (it never waits for the server), with
+the latency counted in control ticks instead of wall time: the answer to a request sent during tick k is
+held back until tick k + 1 + delay_ticks. The outcome does not depend on the machine's speed (only on the
+episode seed and the server's noise draws), so asynchronous execution schemes can be compared on a slow machine.
 """
 from __future__ import annotations
 
+import threading
 from collections import deque
 
 import numpy as np
@@ -108,3 +114,93 @@ class ExpertPolicy:
         latest = {k: np.asarray(v)[-1] for k, v in obs.items()}
         action = np.asarray(self.expert.act(latest), dtype=np.float32)
         return np.repeat(action[None], n_obs_steps, axis=0)
+
+
+class TickDelayedPolicy:
+    """A policy whose answers come ``delay_ticks`` control ticks late, in the loop's ticks (see
+    :func:`run_delayed_episode`, which advances them). Calls made before :meth:`start` are not delayed."""
+
+    def __init__(self, policy, delay_ticks: int):
+        if delay_ticks < 0:
+            raise ValueError(f"delay_ticks must be >= 0, got {delay_ticks}")
+        self.policy, self.delay_ticks = policy, int(delay_ticks)
+        self._cv = threading.Condition()
+        self.tick = 0
+        self.entered = 0  # delayed calls that have started
+        self.pending_since: int | None = None  # tick the call in progress was sent in
+        self._started = False
+        self._episode = 0  # a call from an earlier episode is released, never held into the next one
+
+    @property
+    def last_response(self):
+        return getattr(self.policy, "last_response", None)
+
+    def start(self) -> None:
+        with self._cv:
+            self._started, self.tick, self.entered, self.pending_since = True, 0, 0, None
+            self._episode += 1
+
+    def predict(self, obs, **kw):
+        with self._cv:
+            if not self._started:
+                return self.policy.predict(obs, **kw)
+            sent, episode = self.tick, self._episode
+            self.entered += 1
+            self.pending_since = sent
+            self._cv.notify_all()
+        try:
+            out = self.policy.predict(obs, **kw)
+        finally:
+            with self._cv:
+                while self.tick < sent + 1 + self.delay_ticks and self._started and self._episode == episode:
+                    self._cv.wait(0.5)
+                if self._episode == episode:
+                    self.pending_since = None
+        return out
+
+    def advance(self) -> None:
+        with self._cv:
+            self.tick += 1
+            self._cv.notify_all()
+
+    def due(self) -> bool:
+        """True when the call in progress must be answered before the next tick."""
+        with self._cv:
+            return self.pending_since is not None and self.tick >= self.pending_since + 1 + self.delay_ticks
+
+    def wait_entered(self, n: int, timeout_s: float = 30.0) -> None:
+        with self._cv:
+            if not self._cv.wait_for(lambda: self.entered >= n, timeout_s):
+                raise TimeoutError(f"the chunker's request {n} did not reach the policy within {timeout_s} s")
+
+    def stop(self) -> None:
+        with self._cv:
+            self._started = False
+            self._cv.notify_all()
+
+
+def run_delayed_episode(env: UR5Env, chunker, delayed: TickDelayedPolicy, seed: int | None = None,
+                        timeout_s: float = 30.0) -> dict:
+    """One episode of ``chunker`` (an ``ActionChunker`` around ``delayed``, with ``max_wait_s=0``) whose
+    answers arrive ``delayed.delay_ticks`` ticks late; returns the episode metrics plus the chunker's stats."""
+    ep = Episode(env, seed=seed, n_obs_steps=1)
+    chunker.reset()
+    delayed.stop()
+    chunker.warmup(ep.obs)  # the robot does not start moving before a first chunk
+    requests_before = chunker.stats()["requests"]
+    delayed.start()
+    try:
+        while not ep.done:
+            action = chunker.act(ep.obs)
+            sent = chunker.stats()["requests"] - requests_before
+            delayed.wait_entered(sent, timeout_s)  # its send tick is recorded before time moves on
+            ep.tick(action)
+            delayed.advance()
+            if delayed.due() and not chunker.wait_answer(timeout_s):
+                raise TimeoutError(f"no answer within {timeout_s} s")
+    finally:
+        delayed.stop()
+    out = ep.metrics
+    out["steps"] = ep.steps
+    out["chunker"] = chunker.stats()
+    return out

@@ -36,6 +36,7 @@ import numpy as np
 
 import sim_robot
 from client import ActionChunker, LatencyStats, PolicyClient, PolicyError, ZenohPolicyClient
+from client.chunker import FALLBACKS
 from client.protocol import DEFAULT_ZENOH_ENDPOINT, DEFAULT_ZENOH_PREFIX
 from sim_robot.render import write_video
 from sim_robot.rollout import Episode, run_episode
@@ -227,6 +228,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--n-action-steps", type=int, default=None, help="default: the model's")
     p.add_argument("--prefetch-ticks", type=int, default=None, help="default: n_action_steps // 2; 0 = off")
     p.add_argument("--ensemble-m", type=float, default=None, help="ACT temporal ensembling weight (default off)")
+    p.add_argument("--inpaint", action="store_true",
+                   help="real-time chunking: send the actions still to run as prefix_actions (wall pace)")
+    p.add_argument("--fallback", choices=FALLBACKS, default="hold",
+                   help="what the chunker commands when no chunk covers a tick (wall pace)")
+    p.add_argument("--delay-ms", type=float, default=0.0,
+                   help="inject this much reply latency into every answer (wall pace)")
     p.add_argument("--num-inference-steps", type=int, default=None)
     p.add_argument("--timeout-s", type=float, default=5.0)
     p.add_argument("--zenoh-connect", action="append", default=None, metavar="ENDPOINT",
@@ -317,8 +324,10 @@ def main(argv: list[str] | None = None) -> int:
           f"task {args.task} at {env.control_hz:g} Hz, pace {args.pace}, transport {args.transport}", flush=True)
     latency = LatencyStats(100_000)
     rows, frames = [], []
-    chunker = ActionChunker(policy, n_act, env.control_hz, n_obs_steps=meta.n_obs_steps,
-                            prefetch_ticks=args.prefetch_ticks, ensemble_m=args.ensemble_m, predict_kwargs=kw)
+    chunk_policy = DelayedReplies(policy, args.delay_ms / 1000.0) if args.delay_ms > 0 else policy
+    chunker = ActionChunker(chunk_policy, n_act, env.control_hz, n_obs_steps=meta.n_obs_steps,
+                            prefetch_ticks=args.prefetch_ticks, ensemble_m=args.ensemble_m, predict_kwargs=kw,
+                            inpaint=args.inpaint, fallback=args.fallback)
     try:
         for i in range(args.episodes):
             seed = args.seed + i
@@ -365,6 +374,22 @@ def main(argv: list[str] | None = None) -> int:
             json.dump(_jsonable(doc), f)
         print(f"wrote {args.json}")
     return 0
+
+
+class DelayedReplies:
+    """A policy whose every answer is held back ``delay_s`` seconds (injected reply latency)."""
+
+    def __init__(self, policy, delay_s: float):
+        self.policy, self.delay_s = policy, delay_s
+
+    @property
+    def last_response(self):
+        return getattr(self.policy, "last_response", None)
+
+    def predict(self, obs, **kw):
+        out = self.policy.predict(obs, **kw)
+        time.sleep(self.delay_s)
+        return out
 
 
 class _KwPolicy:

@@ -262,3 +262,37 @@ def test_a_chunk_from_another_model_is_refused_until_reset():
         ch.reset()
         ch.warmup({"t": np.array([20], np.float32)})
         assert float(ch.act({"t": np.array([20], np.float32)})[0]) == 200.0  # the new episode takes version 2
+
+
+class CountingEnv:
+    """obs t = tick; ends after ``n`` steps; records the actions it was given."""
+
+    def __init__(self, n=20):
+        self.n, self.actions = n, []
+
+    def reset(self, seed=None):
+        self.t, self.actions = 0, []
+        return {"t": np.array([0.0], np.float32)}, {}
+
+    def step(self, action):
+        self.actions.append(float(action[0]))
+        self.t += 1
+        done = self.t >= self.n
+        return {"t": np.array([self.t], np.float32)}, 0.0, done, False, {"metrics": {"success": True}}
+
+
+@pytest.mark.parametrize("d", [0, 2])
+def test_delayed_episode_serves_each_chunk_from_tick_k_plus_1_plus_d(d):
+    from sim_robot.rollout import TickDelayedPolicy, run_delayed_episode
+
+    pol = RecordingPolicy()
+    delayed = TickDelayedPolicy(pol, d)
+    env = CountingEnv()
+    with ActionChunker(delayed, n_action_steps=8, control_hz=10, n_obs_steps=2, max_wait_s=0.0) as ch:
+        for _ in range(2):  # a second episode starts clean (no call held over from the first)
+            out = run_delayed_episode(env, ch, delayed, seed=0)
+    assert out["chunker"]["hold_ticks"] == 0
+    # warm-up chunk for ticks 0..7; the request of tick 4 (obs t=4) answers 40 + i for tick 4 + i, usable from 5 + d
+    first_new = 5 + d
+    assert env.actions[:first_new] == [float(t) for t in range(first_new)]
+    assert env.actions[first_new] == 40.0 + 1 + d
