@@ -22,7 +22,7 @@ from contextlib import asynccontextmanager
 from typing import Any
 
 import numpy as np
-from fastapi import FastAPI, Request
+from fastapi import FastAPI, Request, WebSocket
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from starlette.exceptions import HTTPException as StarletteHTTPException
@@ -34,6 +34,7 @@ from server.config import Settings
 from server.errors import ApiError
 from server.metrics import Metrics
 from server.registry import Registry
+from server.websocket_transport import serve as serve_websocket
 from server.zenoh_transport import ZenohTransport
 
 log = logging.getLogger("dpag.server")
@@ -162,17 +163,6 @@ def zenoh_auth_configured(config_path: str | None) -> bool:
     return "usrpwd" in text or "tls/" in text
 
 
-def _check_key(request: Request, key: str | None, what: str) -> None:
-    if key is None:
-        return
-    auth = request.headers.get("authorization", "")
-    scheme, _, token = auth.partition(" ")
-    if scheme.lower() != "bearer" or not token:
-        raise ApiError(401, "unauthorized", f"missing {what} key: send 'Authorization: Bearer <key>'")
-    if not hmac.compare_digest(token.strip().encode(), key.encode()):
-        raise ApiError(401, "unauthorized", f"wrong {what} key")
-
-
 async def _read_body(request: Request, limit: int) -> bytes:
     cl = request.headers.get("content-length")
     if cl is not None:
@@ -191,26 +181,6 @@ async def _read_body(request: Request, limit: int) -> bytes:
         chunks.append(chunk)
     return b"".join(chunks)
 
-
-def _decode(body: bytes, fmt: str, s: Settings) -> Any:
-    if not body:
-        raise ApiError(400, "bad_request", "empty body")
-    if fmt == "msgpack":
-        try:
-            return wire.unpackb(body, max_bytes=s.max_body_bytes, max_arrays=s.max_arrays,
-                                max_array_bytes=s.max_array_bytes)
-        except wire.WireError as e:
-            raise ApiError(400, "bad_request", f"undecodable msgpack body: {e}") from None
-    try:
-        return json.loads(body, object_pairs_hook=_bounded_object)
-    except (ValueError, RecursionError) as e:
-        raise ApiError(400, "bad_request", f"undecodable JSON body: {str(e)[:200]}") from None
-
-
-def _bounded_object(pairs: list) -> dict:
-    if len(pairs) > wire.MAX_MAP_LEN:
-        raise ValueError(f"a JSON object has {len(pairs)} keys, over the limit of {wire.MAX_MAP_LEN}")
-    return dict(pairs)
 
 
 def _setup_logging(level: str) -> None:
@@ -315,7 +285,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         fmt = _fmt(ctype, request.headers.get("accept", ""))
         model_label, rid = "_unknown", None
         try:
-            _check_key(request, s.api_key, "API")
+            service.check_key(request.headers, s.api_key, "API")
             entry = registry.get(name)
             model_label = entry.name
             if ctype not in MSGPACK_TYPES and ctype != JSON:
@@ -335,7 +305,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             body = await _read_body(request, s.max_body_bytes)
             # msgpack decodes at memory speed with its limits checked as it reads; JSON parsing of a large
             # body is slow Python work, so it runs off the event loop (health checks stay prompt)
-            obj = _decode(body, fmt, s) if fmt == "msgpack" else await asyncio.to_thread(_decode, body, fmt, s)
+            obj = (service.decode(body, fmt, s) if fmt == "msgpack" else
+                   await asyncio.to_thread(service.decode, body, fmt, s))
             if isinstance(obj, dict) and isinstance(obj.get("request_id"), str):
                 rid = obj["request_id"]
             entry, job, fut = service.submit(registry, name, obj, "http", deadline)
@@ -366,11 +337,20 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def predict_default(request: Request):
         return await predict(request, None)
 
+    @app.websocket("/")
+    async def websocket_default(websocket: WebSocket):
+        """openpi-compatible WebSocket for the default model (server.websocket_transport)."""
+        await serve_websocket(websocket, None, registry, metrics, s)
+
+    @app.websocket("/v1/models/{name}/ws")
+    async def websocket_named(websocket: WebSocket, name: str):
+        await serve_websocket(websocket, name, registry, metrics, s)
+
     @app.post("/v1/admin/reload", summary="re-scan the models directory and swap atomically (admin key when set)",
               responses={401: _err_doc("missing or wrong admin key")})
     async def reload(request: Request):
         try:
-            _check_key(request, s.admin_key or s.api_key, "admin")
+            service.check_key(request.headers, s.admin_key or s.api_key, "admin")
         except ApiError as e:
             return _error(e, "json")
 

@@ -8,6 +8,8 @@ was expected and what came).
 from __future__ import annotations
 
 import asyncio
+import hmac
+import json
 import math
 import secrets
 import time
@@ -17,8 +19,10 @@ from typing import Any
 
 import numpy as np
 
+from client import wire
 from client.protocol import max_prefix_len
 from server.batcher import Job, Result
+from server.config import Settings
 from server.errors import ApiError, invalid
 from server.registry import ModelEntry, Registry
 
@@ -34,6 +38,44 @@ MAX_LISTED = 16  # names an error message lists before "... and N more" (error b
 def _few(names: list[str]) -> list[str]:
     names = [n[:64] for n in names]
     return names if len(names) <= MAX_LISTED else names[:MAX_LISTED] + [f"... and {len(names) - MAX_LISTED} more"]
+
+
+def check_key(headers, key: str | None, what: str, schemes: tuple[str, ...] = ("bearer",)) -> None:
+    """Refuse (401) a request whose ``Authorization`` header does not carry ``key`` under one of ``schemes``
+    (lower case; the WebSocket also takes openpi-client's ``Api-Key``). No key configured: open."""
+    if key is None:
+        return
+    scheme, _, token = headers.get("authorization", "").partition(" ")
+    if scheme.lower() not in schemes or not token:
+        shown = " or ".join(f"'Authorization: {s.title()} <key>'" for s in schemes)
+        raise ApiError(401, "unauthorized", f"missing {what} key: send {shown}")
+    if not hmac.compare_digest(token.strip().encode(), key.encode()):
+        raise ApiError(401, "unauthorized", f"wrong {what} key")
+
+
+def decode(body: bytes, fmt: str, s: Settings) -> Any:
+    """A request body or message (``fmt`` "msgpack" or "json") within the configured limits; 400/413 otherwise."""
+    if not body:
+        raise ApiError(400, "bad_request", "empty body")
+    if len(body) > s.max_body_bytes:
+        raise ApiError(413, "payload_too_large", f"body is {len(body)} bytes, over the limit of {s.max_body_bytes} "
+                       "bytes", {"limit": s.max_body_bytes})
+    if fmt == "msgpack":
+        try:
+            return wire.unpackb(body, max_bytes=s.max_body_bytes, max_arrays=s.max_arrays,
+                                max_array_bytes=s.max_array_bytes)
+        except wire.WireError as e:
+            raise ApiError(400, "bad_request", f"undecodable msgpack body: {e}") from None
+    try:
+        return json.loads(body, object_pairs_hook=_bounded_object)
+    except (ValueError, RecursionError) as e:
+        raise ApiError(400, "bad_request", f"undecodable JSON body: {str(e)[:200]}") from None
+
+
+def _bounded_object(pairs: list) -> dict:
+    if len(pairs) > wire.MAX_MAP_LEN:
+        raise ValueError(f"a JSON object has {len(pairs)} keys, over the limit of {wire.MAX_MAP_LEN}")
+    return dict(pairs)
 
 
 def _describe(v: Any) -> str:

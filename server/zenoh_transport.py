@@ -127,15 +127,7 @@ class ZenohTransport:
 
     # ------------------------------------------------------------------ handlers (zenoh threads)
     def _decode(self, payload) -> object:
-        data = payload.to_bytes() if payload is not None else b""
-        s = self.settings
-        if len(data) > s.max_body_bytes:
-            raise ApiError(413, "payload_too_large", f"payload is {len(data)} bytes, over the limit of {s.max_body_bytes}")
-        try:
-            return wire.unpackb(data, max_bytes=s.max_body_bytes, max_arrays=s.max_arrays,
-                                max_array_bytes=s.max_array_bytes)
-        except wire.WireError as e:
-            raise ApiError(400, "bad_request", f"undecodable msgpack payload: {e}") from None
+        return service.decode(payload.to_bytes() if payload is not None else b"", "msgpack", self.settings)
 
     def _deadline(self) -> float:
         return time.monotonic() + self.settings.request_timeout_ms / 1000.0
