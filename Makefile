@@ -3,7 +3,7 @@
 PY := .venv/bin/python
 STAMP := .venv/.installed-all
 
-.PHONY: demo test venv bench clean
+.PHONY: demo test test-fast lint venv bench clean
 
 $(STAMP): pyproject.toml
 	python3 -m venv .venv
@@ -18,6 +18,13 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	MUJOCO_GL=$${MUJOCO_GL:-egl} $(PY) -m pytest -q
+
+test-fast: $(STAMP)
+	MUJOCO_GL=$${MUJOCO_GL:-egl} $(PY) -m pytest -q -m "not slow"
+
+lint: $(STAMP)
+	.venv/bin/ruff check .
+	.venv/bin/ruff format --check .
 
 bench: $(STAMP)
 	$(PY) bench/train_step.py

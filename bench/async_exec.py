@@ -18,6 +18,7 @@ robot still executes from its chunk; the server inpaints them).
 Writes ``OUT/<task>_episodes.csv`` (one row per episode), ``OUT/<task>.csv`` (mean and std per cell) and
 ``OUT/<task>.png``.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -46,8 +47,11 @@ METHODS = ("naive", "ensemble", "weighted", "inpaint")
 
 
 def chunker_for(method: str, policy, n_action_steps: int, n_obs_steps: int, hz: float, d: int) -> ActionChunker:
-    kw = {"ensemble": {"ensemble_m": 0.01}, "weighted": {"blend_new": 0.7},
-          "inpaint": {"inpaint": True, "prefix_ticks": d + 1}}.get(method, {})
+    kw = {
+        "ensemble": {"ensemble_m": 0.01},
+        "weighted": {"blend_new": 0.7},
+        "inpaint": {"inpaint": True, "prefix_ticks": d + 1},
+    }.get(method, {})
     return ActionChunker(policy, n_action_steps, hz, n_obs_steps=n_obs_steps, max_wait_s=0.0, **kw)
 
 
@@ -65,10 +69,22 @@ def summarise(rows: list[dict]) -> list[dict]:
             return (float(v.mean()), float(v.std())) if v.size else (float("nan"), float("nan"))
 
         jerk, ttc, hold = ms("avg_jerk"), ms("time_to_complete"), ms("hold_ticks")
-        out.append({"method": method, "delay_ticks": d, "delay_ms": d * 100, "episodes": len(rs),
-                    "success_rate_%": 100.0 * wins / len(rs), "success_ci95_lo": lo, "success_ci95_hi": hi,
-                    "avg_jerk_mean": jerk[0], "avg_jerk_std": jerk[1], "time_to_complete_mean": ttc[0],
-                    "time_to_complete_std": ttc[1], "hold_ticks_mean": hold[0]})
+        out.append(
+            {
+                "method": method,
+                "delay_ticks": d,
+                "delay_ms": d * 100,
+                "episodes": len(rs),
+                "success_rate_%": 100.0 * wins / len(rs),
+                "success_ci95_lo": lo,
+                "success_ci95_hi": hi,
+                "avg_jerk_mean": jerk[0],
+                "avg_jerk_std": jerk[1],
+                "time_to_complete_mean": ttc[0],
+                "time_to_complete_std": ttc[1],
+                "hold_ticks_mean": hold[0],
+            }
+        )
     return out
 
 
@@ -92,10 +108,17 @@ def plot(summary: list[dict], path: Path, title: str) -> None:
         rs = sorted((r for r in summary if r["method"] == m), key=lambda r: r["delay_ticks"])
         x = [r["delay_ms"] for r in rs]
         axes[0].plot(x, [r["success_rate_%"] for r in rs], marker="o", label=m)
-        axes[1].errorbar(x, [r["avg_jerk_mean"] for r in rs], [r["avg_jerk_std"] for r in rs], marker="o",
-                         capsize=3, label=m)
-        axes[2].errorbar(x, [r["time_to_complete_mean"] for r in rs], [r["time_to_complete_std"] for r in rs],
-                         marker="o", capsize=3, label=m)
+        axes[1].errorbar(
+            x, [r["avg_jerk_mean"] for r in rs], [r["avg_jerk_std"] for r in rs], marker="o", capsize=3, label=m
+        )
+        axes[2].errorbar(
+            x,
+            [r["time_to_complete_mean"] for r in rs],
+            [r["time_to_complete_std"] for r in rs],
+            marker="o",
+            capsize=3,
+            label=m,
+        )
     for ax, key in zip(axes, ("success_rate_%", "avg_jerk_mean", "time_to_complete_mean")):
         if sync:
             ax.axhline(sync[0][key], color="k", ls="--", lw=1, label="synchronous (robot waits)")
@@ -119,8 +142,10 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=1000, help="first held-out episode seed")
     p.add_argument("--out", type=Path, default=REPO / "results" / "async_exec")
     a = p.parse_args(argv)
-    bundle_dir = (a.bundle or next(q for q in sorted((REPO / "server" / "default_models").glob("*/*"))
-                                   if (q / "model.json").exists())).resolve()
+    bundle_dir = (
+        a.bundle
+        or next(q for q in sorted((REPO / "server" / "default_models").glob("*/*")) if (q / "model.json").exists())
+    ).resolve()
     b = read_bundle(bundle_dir)
     task = a.task or b.name
     env = sim_robot.make(task)
@@ -136,21 +161,34 @@ def main(argv=None) -> int:
             bar = tqdm(total=len(cells) * a.episodes, desc=f"{task} async execution", unit="ep")
             for method, d in cells:
                 delayed = TickDelayedPolicy(client, d)
-                chunker = None if method == "synchronous" else \
-                    chunker_for(method, delayed, b.n_action_steps, b.n_obs_steps, env.control_hz, d)
+                chunker = (
+                    None
+                    if method == "synchronous"
+                    else chunker_for(method, delayed, b.n_action_steps, b.n_obs_steps, env.control_hz, d)
+                )
                 for i in range(a.episodes):
                     seed = a.seed + i
                     if chunker is None:
-                        m = run_episode(env, client, seed=seed, n_obs_steps=b.n_obs_steps,
-                                        n_action_steps=b.n_action_steps)
+                        m = run_episode(
+                            env, client, seed=seed, n_obs_steps=b.n_obs_steps, n_action_steps=b.n_action_steps
+                        )
                         holds = 0
                     else:
                         m = run_delayed_episode(env, chunker, delayed, seed)
                         holds = m["chunker"]["hold_ticks"] + m["chunker"]["none_ticks"]
-                    rows.append({"method": method, "delay_ticks": d, "seed": seed, "success": bool(m["success"]),
-                                 "avg_jerk": float(m["avg_jerk"]),
-                                 "time_to_complete": float(m["time_to_complete"]) if m.get("time_to_complete")
-                                 is not None else float("nan"), "hold_ticks": holds})
+                    rows.append(
+                        {
+                            "method": method,
+                            "delay_ticks": d,
+                            "seed": seed,
+                            "success": bool(m["success"]),
+                            "avg_jerk": float(m["avg_jerk"]),
+                            "time_to_complete": float(m["time_to_complete"])
+                            if m.get("time_to_complete") is not None
+                            else float("nan"),
+                            "hold_ticks": holds,
+                        }
+                    )
                     bar.update()
                 if chunker is not None:
                     chunker.close()
@@ -163,10 +201,12 @@ def main(argv=None) -> int:
     print(f"\n{task}, {b.name} v{b.version}: {a.episodes} held-out seeds per cell ({time.perf_counter() - t0:.0f} s)")
     print(f"{'method':>12} {'delay':>6} {'success %':>10} {'95% CI':>10} {'jerk':>14} {'t done s':>12} {'holds':>6}")
     for r in summary:
-        print(f"{r['method']:>12} {r['delay_ms']:>4}ms {r['success_rate_%']:>10.0f} "
-              f"{'[%.0f, %.0f]' % (r['success_ci95_lo'], r['success_ci95_hi']):>10} "
-              f"{r['avg_jerk_mean']:>7.2f}+-{r['avg_jerk_std']:<5.2f} {r['time_to_complete_mean']:>6.2f}+-"
-              f"{r['time_to_complete_std']:<4.2f} {r['hold_ticks_mean']:>6.1f}")
+        print(
+            f"{r['method']:>12} {r['delay_ms']:>4}ms {r['success_rate_%']:>10.0f} "
+            f"{'[{:.0f}, {:.0f}]'.format(r['success_ci95_lo'], r['success_ci95_hi']):>10} "
+            f"{r['avg_jerk_mean']:>7.2f}+-{r['avg_jerk_std']:<5.2f} {r['time_to_complete_mean']:>6.2f}+-"
+            f"{r['time_to_complete_std']:<4.2f} {r['hold_ticks_mean']:>6.1f}"
+        )
     print(f"wrote {a.out / (task + '.csv')}, {a.out / (task + '_episodes.csv')} and {a.out / (task + '.png')}")
     return 0
 

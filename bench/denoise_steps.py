@@ -10,6 +10,7 @@ count equal to the scheduler's ``num_train_timesteps`` is DDPM, fewer is DDIM. R
 with its Wilson 95% interval, average jerk, time to complete, and the chunk's server-side inference p50/p99.
 Writes ``OUT/<bundle name>.csv``.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -51,22 +52,53 @@ def main(argv=None) -> int:
         with Server(models, Path(tmp) / "server.log") as srv:
             for steps in a.steps:
                 out = Path(tmp) / f"steps_{steps}.json"
-                run_logged([sys.executable, "-m", "sim_robot.run", "--server", srv.url, "--task", task,
-                            "--pace", "sync", "--episodes", str(a.episodes), "--seed", str(a.seed),
-                            "--num-inference-steps", str(steps), "--json", str(out)],
-                           Path(tmp) / "run.log", child_env())
+                run_logged(
+                    [
+                        sys.executable,
+                        "-m",
+                        "sim_robot.run",
+                        "--server",
+                        srv.url,
+                        "--task",
+                        task,
+                        "--pace",
+                        "sync",
+                        "--episodes",
+                        str(a.episodes),
+                        "--seed",
+                        str(a.seed),
+                        "--num-inference-steps",
+                        str(steps),
+                        "--json",
+                        str(out),
+                    ],
+                    Path(tmp) / "run.log",
+                    child_env(),
+                )
                 res = json.loads(out.read_text())
                 eps, s = res["episodes"], res["summary"]
                 wins = sum(bool(e["metrics"]["success"]) for e in eps)
                 lo, hi = wilson_interval(wins, len(eps))
-                rows.append({"steps": steps, "sampler": "DDPM" if steps == b.num_train_timesteps else "DDIM",
-                             "episodes": len(eps), "success_rate_%": 100.0 * wins / len(eps),
-                             "success_ci95_lo": lo, "success_ci95_hi": hi, "avg_jerk": s["avg_jerk"],
-                             "time_to_complete": s["time_to_complete"], "infer_p50_ms": s["infer_p50_ms"],
-                             "infer_p99_ms": s["infer_p99_ms"]})
+                rows.append(
+                    {
+                        "steps": steps,
+                        "sampler": "DDPM" if steps == b.num_train_timesteps else "DDIM",
+                        "episodes": len(eps),
+                        "success_rate_%": 100.0 * wins / len(eps),
+                        "success_ci95_lo": lo,
+                        "success_ci95_hi": hi,
+                        "avg_jerk": s["avg_jerk"],
+                        "time_to_complete": s["time_to_complete"],
+                        "infer_p50_ms": s["infer_p50_ms"],
+                        "infer_p99_ms": s["infer_p99_ms"],
+                    }
+                )
                 r = rows[-1]
-                print(f"{r['sampler']}-{steps}: success {r['success_rate_%']:.0f}% [{lo:.0f}, {hi:.0f}], "
-                      f"inference p50 {r['infer_p50_ms']:.1f} ms", flush=True)
+                print(
+                    f"{r['sampler']}-{steps}: success {r['success_rate_%']:.0f}% [{lo:.0f}, {hi:.0f}], "
+                    f"inference p50 {r['infer_p50_ms']:.1f} ms",
+                    flush=True,
+                )
     a.out.mkdir(parents=True, exist_ok=True)
     path = a.out / f"{b.name}.csv"
     with open(path, "w", newline="") as f:
@@ -75,12 +107,16 @@ def main(argv=None) -> int:
         for r in rows:
             w.writerow({k: (f"{v:.4g}" if isinstance(v, float) else v) for k, v in r.items()})
     print(f"\n{b.name} v{b.version} on {task}, {a.episodes} held-out seeds from {a.seed}, --pace sync")
-    print(f"{'sampler':>9} {'success %':>10} {'95% CI':>10} {'jerk':>7} {'t done s':>9} {'infer p50 ms':>13} "
-          f"{'p99 ms':>7}")
+    print(
+        f"{'sampler':>9} {'success %':>10} {'95% CI':>10} {'jerk':>7} {'t done s':>9} {'infer p50 ms':>13} "
+        f"{'p99 ms':>7}"
+    )
     for r in rows:
-        print(f"{r['sampler'] + '-' + str(r['steps']):>9} {r['success_rate_%']:>10.0f} "
-              f"{'[%.0f, %.0f]' % (r['success_ci95_lo'], r['success_ci95_hi']):>10} {r['avg_jerk']:>7.2f} "
-              f"{r['time_to_complete']:>9.2f} {r['infer_p50_ms']:>13.1f} {r['infer_p99_ms']:>7.1f}")
+        print(
+            f"{r['sampler'] + '-' + str(r['steps']):>9} {r['success_rate_%']:>10.0f} "
+            f"{'[{:.0f}, {:.0f}]'.format(r['success_ci95_lo'], r['success_ci95_hi']):>10} {r['avg_jerk']:>7.2f} "
+            f"{r['time_to_complete']:>9.2f} {r['infer_p50_ms']:>13.1f} {r['infer_p99_ms']:>7.1f}"
+        )
     print(f"wrote {path}")
     return 0
 

@@ -23,10 +23,12 @@ Every timing is the median of --reps repetitions after one warm-up; a cell stops
 repetition) once it has used --cell-seconds, and is then marked with '*'.  DDPM-100 of the big U-Net at
 batch 8 in PyTorch eager takes tens of seconds per chunk on 2 cores, so it usually gets one repetition.
 """
+
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import os
 import platform
@@ -51,8 +53,10 @@ from training import export as export_lib  # noqa: E402
 from training.config import PolicyConfig  # noqa: E402
 from training.model import DiffusionPolicy, limits_stats  # noqa: E402
 
-OBS_SPEC = {"agent_pos": {"shape": [3], "dtype": "float32", "image": False},
-            "candies": {"shape": [6], "dtype": "float32", "image": False}}
+OBS_SPEC = {
+    "agent_pos": {"shape": [3], "dtype": "float32", "image": False},
+    "candies": {"shape": [6], "dtype": "float32", "image": False},
+}
 MODELS = {"small": (64, 128, 256), "dp": (256, 512, 1024)}
 PATHS = {"torch": "PyTorch eager", "ort": "ORT bundle", "ort-conv1d": "ORT Conv1d graph"}
 
@@ -68,8 +72,9 @@ def make_run(run_dir: Path, down_dims: tuple[int, ...], seed: int = 0) -> None:
         stats[k] = limits_stats(rng.uniform(-0.5, 0.5, (1000, *s["shape"])))
     policy.set_normalizer(stats)
     (run_dir / "checkpoints").mkdir(parents=True)
-    (run_dir / "config.json").write_text(json.dumps({
-        "policy": dataclasses.asdict(cfg), "train": {"extra": {"task": "bench"}}, "data": {"episodes": 0}}))
+    (run_dir / "config.json").write_text(
+        json.dumps({"policy": dataclasses.asdict(cfg), "train": {"extra": {"task": "bench"}}, "data": {"episodes": 0}})
+    )
     torch.save({"ema": {"model": policy.state_dict(), "step": 0}}, run_dir / "checkpoints" / "latest.pt")
 
 
@@ -81,9 +86,16 @@ def conv1d_bundle(policy: DiffusionPolicy, bundle: bundle_lib.Bundle, out: Path)
     args = (torch.zeros(2, cfg.horizon, cfg.action_dim), torch.zeros(2, dtype=torch.long), torch.zeros(2, cond_dim))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        torch.onnx.export(policy.unet, args, str(out / "plain.onnx"), input_names=["sample", "timestep", "global_cond"],
-                          output_names=["eps"], opset_version=export_lib.OPSET, dynamo=False,
-                          dynamic_axes={k: {0: "batch"} for k in ("sample", "timestep", "global_cond", "eps")})
+        torch.onnx.export(
+            policy.unet,
+            args,
+            str(out / "plain.onnx"),
+            input_names=["sample", "timestep", "global_cond"],
+            output_names=["eps"],
+            opset_version=export_lib.OPSET,
+            dynamo=False,
+            dynamic_axes={k: {0: "batch"} for k in ("sample", "timestep", "global_cond", "eps")},
+        )
     files = {bundle_lib.OBS_ENCODER: bundle.path / bundle_lib.OBS_ENCODER, bundle_lib.NOISE_PRED: out / "plain.onnx"}
     dst = out / "bundle"
     bundle_lib.write_bundle(dst, {k: v for k, v in bundle.meta.items() if k != "files"}, files)
@@ -137,9 +149,13 @@ def timed(fn, warmup, reps: int, budget: float) -> tuple[float, int, bool]:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python bench/inference.py", description=__doc__.split("\n\n")[0])
-    p.add_argument("--threads", type=int, default=1,
-                   help="torch.set_num_threads and ORT intra-op threads, equal for both (default 1: the server's "
-                        "default on 2 cores; on a shared machine 2 OpenMP threads spin-wait for each other)")
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="torch.set_num_threads and ORT intra-op threads, equal for both (default 1: the server's "
+        "default on 2 cores; on a shared machine 2 OpenMP threads spin-wait for each other)",
+    )
     p.add_argument("--reps", type=int, default=3)
     p.add_argument("--cell-seconds", type=float, default=15.0, help="time budget of one table cell")
     p.add_argument("--models", default="small,dp", help=f"comma list of {sorted(MODELS)}")
@@ -159,15 +175,28 @@ def main(argv=None) -> int:
     steps = [int(x) for x in a.steps.split(",")]
     threads = a.threads
 
-    cpu = next((ln.split(":", 1)[1].strip() for ln in open("/proc/cpuinfo") if ln.startswith("model name")),
-               platform.processor()) if os.path.exists("/proc/cpuinfo") else platform.processor()
-    print(f"# bench/inference.py  {time.strftime('%Y-%m-%d %H:%M:%S')}  {cpu}, {os.cpu_count()} logical cores, "
-          f"load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
-    print(f"# torch {torch.__version__} (set_num_threads({threads})), onnxruntime {ort.__version__} "
-          f"(intra_op_num_threads={threads}, inter_op 1, ORT_ENABLE_ALL), numpy {np.__version__}")
+    cpu = (
+        next(
+            (ln.split(":", 1)[1].strip() for ln in open("/proc/cpuinfo") if ln.startswith("model name")),
+            platform.processor(),
+        )
+        if os.path.exists("/proc/cpuinfo")
+        else platform.processor()
+    )
+    print(
+        f"# bench/inference.py  {time.strftime('%Y-%m-%d %H:%M:%S')}  {cpu}, {os.cpu_count()} logical cores, "
+        f"load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}"
+    )
+    print(
+        f"# torch {torch.__version__} (set_num_threads({threads})), onnxruntime {ort.__version__} "
+        f"(intra_op_num_threads={threads}, inter_op 1, ORT_ENABLE_ALL), numpy {np.__version__}"
+    )
     gemm0, bw = gemm_gflops(threads), read_gbps(threads)
-    print(f"# float32 GEMM rate (torch 2048^2 matmul, {threads} thread(s)): {gemm0:.1f} GFLOP/s; "
-          f"memory read bandwidth (torch sum of 512 MB): {bw:.1f} GB/s", flush=True)
+    print(
+        f"# float32 GEMM rate (torch 2048^2 matmul, {threads} thread(s)): {gemm0:.1f} GFLOP/s; "
+        f"memory read bandwidth (torch sum of 512 MB): {bw:.1f} GB/s",
+        flush=True,
+    )
 
     results, info = {}, {}
     with tempfile.TemporaryDirectory(prefix="bench-inference-") as tmp:
@@ -177,17 +206,20 @@ def main(argv=None) -> int:
             make_run(run, MODELS[m])
             t0 = time.perf_counter()
             rows = export_lib.export(run, tmp / "models" / m / "1")
-            print(f"# {m}: exported in {time.perf_counter() - t0:.1f} s, parity max |ort - torch| "
-                  + ", ".join(f"B{r['batch']} {r['sampler']}-{r['steps']} {r['max_abs_diff']:.1e}" for r in rows),
-                  flush=True)
+            print(
+                f"# {m}: exported in {time.perf_counter() - t0:.1f} s, parity max |ort - torch| "
+                + ", ".join(f"B{r['batch']} {r['sampler']}-{r['steps']} {r['max_abs_diff']:.1e}" for r in rows),
+                flush=True,
+            )
             policy = export_lib.load_policy(run)[0]
             bundle = bundle_lib.read_bundle(tmp / "models" / m / "1")
             runners = {}
             if "ort" in paths:
                 runners["ort"] = bundle_lib.OrtPolicy(bundle, intra_op_threads=threads)
             if "ort-conv1d" in paths:
-                runners["ort-conv1d"] = bundle_lib.OrtPolicy(conv1d_bundle(policy, bundle, tmp / "conv1d" / m),
-                                                             intra_op_threads=threads)
+                runners["ort-conv1d"] = bundle_lib.OrtPolicy(
+                    conv1d_bundle(policy, bundle, tmp / "conv1d" / m), intra_op_threads=threads
+                )
             unet_params = sum(x.numel() for x in policy.unet.parameters())
             info[m] = {"params": unet_params, "dims": MODELS[m]}
             K = policy.cfg.num_train_timesteps
@@ -204,16 +236,20 @@ def main(argv=None) -> int:
                         if q == "torch":
                             torch.set_num_threads(threads)
                             noise_t, warm_t = torch.from_numpy(noise), torch.from_numpy(warm_noise)
-                            fn = lambda: policy.predict_action(obs_t, noise=noise_t, num_steps=n)  # noqa: E731
-                            warm = lambda: policy.predict_action(obs_t, noise=warm_t, num_steps=1)  # noqa: E731
+                            fn = functools.partial(policy.predict_action, obs_t, noise=noise_t, num_steps=n)
+                            warm = functools.partial(policy.predict_action, obs_t, noise=warm_t, num_steps=1)
                         else:
                             r = runners[q]
-                            fn = lambda r=r: r.predict(obs, noise, n)  # noqa: E731
-                            warm = lambda r=r: r.predict(obs, warm_noise, 1)  # noqa: E731
+                            fn = functools.partial(r.predict, obs, noise, n)
+                            warm = functools.partial(r.predict, obs, warm_noise, 1)
                         results[key][q] = timed(fn, warm, a.reps, a.cell_seconds)
                         sec, reps, capped = results[key][q]
-                        print(f"#   {m:5s} {_sampler(n, K):8s} B={b}  {q:10s} {sec * 1e3:10.1f} ms  ({reps} rep{'s' * (reps > 1)}"
-                              f"{', capped' if capped else ''})", flush=True)
+                        print(
+                            f"#   {m:5s} {_sampler(n, K):8s} B={b}  {q:10s} {sec * 1e3:10.1f} ms  "
+                            f"({reps} rep{'s' * (reps > 1)}"
+                            f"{', capped' if capped else ''})",
+                            flush=True,
+                        )
             del runners
     gemm1 = gemm_gflops(threads)
     gemm = max(gemm0, gemm1)
@@ -241,8 +277,13 @@ def _table(results, info, models, steps, batches, paths, gemm, bw, threads, K) -
             for b in batches:
                 r = results[(m, n, b)]
                 floor = r["flops"] / (gemm * 1e9) * 1e3
-                row = [f"{'x'.join(str(d) for d in info[m]['dims'])} ({info[m]['params'] / 1e6:.1f} M)", _sampler(n, K),
-                       str(b), f"{floor:.2f}", f"{r['weight_bytes'] / (bw * 1e9) * 1e3:.1f}"]
+                row = [
+                    f"{'x'.join(str(d) for d in info[m]['dims'])} ({info[m]['params'] / 1e6:.1f} M)",
+                    _sampler(n, K),
+                    str(b),
+                    f"{floor:.2f}",
+                    f"{r['weight_bytes'] / (bw * 1e9) * 1e3:.1f}",
+                ]
                 for q in paths:
                     sec, _, c = r[q]
                     capped |= c
@@ -256,12 +297,14 @@ def _table(results, info, models, steps, batches, paths, gemm, bw, threads, K) -
                 print("| " + " | ".join(row) + " |")
     big = max(v["params"] for v in info.values()) * 4
     print()
-    print(f"ms = wall time of one call producing B action chunks (observation encoder + the whole denoising loop), "
-          f"{threads} intra-op thread(s) on every path. floor = FLOPs per call / {gemm:.0f} GFLOP/s (float32 GEMM "
-          f"measured in this run); DRAM weights = U-Net float32 weights x steps / {bw:.1f} GB/s (read bandwidth "
-          f"measured in this run): what streaming every weight from memory once per step costs, the real batch-1 "
-          f"floor of a U-Net too big for the caches (largest here: {big / 1e6:.0f} MB). Last column: cost "
-          f"per chunk at batch {batches[-1]} over batch {batches[0]} (< 1: batching pays).")
+    print(
+        f"ms = wall time of one call producing B action chunks (observation encoder + the whole denoising loop), "
+        f"{threads} intra-op thread(s) on every path. floor = FLOPs per call / {gemm:.0f} GFLOP/s (float32 GEMM "
+        f"measured in this run); DRAM weights = U-Net float32 weights x steps / {bw:.1f} GB/s (read bandwidth "
+        f"measured in this run): what streaming every weight from memory once per step costs, the real batch-1 "
+        f"floor of a U-Net too big for the caches (largest here: {big / 1e6:.0f} MB). Last column: cost "
+        f"per chunk at batch {batches[-1]} over batch {batches[0]} (< 1: batching pays)."
+    )
     if capped:
         print("* fewer repetitions than --reps: the cell reached --cell-seconds.")
 

@@ -9,6 +9,7 @@ model's spec (ActionChunker + client; no simulator, so the loop's own work is on
 TCP proxy that holds back every byte from the server by that many ms (0 = direct), to show what prefetch buys
 when latency exceeds a tick. Total time is bounded: configs x delays x --seconds, plus server start.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -102,17 +103,28 @@ class DelayProxy:
                 pass
 
 
-
 def synthetic_obs(spec: dict, rng: np.random.Generator) -> dict:
     """One step of observation for the spec (uint8 images, float32 low-dim in [-0.5, 0.5])."""
-    return {k: (rng.integers(0, 256, s["shape"], dtype=np.uint8) if s["dtype"] == "uint8"
-                else rng.uniform(-0.5, 0.5, s["shape"]).astype(np.float32)) for k, s in spec.items()}
+    return {
+        k: (
+            rng.integers(0, 256, s["shape"], dtype=np.uint8)
+            if s["dtype"] == "uint8"
+            else rng.uniform(-0.5, 0.5, s["shape"]).astype(np.float32)
+        )
+        for k, s in spec.items()
+    }
 
 
 def run_loop(policy, meta: dict, hz: float, seconds: float, prefetch_ticks: int) -> dict:
     n_act = int(meta["n_action_steps"])
-    ch = ActionChunker(policy, n_act, hz, n_obs_steps=int(meta["n_obs_steps"]), prefetch_ticks=prefetch_ticks,
-                       hold_action=np.zeros(int(meta["action_dim"])))
+    ch = ActionChunker(
+        policy,
+        n_act,
+        hz,
+        n_obs_steps=int(meta["n_obs_steps"]),
+        prefetch_ticks=prefetch_ticks,
+        hold_action=np.zeros(int(meta["action_dim"])),
+    )
     rng = np.random.default_rng(0)
     spec = meta["obs_spec"]
     ticks = max(int(seconds * hz), 2)
@@ -137,21 +149,45 @@ def run_loop(policy, meta: dict, hz: float, seconds: float, prefetch_ticks: int)
             nxt = now
     s = ch.stats()
     ch.close()
-    new = policy.stats.timings()[-(policy.stats.count - n0):] if policy.stats.count > n0 else []
+    new = policy.stats.timings()[-(policy.stats.count - n0) :] if policy.stats.count > n0 else []
     lat = LatencyStats(max(len(new), 1))
     for x in new:
         lat.record(x)
     rt = lat.summary()["round_trip_ms"]
-    return {"ticks": ticks, "wall_s": time.perf_counter() - start,
-            "tick_p50_ms": 1e3 * float(np.percentile(tick_s, 50)), "tick_p99_ms": 1e3 * float(np.percentile(tick_s, 99)),
-            "tick_max_ms": 1e3 * max(tick_s), "act_p99_ms": 1e3 * float(np.percentile(act_s, 99)),
-            "act_max_ms": 1e3 * max(act_s), "fresh_%": 100.0 * s["fresh_fraction"], "holds": s["holds"],
-            "stale_skipped": s["actions_dropped_stale"], "requests": s["requests"],
-            "rtt_p50_ms": rt["p50"], "rtt_p99_ms": rt["p99"]}
+    return {
+        "ticks": ticks,
+        "wall_s": time.perf_counter() - start,
+        "tick_p50_ms": 1e3 * float(np.percentile(tick_s, 50)),
+        "tick_p99_ms": 1e3 * float(np.percentile(tick_s, 99)),
+        "tick_max_ms": 1e3 * max(tick_s),
+        "act_p99_ms": 1e3 * float(np.percentile(act_s, 99)),
+        "act_max_ms": 1e3 * max(act_s),
+        "fresh_%": 100.0 * s["fresh_fraction"],
+        "holds": s["holds"],
+        "stale_skipped": s["actions_dropped_stale"],
+        "requests": s["requests"],
+        "rtt_p50_ms": rt["p50"],
+        "rtt_p99_ms": rt["p99"],
+    }
 
 
-COLS = ("transport", "delay_ms", "prefetch", "ticks", "tick_p50_ms", "tick_p99_ms", "tick_max_ms", "act_p99_ms",
-        "act_max_ms", "fresh_%", "holds", "stale_skipped", "requests", "rtt_p50_ms", "rtt_p99_ms")
+COLS = (
+    "transport",
+    "delay_ms",
+    "prefetch",
+    "ticks",
+    "tick_p50_ms",
+    "tick_p99_ms",
+    "tick_max_ms",
+    "act_p99_ms",
+    "act_max_ms",
+    "fresh_%",
+    "holds",
+    "stale_skipped",
+    "requests",
+    "rtt_p50_ms",
+    "rtt_p99_ms",
+)
 
 
 def fmt_row(r: dict) -> str:
@@ -172,8 +208,12 @@ def main(argv=None) -> int:
     p.add_argument("--seconds", type=float, default=4.0, help="per configuration")
     p.add_argument("--delay-ms", type=float, nargs="+", default=[0.0, 250.0])
     p.add_argument("--transports", nargs="+", choices=("http", "zenoh"), default=["http", "zenoh"])
-    p.add_argument("--prefetch-ticks", type=int, default=None,
-                   help="prefetch threshold of the 'on' runs (default n_action_steps // 2); 'off' is 0")
+    p.add_argument(
+        "--prefetch-ticks",
+        type=int,
+        default=None,
+        help="prefetch threshold of the 'on' runs (default n_action_steps // 2); 'off' is 0",
+    )
     args = p.parse_args(argv)
     if (args.models_dir is None) == (args.server is None):
         p.error("give exactly one of --models-dir (start a server) or --server (use a running one)")
@@ -195,8 +235,10 @@ def main(argv=None) -> int:
             with PolicyClient(url, model=name, timeout_s=5) as h:
                 info = h.info()
         meta = info
-        print(f"model {meta['name']}: horizon {meta['horizon']}, n_obs_steps {meta['n_obs_steps']}, "
-              f"n_action_steps {meta['n_action_steps']}; loop {args.control_hz:g} Hz, {args.seconds:g} s per config")
+        print(
+            f"model {meta['name']}: horizon {meta['horizon']}, n_obs_steps {meta['n_obs_steps']}, "
+            f"n_action_steps {meta['n_action_steps']}; loop {args.control_hz:g} Hz, {args.seconds:g} s per config"
+        )
         print("  ".join(c.rjust(max(len(c), 6)) for c in COLS), flush=True)
         http_port = int(url.rsplit(":", 1)[1].split("/")[0])
         for transport in args.transports:

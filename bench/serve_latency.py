@@ -9,6 +9,7 @@ BUNDLE_DIR defaults to the embedded default bundle (server/default_models/<name>
 * throughput (chunks/s) with 1, 4 and 16 concurrent HTTP clients, dynamic batching on and off.
 Every loop is bounded by --n requests or --seconds.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -45,8 +46,11 @@ def make_obs(bundle, seed=0):
     out = {}
     for k, s in bundle.obs_spec.items():
         shape = (bundle.n_obs_steps, *s["shape"])
-        out[k] = (rng.integers(0, 256, shape, dtype=np.uint8) if s["dtype"] == "uint8"
-                  else rng.uniform(-1, 1, shape).astype(np.float32))
+        out[k] = (
+            rng.integers(0, 256, shape, dtype=np.uint8)
+            if s["dtype"] == "uint8"
+            else rng.uniform(-1, 1, shape).astype(np.float32)
+        )
     return out
 
 
@@ -64,17 +68,44 @@ class Server:
         if not dst.exists():
             shutil.copytree(bundle.path, dst)
         self.port = free_port()
-        env = {**os.environ, "DPAG_MODELS_DIR": str(self.models), "DPAG_LOG_LEVEL": "warning",
-               "DPAG_ORT_INTRA_THREADS": str(threads), "DPAG_QUEUE_CAPACITY": "256",
-               "DPAG_MAX_BATCH_SIZE": "16" if batching else "1", "DPAG_MAX_QUEUE_DELAY_MS": "2" if batching else "0"}
+        env = {
+            **os.environ,
+            "DPAG_MODELS_DIR": str(self.models),
+            "DPAG_LOG_LEVEL": "warning",
+            "DPAG_ORT_INTRA_THREADS": str(threads),
+            "DPAG_QUEUE_CAPACITY": "256",
+            "DPAG_MAX_BATCH_SIZE": "16" if batching else "1",
+            "DPAG_MAX_QUEUE_DELAY_MS": "2" if batching else "0",
+        }
         if zenoh_port:
             cfg = tmp / "zenoh-server.json5"
-            cfg.write_text(json.dumps({"mode": "peer", "listen": {"endpoints": [f"tcp/127.0.0.1:{zenoh_port}"]},
-                                       "scouting": {"multicast": {"enabled": False}}}))
+            cfg.write_text(
+                json.dumps(
+                    {
+                        "mode": "peer",
+                        "listen": {"endpoints": [f"tcp/127.0.0.1:{zenoh_port}"]},
+                        "scouting": {"multicast": {"enabled": False}},
+                    }
+                )
+            )
             env.update(DPAG_ZENOH="1", DPAG_ZENOH_CONFIG=str(cfg))
-        self.proc = subprocess.Popen([sys.executable, "-m", "uvicorn", "server.app:app", "--host", "127.0.0.1",
-                                      "--port", str(self.port), "--log-level", "warning", "--no-access-log"],
-                                     cwd=REPO, env=env)
+        self.proc = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "uvicorn",
+                "server.app:app",
+                "--host",
+                "127.0.0.1",
+                "--port",
+                str(self.port),
+                "--log-level",
+                "warning",
+                "--no-access-log",
+            ],
+            cwd=REPO,
+            env=env,
+        )
         deadline = time.monotonic() + 60
         while True:
             try:
@@ -161,7 +192,9 @@ def throughput(port, path, bundle, steps, clients, seconds):
         i = 0
         try:
             while time.monotonic() < stop_at[0] and i < 100_000:
-                http_predict(conn, path, wire.packb({"obs": obs, "seed": ci * 100_000 + i, "num_inference_steps": steps}))
+                http_predict(
+                    conn, path, wire.packb({"obs": obs, "seed": ci * 100_000 + i, "num_inference_steps": steps})
+                )
                 i += 1
         except Exception as e:  # noqa: BLE001 - report, do not hide
             errors.append(repr(e))
@@ -192,13 +225,15 @@ def main():
     try:
         bundle = read_bundle(args.bundle)
     except Exception as e:  # noqa: BLE001
-        raise SystemExit(f"cannot read bundle {args.bundle}: {e}")
+        raise SystemExit(f"cannot read bundle {args.bundle}: {e}") from None
     steps = args.steps or bundle.default_steps
     from server.bundle import default_intra_op_threads
 
     threads = args.threads or default_intra_op_threads()
-    print(f"bundle {bundle.name}/{bundle.version} ({bundle.path}); horizon {bundle.horizon} x action_dim "
-          f"{bundle.action_dim}; {steps} steps; ORT intra-op threads {threads}; cpu_count {os.cpu_count()}")
+    print(
+        f"bundle {bundle.name}/{bundle.version} ({bundle.path}); horizon {bundle.horizon} x action_dim "
+        f"{bundle.action_dim}; {steps} steps; ORT intra-op threads {threads}; cpu_count {os.cpu_count()}"
+    )
 
     pol = OrtPolicy(bundle, intra_op_threads=threads)
     obs1 = {k: v[None] for k, v in make_obs(bundle).items()}

@@ -5,6 +5,7 @@
 Prints a table (no asserts). Each task runs its scripted expert for --seconds of simulated time
 (physics 500 Hz, control 10 Hz); "images" renders both 96x96 cameras at every control tick.
 """
+
 from __future__ import annotations
 
 import argparse

@@ -12,6 +12,7 @@ Two configurations: the low-dim default (candy_push-like keys, batch 256, U-Net 
 configuration (one 96x96 camera cropped to 84x84 + agent_pos, ResNet-18-GN encoder, batch 64). The paper
 reports a 4.6% per-epoch overhead on Push-T images (RTX 4090). Prints, never asserts.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -26,11 +27,19 @@ from training.model import EMA, DiffusionPolicy
 
 CONFIGS = {
     "low-dim (batch 256)": (
-        {"agent_pos": {"shape": [3], "dtype": "float32", "image": False},
-         "candies": {"shape": [6], "dtype": "float32", "image": False}}, 256),
+        {
+            "agent_pos": {"shape": [3], "dtype": "float32", "image": False},
+            "candies": {"shape": [6], "dtype": "float32", "image": False},
+        },
+        256,
+    ),
     "image 96x96 (batch 64)": (
-        {"agent_pos": {"shape": [3], "dtype": "float32", "image": False},
-         "scene_image": {"shape": [96, 96, 3], "dtype": "uint8", "image": True}}, 64),
+        {
+            "agent_pos": {"shape": [3], "dtype": "float32", "image": False},
+            "scene_image": {"shape": [96, 96, 3], "dtype": "uint8", "image": True},
+        },
+        64,
+    ),
 }
 
 
@@ -45,8 +54,10 @@ def make_batch(spec: dict, batch: int, cfg: PolicyConfig) -> dict:
 def collate_per_sample(dataset, idx) -> dict:
     """The collation training used before batched indexing: one __getitem__ per window, then stack."""
     items = [dataset[int(i)] for i in idx]
-    return {"obs": {k: torch.stack([it["obs"][k] for it in items]) for k in items[0]["obs"]},
-            "action": torch.stack([it["action"] for it in items])}
+    return {
+        "obs": {k: torch.stack([it["obs"][k] for it in items]) for k in items[0]["obs"]},
+        "action": torch.stack([it["action"] for it in items]),
+    }
 
 
 class LoopEMA(EMA):
@@ -77,14 +88,15 @@ def dataset_steps(path: str, steps: int, warmup: int) -> None:
     runs = {}
     for name, (dims, batch, before) in variants.items():
         torch.manual_seed(0)
-        pol = DiffusionPolicy(PolicyConfig(obs_spec=spec, action_dim=int(data["action"].shape[-1]), algo="dp",
-                                           down_dims=dims)).train()
+        pol = DiffusionPolicy(
+            PolicyConfig(obs_spec=spec, action_dim=int(data["action"].shape[-1]), algo="dp", down_dims=dims)
+        ).train()
         pol.set_normalizer(data_lib.normalizer_stats(data, spec))
         opt = torch.optim.AdamW(pol.parameters(), lr=1e-4, **({} if before else {"fused": True}))
         runs[name] = (pol, opt, (LoopEMA if before else EMA)(pol), batch, before, [])
     rng = np.random.default_rng(0)
     for i in range(warmup + steps):
-        for name, (pol, opt, ema, batch, before, times) in runs.items():
+        for pol, opt, ema, batch, before, times in runs.values():
             idx = rng.integers(0, len(ds), batch)
             t0 = time.perf_counter()
             b = collate_per_sample(ds, idx) if before else ds.batch(idx)
@@ -108,8 +120,9 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=20, help="timed steps per algorithm and configuration")
     p.add_argument("--warmup", type=int, default=3)
     p.add_argument("--threads", type=int, default=torch.get_num_threads())
-    p.add_argument("--only", choices=list(CONFIGS) + ["none"], default=None,
-                   help="one DP-AG/DP configuration ('none': skip them)")
+    p.add_argument(
+        "--only", choices=list(CONFIGS) + ["none"], default=None, help="one DP-AG/DP configuration ('none': skip them)"
+    )
     p.add_argument("--data", default=None, help="a zarr dataset: also time whole DP steps before/after")
     a = p.parse_args()
     torch.set_num_threads(a.threads)

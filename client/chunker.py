@@ -42,8 +42,9 @@ import math
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -123,8 +124,9 @@ class ActionChunker:
         self.n_obs_steps = int(n_obs_steps)
         self.prefetch_ticks = self.n_action_steps // 2 if prefetch_ticks is None else int(prefetch_ticks)
         if not 0 <= self.prefetch_ticks < self.n_action_steps:
-            raise ValueError(f"prefetch_ticks must be in [0, n_action_steps={self.n_action_steps}), "
-                             f"got {prefetch_ticks}")
+            raise ValueError(
+                f"prefetch_ticks must be in [0, n_action_steps={self.n_action_steps}), got {prefetch_ticks}"
+            )
         if ensemble_m is not None and not (math.isfinite(ensemble_m) and ensemble_m >= 0):
             raise ValueError(f"ensemble_m must be a finite number >= 0 or None, got {ensemble_m}")
         self.ensemble_m = None if ensemble_m is None else float(ensemble_m)
@@ -158,7 +160,7 @@ class ActionChunker:
         self._worker: threading.Thread | None = None
         self._closed = False
         self._request: tuple | None = None  # (epoch, obs_tick, stacked_obs, prefix | None) waiting for the worker
-        self._result: tuple | None = None   # (epoch, obs_tick, actions | None, error | None, source | None)
+        self._result: tuple | None = None  # (epoch, obs_tick, actions | None, error | None, source | None)
         self._busy_epoch: int | None = None  # epoch of the request the worker is running
         self._epoch = 0
         self._next_cid = 0
@@ -181,9 +183,23 @@ class ActionChunker:
         self.last_step: TickInfo | None = None
         self.hold_since_tick: int | None = None
         self._source: tuple | None = None  # (model, version) of the episode's first chunk
-        self._counts = dict(ticks=0, chunk_ticks=0, ensemble_ticks=0, hold_ticks=0, zero_ticks=0, none_ticks=0,
-                            requests=0, chunks_received=0, chunks_stale=0, actions_dropped_stale=0,
-                            errors=0, holds=0, model_changes_refused=0, prefix_rows_sent=0, max_act_s=0.0)
+        self._counts = dict(
+            ticks=0,
+            chunk_ticks=0,
+            ensemble_ticks=0,
+            hold_ticks=0,
+            zero_ticks=0,
+            none_ticks=0,
+            requests=0,
+            chunks_received=0,
+            chunks_stale=0,
+            actions_dropped_stale=0,
+            errors=0,
+            holds=0,
+            model_changes_refused=0,
+            prefix_rows_sent=0,
+            max_act_s=0.0,
+        )
         self._arrival_ticks: deque = deque(maxlen=1000)
 
     @property
@@ -245,7 +261,7 @@ class ActionChunker:
         if action is None and self.max_wait_s > 0 and self.in_flight:
             deadline = t0 + self.max_wait_s
             with self._cond:
-                while (self._result is None and (self._request is not None or self._busy_epoch is not None)):
+                while self._result is None and (self._request is not None or self._busy_epoch is not None):
                     left = deadline - time.perf_counter()
                     if left <= 0:
                         break
@@ -272,10 +288,15 @@ class ActionChunker:
         self._counts[f"{source}_ticks"] += 1
         act_s = time.perf_counter() - t0
         self._counts["max_act_s"] = max(self._counts["max_act_s"], act_s)
-        self.last_step = TickInfo(tick=tick, source=source,
-                                  obs_tick=None if chunk is None else chunk.obs_tick,
-                                  index=None if chunk is None else tick - chunk.obs_tick,
-                                  n_chunks=n, waited_s=waited, act_s=act_s)
+        self.last_step = TickInfo(
+            tick=tick,
+            source=source,
+            obs_tick=None if chunk is None else chunk.obs_tick,
+            index=None if chunk is None else tick - chunk.obs_tick,
+            n_chunks=n,
+            waited_s=waited,
+            act_s=act_s,
+        )
         self._tick += 1
         return None if action is None else action.copy()
 
@@ -306,7 +327,7 @@ class ActionChunker:
         if self._worker is not None:
             self._worker.join(timeout=0.1)
 
-    def __enter__(self) -> "ActionChunker":
+    def __enter__(self) -> ActionChunker:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -352,9 +373,11 @@ class ActionChunker:
                 self._source = source
             elif source != self._source:
                 self._counts["model_changes_refused"] += 1
-                err = ModelChanged(f"chunk from model {source[0]!r} version {source[1]!r}; this episode started "
-                                   f"with {self._source[0]!r} version {self._source[1]!r}; refused until reset()",
-                                   code="model_changed")
+                err = ModelChanged(
+                    f"chunk from model {source[0]!r} version {source[1]!r}; this episode started "
+                    f"with {self._source[0]!r} version {self._source[1]!r}; refused until reset()",
+                    code="model_changed",
+                )
         if err is None:
             try:
                 chunk = self._make_chunk(obs_tick, actions)
@@ -456,7 +479,7 @@ class ActionChunker:
             return None
         c = self._chunks[-1]
         start = tick - c.obs_tick
-        return c.actions[start:start + d].astype(np.float32)
+        return c.actions[start : start + d].astype(np.float32)
 
     def _action_for(self, tick: int):
         covering = [c for c in self._chunks if c.obs_tick <= tick < c.end_tick]

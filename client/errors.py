@@ -22,8 +22,15 @@ from typing import Any
 class PolicyError(Exception):
     """Base class of every error a policy client raises."""
 
-    def __init__(self, message: str, *, code: str | None = None, status: int | None = None,
-                 detail: Any = None, retry_after_s: float | None = None):
+    def __init__(
+        self,
+        message: str,
+        *,
+        code: str | None = None,
+        status: int | None = None,
+        detail: Any = None,
+        retry_after_s: float | None = None,
+    ):
         super().__init__(message)
         self.message = message
         self.code = code

@@ -29,7 +29,7 @@ import numpy as np
 from . import wire
 from .errors import PolicyError, PolicyServerError, PolicyTimeout, PolicyUnavailable, error_from_body
 from .protocol import MSGPACK, TIMEOUT_HEADER, accept_response, build_request
-from .stats import LatencyStats
+from .stats import LatencyStats, Timing
 
 
 class PolicyClient:
@@ -41,9 +41,17 @@ class PolicyClient:
     carry the time left in ``X-DPAG-Timeout-Ms`` so the server does not compute answers that come too late.
     """
 
-    def __init__(self, url: str = "http://127.0.0.1:8000", model: str | None = None, api_key: str | None = None,
-                 timeout_s: float = 5.0, *, max_retries: int = 3, backoff_s: tuple[float, float] = (0.05, 0.5),
-                 stats_window: int = 1000):
+    def __init__(
+        self,
+        url: str = "http://127.0.0.1:8000",
+        model: str | None = None,
+        api_key: str | None = None,
+        timeout_s: float = 5.0,
+        *,
+        max_retries: int = 3,
+        backoff_s: tuple[float, float] = (0.05, 0.5),
+        stats_window: int = 1000,
+    ):
         parts = urlsplit(url)
         if parts.scheme not in ("http", "https") or not parts.hostname:
             raise ValueError(f"url must look like http://host:port, got {url!r}")
@@ -69,14 +77,27 @@ class PolicyClient:
         self.attempts = 0  # requests put on the wire or tried, retries included (for diagnostics)
 
     # ------------------------------------------------------------------ public API
-    def predict(self, obs: dict, *, seed: int | None = None, num_inference_steps: int | None = None,
-                obs_timestamp: float | None = None, request_id: str | None = None,
-                prefix_actions: np.ndarray | None = None) -> np.ndarray:
+    def predict(
+        self,
+        obs: dict,
+        *,
+        seed: int | None = None,
+        num_inference_steps: int | None = None,
+        obs_timestamp: float | None = None,
+        request_id: str | None = None,
+        prefix_actions: np.ndarray | None = None,
+    ) -> np.ndarray:
         """Send one observation (``{key: (n_obs_steps, *shape)}``), return the action chunk (float32).
 
         ``prefix_actions`` (d, action_dim): actions the robot will still execute; the answer continues them."""
-        req = build_request(obs, seed=seed, num_inference_steps=num_inference_steps,
-                            obs_timestamp=obs_timestamp, request_id=request_id, prefix_actions=prefix_actions)
+        req = build_request(
+            obs,
+            seed=seed,
+            num_inference_steps=num_inference_steps,
+            obs_timestamp=obs_timestamp,
+            request_id=request_id,
+            prefix_actions=prefix_actions,
+        )
         path = f"/v1/models/{quote(self.model, safe='')}/predict" if self.model else "/v1/predict"
         body = wire.packb(req)
         status, headers, data, rtt = self._call("POST", path, body, idempotent=False)
@@ -111,7 +132,7 @@ class PolicyClient:
         with self._lock:
             self._drop()
 
-    def __enter__(self) -> "PolicyClient":
+    def __enter__(self) -> PolicyClient:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -179,8 +200,9 @@ class PolicyClient:
                     conn = self._connected(left)
                 except OSError as e:
                     self._drop()
-                    last = PolicyUnavailable(f"cannot connect to {self._host}:{self._port}: {_oserr(e)}",
-                                             code="unreachable")
+                    last = PolicyUnavailable(
+                        f"cannot connect to {self._host}:{self._port}: {_oserr(e)}", code="unreachable"
+                    )
                     continue
                 # -- send + receive phase: the request may execute from here on
                 t0 = time.perf_counter()
@@ -190,19 +212,24 @@ class PolicyClient:
                     conn.request(method, url_path, body=body, headers=self._headers(body is not None, left))
                     resp = conn.getresponse()
                     data = resp.read()
-                except (socket.timeout, TimeoutError) as e:
+                except TimeoutError as e:
                     self._drop()
-                    err = PolicyTimeout(f"no answer from {self.url}{url_path} within {self.timeout_s:.3f} s "
-                                        f"after sending ({_oserr(e)}); not resent", code="client_timeout")
+                    err = PolicyTimeout(
+                        f"no answer from {self.url}{url_path} within {self.timeout_s:.3f} s "
+                        f"after sending ({_oserr(e)}); not resent",
+                        code="client_timeout",
+                    )
                     if idempotent:
                         last = err
                         continue
                     raise err from None
                 except (OSError, http.client.HTTPException) as e:
                     self._drop()
-                    err = PolicyUnavailable(f"connection to {self.url} lost after sending {method} {url_path}: "
-                                            f"{_oserr(e)}" + ("" if idempotent else "; not resent (it may have run)"),
-                                            code="connection_lost")
+                    err = PolicyUnavailable(
+                        f"connection to {self.url} lost after sending {method} {url_path}: "
+                        f"{_oserr(e)}" + ("" if idempotent else "; not resent (it may have run)"),
+                        code="connection_lost",
+                    )
                     if idempotent:
                         last = err
                         continue
@@ -218,8 +245,9 @@ class PolicyClient:
                     continue
                 return resp.status, headers, data, rtt
         if last is None:
-            last = PolicyTimeout(f"deadline of {self.timeout_s:.3f} s passed before {method} {url_path} was sent",
-                                 code="client_timeout")
+            last = PolicyTimeout(
+                f"deadline of {self.timeout_s:.3f} s passed before {method} {url_path} was sent", code="client_timeout"
+            )
         raise last
 
 
@@ -231,12 +259,14 @@ def _decode(status: int, headers: dict, data: bytes) -> Any:
         if ctype == "application/json" or ctype.endswith("+json"):
             return json.loads(data)
     except (wire.WireError, ValueError) as e:
-        raise PolicyServerError(f"undecodable {ctype} reply with status {status}: {e}", status=status,
-                                code="bad_response") from None
+        raise PolicyServerError(
+            f"undecodable {ctype} reply with status {status}: {e}", status=status, code="bad_response"
+        ) from None
     if status != 200:
         return None  # a non-DESIGN error body (e.g. a proxy's text page): error_from_body names the status
-    raise PolicyServerError(f"reply with status {status} has unexpected content type {ctype!r}", status=status,
-                            code="bad_response")
+    raise PolicyServerError(
+        f"reply with status {status} has unexpected content type {ctype!r}", status=status, code="bad_response"
+    )
 
 
 def _decode_quiet(status, headers, data):

@@ -13,6 +13,7 @@ still execute before the new chunk takes over; the answer's rows ``n_obs_steps -
 Requests and responses. :func:`build_request` makes the predict map of DESIGN.md §4 and
 :func:`accept_response` checks a reply; every client (HTTP, Zenoh) uses both.
 """
+
 from __future__ import annotations
 
 import uuid
@@ -23,8 +24,17 @@ import numpy as np
 from .errors import PolicyServerError, error_from_body
 from .stats import Timing
 
-__all__ = ["DEFAULT_ZENOH_ENDPOINT", "DEFAULT_ZENOH_PREFIX", "MSGPACK", "TIMEOUT_HEADER", "accept_response",
-           "build_request", "executed_rows", "max_prefix_len", "prefix_rows"]
+__all__ = [
+    "DEFAULT_ZENOH_ENDPOINT",
+    "DEFAULT_ZENOH_PREFIX",
+    "MSGPACK",
+    "TIMEOUT_HEADER",
+    "accept_response",
+    "build_request",
+    "executed_rows",
+    "max_prefix_len",
+    "prefix_rows",
+]
 
 #: Zenoh key-expression prefix of every key (DESIGN.md §6) and the server's built-in loopback endpoint
 DEFAULT_ZENOH_PREFIX = "dpag"
@@ -44,9 +54,11 @@ def executed_rows(actions: np.ndarray, n_obs_steps: int, n_action_steps: int) ->
     if n_obs_steps < 1 or n_action_steps < 1:
         raise ValueError(f"n_obs_steps and n_action_steps must be >= 1, got {n_obs_steps}, {n_action_steps}")
     if a.ndim != 2 or a.shape[0] < first + n_action_steps:
-        raise ValueError(f"a chunk of shape {a.shape} cannot hold rows {first}..{first + n_action_steps - 1} "
-                         f"(n_obs_steps={n_obs_steps}, n_action_steps={n_action_steps})")
-    return a[first:first + n_action_steps]
+        raise ValueError(
+            f"a chunk of shape {a.shape} cannot hold rows {first}..{first + n_action_steps - 1} "
+            f"(n_obs_steps={n_obs_steps}, n_action_steps={n_action_steps})"
+        )
+    return a[first : first + n_action_steps]
 
 
 def max_prefix_len(horizon: int, n_obs_steps: int) -> int:
@@ -60,20 +72,26 @@ def prefix_rows(n_obs_steps: int, d: int) -> slice:
     return slice(first, first + d)
 
 
-def build_request(obs: dict, *, seed=None, num_inference_steps=None, obs_timestamp=None, request_id=None,
-                  prefix_actions=None) -> dict:
+def build_request(
+    obs: dict, *, seed=None, num_inference_steps=None, obs_timestamp=None, request_id=None, prefix_actions=None
+) -> dict:
     """The predict request map of DESIGN.md §4."""
     if not isinstance(obs, dict) or not obs:
         raise TypeError(f"obs must be a non-empty dict {{key: array (n_obs_steps, *shape)}}, got {type(obs).__name__}")
-    req: dict[str, Any] = {"obs": {str(k): np.ascontiguousarray(v) for k, v in obs.items()},
-                           "request_id": request_id or uuid.uuid4().hex}
+    req: dict[str, Any] = {
+        "obs": {str(k): np.ascontiguousarray(v) for k, v in obs.items()},
+        "request_id": request_id or uuid.uuid4().hex,
+    }
     if seed is not None:
         if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
             raise ValueError(f"seed must be a non-negative int, got {seed!r}")
         req["seed"] = int(seed)
     if num_inference_steps is not None:
-        if isinstance(num_inference_steps, bool) or not isinstance(num_inference_steps, (int, np.integer)) \
-                or num_inference_steps < 1:
+        if (
+            isinstance(num_inference_steps, bool)
+            or not isinstance(num_inference_steps, (int, np.integer))
+            or num_inference_steps < 1
+        ):
             raise ValueError(f"num_inference_steps must be an int >= 1, got {num_inference_steps!r}")
         req["num_inference_steps"] = int(num_inference_steps)
     if obs_timestamp is not None:
@@ -97,17 +115,26 @@ def accept_response(client: Any, reply: Any, request: dict, rtt: float) -> np.nd
     if isinstance(actions, list):
         actions = np.asarray(actions, dtype=np.float32)
     if not isinstance(actions, np.ndarray) or actions.ndim != 2:
-        raise PolicyServerError(f"predict reply has no (horizon, action_dim) 'actions' array "
-                                f"(got {type(actions).__name__} {getattr(actions, 'shape', '')})", code="bad_response")
+        raise PolicyServerError(
+            f"predict reply has no (horizon, action_dim) 'actions' array "
+            f"(got {type(actions).__name__} {getattr(actions, 'shape', '')})",
+            code="bad_response",
+        )
     if actions.dtype.kind != "f" or not np.isfinite(actions).all():
-        raise PolicyServerError(f"predict reply carries non-finite or non-float actions (dtype {actions.dtype}); "
-                                "refusing to hand them to the robot", code="non_finite_actions")
+        raise PolicyServerError(
+            f"predict reply carries non-finite or non-float actions (dtype {actions.dtype}); "
+            "refusing to hand them to the robot",
+            code="non_finite_actions",
+        )
     rid, sent = reply.get("request_id"), request.get("request_id")
     if sent is not None and rid is not None and rid != sent:
         raise PolicyServerError(f"reply is for request {rid!r}, sent {sent!r}", code="bad_response")
     if "prefix_actions" in request and reply.get("prefix_len") != len(request["prefix_actions"]):
-        raise PolicyServerError(f"sent a {len(request['prefix_actions'])}-row prefix, the reply says prefix_len "
-                                f"{reply.get('prefix_len')!r}: the server did not inpaint it", code="bad_response")
+        raise PolicyServerError(
+            f"sent a {len(request['prefix_actions'])}-row prefix, the reply says prefix_len "
+            f"{reply.get('prefix_len')!r}: the server did not inpaint it",
+            code="bad_response",
+        )
     client.last_response = reply
     client.last_timing = Timing.from_reply(rtt, reply.get("timing"))
     client.stats.record(client.last_timing)

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import threading
 from collections import deque
-from dataclasses import dataclass, asdict
+from dataclasses import asdict, dataclass
 
 import numpy as np
 
@@ -42,7 +42,7 @@ class Timing:
         return d
 
     @classmethod
-    def from_reply(cls, round_trip_s: float, reply_timing) -> "Timing":
+    def from_reply(cls, round_trip_s: float, reply_timing) -> Timing:
         """Timing from the measured round trip (seconds) and the reply's ``timing`` map (ms values)."""
         t = reply_timing if isinstance(reply_timing, dict) else {}
 
@@ -50,8 +50,12 @@ class Timing:
             v = t.get(name)
             return None if v is None else float(v)
 
-        return cls(round_trip_ms=round_trip_s * 1e3, server_ms=ms("server_ms"),
-                   queue_ms=ms("queue_ms"), inference_ms=ms("inference_ms"))
+        return cls(
+            round_trip_ms=round_trip_s * 1e3,
+            server_ms=ms("server_ms"),
+            queue_ms=ms("queue_ms"),
+            inference_ms=ms("inference_ms"),
+        )
 
 
 class LatencyStats:
@@ -99,8 +103,14 @@ class LatencyStats:
             v = self.values(f)
             if v.size:
                 p50, p95, p99 = np.percentile(v, [50, 95, 99])
-                out[f] = {"n": int(v.size), "mean": float(v.mean()), "p50": float(p50), "p95": float(p95),
-                          "p99": float(p99), "max": float(v.max())}
+                out[f] = {
+                    "n": int(v.size),
+                    "mean": float(v.mean()),
+                    "p50": float(p50),
+                    "p95": float(p95),
+                    "p99": float(p99),
+                    "max": float(v.max()),
+                }
             else:
                 nan = float("nan")
                 out[f] = {"n": 0, "mean": nan, "p50": nan, "p95": nan, "p99": nan, "max": nan}
@@ -118,6 +128,8 @@ class LatencyStats:
             if r["n"] == 0:
                 continue
             name = f[:-3]
-            lines.append(f"{name:<15}{r['n']:>6d}{r['mean']:>9.2f}{r['p50']:>9.2f}{r['p95']:>9.2f}"
-                         f"{r['p99']:>9.2f}{r['max']:>9.2f}")
+            lines.append(
+                f"{name:<15}{r['n']:>6d}{r['mean']:>9.2f}{r['p50']:>9.2f}{r['p95']:>9.2f}"
+                f"{r['p99']:>9.2f}{r['max']:>9.2f}"
+            )
         return "\n".join(lines)

@@ -14,6 +14,7 @@ an array's byte length must equal ``prod(shape) * itemsize``; msgpack ext types 
 timestamp type included) are refused.  Decoders accept the marker keys as ``bytes`` (what
 openpi writes) or as ``str``.  Every refusal is a :class:`WireError` naming what was wrong.
 """
+
 from __future__ import annotations
 
 from typing import Any
@@ -163,9 +164,7 @@ class _Decoder:
                 f"ndarray: {max(want, len(data))} bytes exceeds the per-array limit of {self.max_array_bytes} bytes"
             )
         if len(data) != want:
-            raise WireError(
-                f"ndarray: data is {len(data)} bytes but shape {shape} of dtype {dt} needs {want} bytes"
-            )
+            raise WireError(f"ndarray: data is {len(data)} bytes but shape {shape} of dtype {dt} needs {want} bytes")
         arr = np.frombuffer(data, dtype=dt).reshape(shape)
         native = dt.newbyteorder("=")
         return arr.astype(native) if dt != native else arr.copy()

@@ -29,8 +29,7 @@ import numpy as np
 
 from . import wire
 from .errors import PolicyServerError, PolicyTimeout, PolicyUnavailable, error_from_body
-from .protocol import accept_response, build_request
-from .protocol import DEFAULT_ZENOH_PREFIX
+from .protocol import DEFAULT_ZENOH_PREFIX, accept_response, build_request
 from .stats import LatencyStats, Timing
 
 _POLL_S = 0.01
@@ -71,9 +70,20 @@ class ZenohPolicyClient:
     timeout_s: deadline of one call (waiting for a server included).
     """
 
-    def __init__(self, model: str | None = None, *, prefix: str = DEFAULT_ZENOH_PREFIX, robot_id: str | None = None,
-                 connect: list[str] | None = None, mode: str = "peer", multicast_scouting: bool = False,
-                 config=None, session=None, timeout_s: float = 5.0, stats_window: int = 1000):
+    def __init__(
+        self,
+        model: str | None = None,
+        *,
+        prefix: str = DEFAULT_ZENOH_PREFIX,
+        robot_id: str | None = None,
+        connect: list[str] | None = None,
+        mode: str = "peer",
+        multicast_scouting: bool = False,
+        config=None,
+        session=None,
+        timeout_s: float = 5.0,
+        stats_window: int = 1000,
+    ):
         if not timeout_s > 0:
             raise ValueError(f"timeout_s must be > 0, got {timeout_s}")
         if robot_id is None and not model:
@@ -90,8 +100,13 @@ class ZenohPolicyClient:
         self.last_response: dict | None = None
         self._zenoh = _import_zenoh()
         self._own_session = session is None
-        self._session = session if session is not None else self._zenoh.open(
-            make_config(connect=connect, mode=mode, multicast_scouting=multicast_scouting, config=config))
+        self._session = (
+            session
+            if session is not None
+            else self._zenoh.open(
+                make_config(connect=connect, mode=mode, multicast_scouting=multicast_scouting, config=config)
+            )
+        )
         self._lock = threading.Lock()
         self._querier = None
         self._publisher = None
@@ -112,17 +127,31 @@ class ZenohPolicyClient:
                 # behind a newer one (a robot wants its newest state computed); each drop shows up as an
                 # unanswered request (``unanswered``). express: sent at once, not batched.
                 self._publisher = self._session.declare_publisher(
-                    self.key, congestion_control=self._zenoh.CongestionControl.DROP, express=True)
+                    self.key, congestion_control=self._zenoh.CongestionControl.DROP, express=True
+                )
         except Exception:
             self.close()
             raise
 
     # ------------------------------------------------------------------ public API
-    def predict(self, obs: dict, *, seed: int | None = None, num_inference_steps: int | None = None,
-                obs_timestamp: float | None = None, request_id: str | None = None,
-                prefix_actions: np.ndarray | None = None) -> np.ndarray:
-        req = build_request(obs, seed=seed, num_inference_steps=num_inference_steps,
-                            obs_timestamp=obs_timestamp, request_id=request_id, prefix_actions=prefix_actions)
+    def predict(
+        self,
+        obs: dict,
+        *,
+        seed: int | None = None,
+        num_inference_steps: int | None = None,
+        obs_timestamp: float | None = None,
+        request_id: str | None = None,
+        prefix_actions: np.ndarray | None = None,
+    ) -> np.ndarray:
+        req = build_request(
+            obs,
+            seed=seed,
+            num_inference_steps=num_inference_steps,
+            obs_timestamp=obs_timestamp,
+            request_id=request_id,
+            prefix_actions=prefix_actions,
+        )
         if self._publisher is not None and self.model:
             req["model"] = self.model  # streaming: the server uses its default model without this field
         payload = wire.packb(req)
@@ -145,8 +174,13 @@ class ZenohPolicyClient:
     def info(self) -> dict:
         """What Zenoh knows: the key used, whether a server matches it, live server replicas, last reply's model."""
         last = self.last_response or {}
-        return {"transport": "zenoh", "key": self.key, "model": last.get("model", self.model),
-                "version": last.get("version"), "servers": self._servers()}
+        return {
+            "transport": "zenoh",
+            "key": self.key,
+            "model": last.get("model", self.model),
+            "version": last.get("version"),
+            "servers": self._servers(),
+        }
 
     def health(self) -> dict:
         """``{"live": any server replica alive, "ready": a server matches our key, "servers": [...]}``."""
@@ -165,7 +199,7 @@ class ZenohPolicyClient:
             self._session.close()
         self._session = None
 
-    def __enter__(self) -> "ZenohPolicyClient":
+    def __enter__(self) -> ZenohPolicyClient:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -186,8 +220,7 @@ class ZenohPolicyClient:
     def _wait_for_server(self, deadline: float) -> None:
         while not self._matching():
             if time.monotonic() + _POLL_S >= deadline:
-                raise PolicyUnavailable(f"no Zenoh server answers on {self.key} (nothing was sent)",
-                                        code="unreachable")
+                raise PolicyUnavailable(f"no Zenoh server answers on {self.key} (nothing was sent)", code="unreachable")
             time.sleep(_POLL_S)
 
     def _query(self, payload: bytes) -> Any:
@@ -200,15 +233,15 @@ class ZenohPolicyClient:
         if ok is not None:
             return _unpack(ok)
         if err is None:
-            raise PolicyUnavailable(f"no reply on {self.key}: the server went away; not resent",
-                                    code="connection_lost")
+            raise PolicyUnavailable(f"no reply on {self.key}: the server went away; not resent", code="connection_lost")
         try:
             body = wire.unpackb(err)
         except wire.WireError:
             text = err.decode("utf-8", "replace")
             if "timeout" in text.lower():
-                raise PolicyTimeout(f"no reply on {self.key} within {self.timeout_s:.3f} s; not resent",
-                                    code="client_timeout") from None
+                raise PolicyTimeout(
+                    f"no reply on {self.key} within {self.timeout_s:.3f} s; not resent", code="client_timeout"
+                ) from None
             raise PolicyServerError(f"error reply on {self.key}: {text[:200]}", code="bad_response") from None
         raise error_from_body(None, body)
 
@@ -222,8 +255,11 @@ class ZenohPolicyClient:
                     left = deadline - time.monotonic()
                     if left <= 0:
                         self.unanswered += 1
-                        raise PolicyTimeout(f"no actions on {self.actions_key} for request {request_id} within "
-                                            f"{self.timeout_s:.3f} s; not resent", code="client_timeout")
+                        raise PolicyTimeout(
+                            f"no actions on {self.actions_key} for request {request_id} within "
+                            f"{self.timeout_s:.3f} s; not resent",
+                            code="client_timeout",
+                        )
                     self._cv.wait(left)
                 reply = self._replies.pop(request_id)
         finally:
@@ -243,8 +279,11 @@ class ZenohPolicyClient:
             return
         rid = msg.get("request_id")
         if rid is None and isinstance(msg.get("error"), dict):
-            rid = (msg["error"].get("detail") or {}).get("request_id") if isinstance(
-                msg["error"].get("detail"), dict) else None
+            rid = (
+                (msg["error"].get("detail") or {}).get("request_id")
+                if isinstance(msg["error"].get("detail"), dict)
+                else None
+            )
         with self._cv:
             if rid in self._waiting:
                 self._replies[rid] = msg

@@ -1,4 +1,5 @@
 """``python -m server``: run the app with uvicorn on DPAG_HOST (default 127.0.0.1) and DPAG_PORT (default 8000)."""
+
 import uvicorn
 
 from server.config import Settings

@@ -8,10 +8,10 @@ finishes the HTTP requests in flight) Zenoh stops taking work, the batch queues 
 The bind address is uvicorn's: ``uvicorn server.app:app --host 0.0.0.0`` (uvicorn's default is 127.0.0.1);
 ``DPAG_HOST`` / ``DPAG_PORT`` are read only by ``python -m server``.
 """
+
 from __future__ import annotations
 
 import asyncio
-import hmac
 import json
 import logging
 import math
@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 from fastapi import FastAPI, Request, WebSocket
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse, Response
+from fastapi.responses import Response
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from client import wire
@@ -44,45 +44,81 @@ JSON = "application/json"
 
 _WIRE_DOC = (
     "Body `application/msgpack` (openpi-client msgpack_numpy layout: an array is the map "
-    "`{\"__ndarray__\": true, \"data\": <raw C-order bytes>, \"dtype\": \"<f4\" | \"|u1\" | ..., \"shape\": [...]}` "
+    '`{"__ndarray__": true, "data": <raw C-order bytes>, "dtype": "<f4" | "|u1" | ..., "shape": [...]}` '
     "with binary keys) or `application/json` (arrays as nested lists, converted to the spec dtype). "
     "`obs` maps every key of the model's `obs_spec` to an array of shape `(n_obs_steps, *shape)` and the spec's dtype. "
     "The response comes in the request's content type. Optional header `X-DPAG-Timeout-Ms`: the request's "
     "deadline (the server's `DPAG_REQUEST_TIMEOUT_MS` applies too); a request still queued at its deadline gets 504."
 )
 
-_ARRAY_SCHEMA = {"description": "msgpack: an ndarray map; JSON: nested lists", "oneOf": [
-    {"type": "array", "items": {}},
-    {"type": "object", "properties": {"__ndarray__": {"type": "boolean"}, "data": {"type": "string", "format": "binary"},
-                                      "dtype": {"type": "string"}, "shape": {"type": "array", "items": {"type": "integer"}}}},
-]}
+_ARRAY_SCHEMA = {
+    "description": "msgpack: an ndarray map; JSON: nested lists",
+    "oneOf": [
+        {"type": "array", "items": {}},
+        {
+            "type": "object",
+            "properties": {
+                "__ndarray__": {"type": "boolean"},
+                "data": {"type": "string", "format": "binary"},
+                "dtype": {"type": "string"},
+                "shape": {"type": "array", "items": {"type": "integer"}},
+            },
+        },
+    ],
+}
 _REQUEST_SCHEMA = {
-    "type": "object", "required": ["obs"], "additionalProperties": False,
+    "type": "object",
+    "required": ["obs"],
+    "additionalProperties": False,
     "properties": {
-        "obs": {"type": "object", "additionalProperties": _ARRAY_SCHEMA,
-                "description": "observation key -> array (n_obs_steps, *shape)"},
+        "obs": {
+            "type": "object",
+            "additionalProperties": _ARRAY_SCHEMA,
+            "description": "observation key -> array (n_obs_steps, *shape)",
+        },
         "request_id": {"type": "string", "maxLength": 128},
         "obs_timestamp": {"type": "number", "description": "echoed in the response"},
         "seed": {"type": "integer", "minimum": 0, "description": "same seed, same chunk, whatever the batch"},
-        "num_inference_steps": {"type": "integer", "minimum": 1,
-                                "description": "DDIM steps; = num_train_timesteps is DDPM; at most inference.max_steps"},
-        "prefix_actions": dict(_ARRAY_SCHEMA, description="float (d, action_dim), env units, 0 <= d <= horizon - "
-                               "n_obs_steps + 1: actions the robot will still execute; the answer's rows n_obs_steps-1 "
-                               "... n_obs_steps-2+d equal them and the rest continue them (real-time chunking)"),
+        "num_inference_steps": {
+            "type": "integer",
+            "minimum": 1,
+            "description": "DDIM steps; = num_train_timesteps is DDPM; at most inference.max_steps",
+        },
+        "prefix_actions": dict(
+            _ARRAY_SCHEMA,
+            description="float (d, action_dim), env units, 0 <= d <= horizon - "
+            "n_obs_steps + 1: actions the robot will still execute; the answer's rows n_obs_steps-1 "
+            "... n_obs_steps-2+d equal them and the rest continue them (real-time chunking)",
+        ),
     },
 }
 _RESPONSE_SCHEMA = {
-    "type": "object", "required": ["actions", "n_action_steps", "model", "version", "request_id", "timing"],
+    "type": "object",
+    "required": ["actions", "n_action_steps", "model", "version", "request_id", "timing"],
     "properties": {
         "actions": dict(_ARRAY_SCHEMA, description="float32 (horizon, action_dim), env units"),
-        "n_action_steps": {"type": "integer"}, "model": {"type": "string"}, "version": {"type": "string"},
-        "request_id": {"type": "string"}, "obs_timestamp": {"type": "number"},
+        "n_action_steps": {"type": "integer"},
+        "model": {"type": "string"},
+        "version": {"type": "string"},
+        "request_id": {"type": "string"},
+        "obs_timestamp": {"type": "number"},
         "prefix_len": {"type": "integer", "description": "d of the request's prefix_actions (only when sent)"},
-        "timing": {"type": "object", "properties": {k: {"type": "number"} for k in ("queue_ms", "inference_ms", "server_ms")}},
+        "timing": {
+            "type": "object",
+            "properties": {k: {"type": "number"} for k in ("queue_ms", "inference_ms", "server_ms")},
+        },
     },
 }
-_ERROR_SCHEMA = {"type": "object", "properties": {"error": {"type": "object", "required": ["code", "message"], "properties": {
-    "code": {"type": "string"}, "message": {"type": "string"}, "detail": {"type": "object"}}}}}
+_ERROR_SCHEMA = {
+    "type": "object",
+    "properties": {
+        "error": {
+            "type": "object",
+            "required": ["code", "message"],
+            "properties": {"code": {"type": "string"}, "message": {"type": "string"}, "detail": {"type": "object"}},
+        }
+    },
+}
 
 
 def _err_doc(desc: str) -> dict:
@@ -90,16 +126,24 @@ def _err_doc(desc: str) -> dict:
 
 
 PREDICT_OPENAPI = {
-    "requestBody": {"required": True, "description": _WIRE_DOC,
-                    "content": {MSGPACK: {"schema": _REQUEST_SCHEMA}, JSON: {"schema": _REQUEST_SCHEMA}}},
+    "requestBody": {
+        "required": True,
+        "description": _WIRE_DOC,
+        "content": {MSGPACK: {"schema": _REQUEST_SCHEMA}, JSON: {"schema": _REQUEST_SCHEMA}},
+    },
     "responses": {
-        "200": {"description": "the action chunk", "content": {MSGPACK: {"schema": _RESPONSE_SCHEMA},
-                                                               JSON: {"schema": _RESPONSE_SCHEMA}}},
-        "400": _err_doc("undecodable body"), "401": _err_doc("missing or wrong API key"),
-        "404": _err_doc("unknown model"), "413": _err_doc("body over DPAG_MAX_BODY_BYTES"),
+        "200": {
+            "description": "the action chunk",
+            "content": {MSGPACK: {"schema": _RESPONSE_SCHEMA}, JSON: {"schema": _RESPONSE_SCHEMA}},
+        },
+        "400": _err_doc("undecodable body"),
+        "401": _err_doc("missing or wrong API key"),
+        "404": _err_doc("unknown model"),
+        "413": _err_doc("body over DPAG_MAX_BODY_BYTES"),
         "415": _err_doc("content type other than msgpack or JSON"),
         "422": _err_doc("wrong keys, shapes, dtypes, non-finite values, bad seed or num_inference_steps"),
-        "503": _err_doc("queue full (Retry-After) or not ready"), "504": _err_doc("deadline passed before computing"),
+        "503": _err_doc("queue full (Retry-After) or not ready"),
+        "504": _err_doc("deadline passed before computing"),
     },
 }
 
@@ -127,8 +171,9 @@ def _jsonable(obj: Any) -> Any:
 def _encode(obj: dict, fmt: str, status: int = 200, headers: dict | None = None) -> Response:
     if fmt == "msgpack":
         return Response(wire.packb(obj), status_code=status, media_type=MSGPACK, headers=headers)
-    return Response(json.dumps(_jsonable(obj), allow_nan=False).encode(), status_code=status, media_type=JSON,
-                    headers=headers)
+    return Response(
+        json.dumps(_jsonable(obj), allow_nan=False).encode(), status_code=status, media_type=JSON, headers=headers
+    )
 
 
 _HEADER_SAFE = "".join(chr(c) for c in range(0x20, 0x7F) if chr(c) != "%")
@@ -148,8 +193,10 @@ def _error(e: ApiError, fmt: str, rid: str | None = None) -> Response:
     return _encode(e.body(rid), fmt, e.status, headers)
 
 
-ZENOH_OPEN_WARNING = ("DPAG_API_KEY protects HTTP only: Zenoh predict is open to any peer that reaches its "
-                      "endpoint, because the Zenoh config sets no authentication (transport.auth.usrpwd or TLS)")
+ZENOH_OPEN_WARNING = (
+    "DPAG_API_KEY protects HTTP only: Zenoh predict is open to any peer that reaches its "
+    "endpoint, because the Zenoh config sets no authentication (transport.auth.usrpwd or TLS)"
+)
 
 
 def zenoh_auth_configured(config_path: str | None) -> bool:
@@ -171,8 +218,9 @@ async def _read_body(request: Request, limit: int) -> bytes:
         except ValueError:
             raise ApiError(400, "bad_request", f"Content-Length {cl[:40]!r} is not an integer") from None
         if n > limit:
-            raise ApiError(413, "payload_too_large", f"body is {n} bytes, over the limit of {limit} bytes",
-                           {"limit": limit})
+            raise ApiError(
+                413, "payload_too_large", f"body is {n} bytes, over the limit of {limit} bytes", {"limit": limit}
+            )
     chunks, size = [], 0
     async for chunk in request.stream():
         size += len(chunk)
@@ -180,7 +228,6 @@ async def _read_body(request: Request, limit: int) -> bytes:
             raise ApiError(413, "payload_too_large", f"body is over the limit of {limit} bytes", {"limit": limit})
         chunks.append(chunk)
     return b"".join(chunks)
-
 
 
 def _setup_logging(level: str) -> None:
@@ -209,13 +256,28 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             registry.listeners.append(zt.sync)
         summ = registry.summary()
         models = ", ".join(f"{m['name']}/{m['version']}" for m in summ["models"]) or "none"
-        zenoh_txt = (f"zenoh {'up' if zt.up else 'FAILED: ' + str(zt.error)} (prefix {s.zenoh_prefix}, "
-                     f"server_id {s.server_id}, config {s.zenoh_config or 'built-in loopback peer'})") if zt else "zenoh off"
+        zenoh_txt = (
+            (
+                f"zenoh {'up' if zt.up else 'FAILED: ' + str(zt.error)} (prefix {s.zenoh_prefix}, "
+                f"server_id {s.server_id}, config {s.zenoh_config or 'built-in loopback peer'})"
+            )
+            if zt
+            else "zenoh off"
+        )
         admin_txt = "ON" if s.admin_key else ("ON (the API key)" if s.api_key else "OFF (open)")
-        log.info("dpag server: models [%s] from %s, default %s; transports: http, %s; HTTP predict auth %s, admin "
-                 "auth %s; batching max %d / %.1f ms, queue %d", models, s.models_dir, summ["default_model"], zenoh_txt,
-                 "ON" if s.api_key else "OFF (open)", admin_txt, s.max_batch_size, s.max_queue_delay_ms,
-                 s.queue_capacity)
+        log.info(
+            "dpag server: models [%s] from %s, default %s; transports: http, %s; HTTP predict auth %s, admin "
+            "auth %s; batching max %d / %.1f ms, queue %d",
+            models,
+            s.models_dir,
+            summ["default_model"],
+            zenoh_txt,
+            "ON" if s.api_key else "OFF (open)",
+            admin_txt,
+            s.max_batch_size,
+            s.max_queue_delay_ms,
+            s.queue_capacity,
+        )
         if zenoh_open_despite_key:
             log.warning("WARNING: %s", ZENOH_OPEN_WARNING)
         for err in summ["errors"]:
@@ -246,7 +308,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @app.exception_handler(RequestValidationError)
     async def _validation_exc(request: Request, exc: RequestValidationError):
-        return _error(ApiError(422, "invalid_request", "invalid request parameters", {"errors": str(exc.errors())[:500]}), "json")
+        return _error(
+            ApiError(422, "invalid_request", "invalid request parameters", {"errors": str(exc.errors())[:500]}), "json"
+        )
 
     def ready_problems() -> list[str]:
         problems = registry.ready_problems()
@@ -289,8 +353,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             entry = registry.get(name)
             model_label = entry.name
             if ctype not in MSGPACK_TYPES and ctype != JSON:
-                raise ApiError(415, "unsupported_media_type",
-                               f"Content-Type {ctype!r} is not supported; send {MSGPACK} or {JSON}")
+                raise ApiError(
+                    415, "unsupported_media_type", f"Content-Type {ctype!r} is not supported; send {MSGPACK} or {JSON}"
+                )
             budget = s.request_timeout_ms
             if (h := request.headers.get(TIMEOUT_HEADER)) is not None:
                 try:
@@ -298,21 +363,29 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 except ValueError:
                     raise ApiError(400, "bad_request", f"header X-DPAG-Timeout-Ms {h[:40]!r} is not a number") from None
                 if not math.isfinite(asked) or asked < 0:
-                    raise ApiError(400, "bad_request",
-                                   f"header X-DPAG-Timeout-Ms {h[:40]!r} must be a finite number of ms >= 0")
+                    raise ApiError(
+                        400, "bad_request", f"header X-DPAG-Timeout-Ms {h[:40]!r} must be a finite number of ms >= 0"
+                    )
                 budget = min(budget, asked)
             deadline = time.monotonic() + budget / 1000.0
             body = await _read_body(request, s.max_body_bytes)
             # msgpack decodes at memory speed with its limits checked as it reads; JSON parsing of a large
             # body is slow Python work, so it runs off the event loop (health checks stay prompt)
-            obj = (service.decode(body, fmt, s) if fmt == "msgpack" else
-                   await asyncio.to_thread(service.decode, body, fmt, s))
+            obj = (
+                service.decode(body, fmt, s)
+                if fmt == "msgpack"
+                else await asyncio.to_thread(service.decode, body, fmt, s)
+            )
             if isinstance(obj, dict) and isinstance(obj.get("request_id"), str):
                 rid = obj["request_id"]
             entry, job, fut = service.submit(registry, name, obj, "http", deadline)
             rid = job.request_id
             res = await service.wait(fut)
-            resp = _encode(service.response(entry, job.request_id, job.obs_timestamp, res, t0), fmt, headers={"X-Request-ID": header_safe(rid)})
+            resp = _encode(
+                service.response(entry, job.request_id, job.obs_timestamp, res, t0),
+                fmt,
+                headers={"X-Request-ID": header_safe(rid)},
+            )
             status = 200
         except ApiError as e:
             resp, status = _error(e, fmt, rid), e.status
@@ -327,13 +400,21 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         log.debug("http predict model=%s status=%d request_id=%s %.2f ms", model_label, status, rid, dt * 1000)
         return resp
 
-    @app.post("/v1/models/{name}/predict", summary="predict an action chunk with model {name}",
-              openapi_extra=PREDICT_OPENAPI, response_class=Response)
+    @app.post(
+        "/v1/models/{name}/predict",
+        summary="predict an action chunk with model {name}",
+        openapi_extra=PREDICT_OPENAPI,
+        response_class=Response,
+    )
     async def predict_named(name: str, request: Request):
         return await predict(request, name)
 
-    @app.post("/v1/predict", summary="predict an action chunk with the default model",
-              openapi_extra=PREDICT_OPENAPI, response_class=Response)
+    @app.post(
+        "/v1/predict",
+        summary="predict an action chunk with the default model",
+        openapi_extra=PREDICT_OPENAPI,
+        response_class=Response,
+    )
     async def predict_default(request: Request):
         return await predict(request, None)
 
@@ -346,8 +427,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def websocket_named(websocket: WebSocket, name: str):
         await serve_websocket(websocket, name, registry, metrics, s)
 
-    @app.post("/v1/admin/reload", summary="re-scan the models directory and swap atomically (admin key when set)",
-              responses={401: _err_doc("missing or wrong admin key")})
+    @app.post(
+        "/v1/admin/reload",
+        summary="re-scan the models directory and swap atomically (admin key when set)",
+        responses={401: _err_doc("missing or wrong admin key")},
+    )
     async def reload(request: Request):
         try:
             service.check_key(request.headers, s.admin_key or s.api_key, "admin")
@@ -360,7 +444,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
         summ = await asyncio.to_thread(run)
         metrics.reloads.labels("ok" if not summ["errors"] else "with_errors").inc()
-        log.info("reload: models %s, errors %d", [f"{m['name']}/{m['version']}" for m in summ["models"]], len(summ["errors"]))
+        log.info(
+            "reload: models %s, errors %d", [f"{m['name']}/{m['version']}" for m in summ["models"]], len(summ["errors"])
+        )
         return summ
 
     @app.get("/metrics", summary="Prometheus text format", response_class=Response)

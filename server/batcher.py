@@ -2,11 +2,13 @@
 
 Requests for one model that are queued together (up to ``max_batch_size``, waiting at most
 ``max_queue_delay`` after the oldest arrived while requests overlap; a lone client in request-response is
-not held) and ask for the same number of denoising steps are computed as one onnxruntime batch; each keeps its own noise, drawn from its own seed, so its answer is
+not held) and ask for the same number of denoising steps are computed as one onnxruntime batch; each keeps
+its own noise, drawn from its own seed, so its answer is
 the one it would get alone.  The queue is bounded (full -> 503 with Retry-After); a request whose
 deadline passed while queued is answered 504 without being computed; a request whose caller went away
 (its future cancelled) is skipped.
 """
+
 from __future__ import annotations
 
 import logging
@@ -51,8 +53,16 @@ class Result:
 
 
 class Batcher:
-    def __init__(self, name: str, policy: OrtPolicy, metrics: Metrics, *, max_batch_size: int,
-                 max_queue_delay_s: float, capacity: int):
+    def __init__(
+        self,
+        name: str,
+        policy: OrtPolicy,
+        metrics: Metrics,
+        *,
+        max_batch_size: int,
+        max_queue_delay_s: float,
+        capacity: int,
+    ):
         self.name = name
         self.policy = policy
         self.metrics = metrics
@@ -80,8 +90,13 @@ class Batcher:
                 raise ApiError(503, "shutting_down", f"model {self.name!r} is being unloaded or the server is stopping")
             if len(self._q) >= self.capacity:
                 wait = max(1, math.ceil(self._last_batch_s * (len(self._q) / self.max_batch_size + 1)))
-                raise ApiError(503, "queue_full", f"the queue of model {self.name!r} is full ({self.capacity} requests)",
-                               {"queue_capacity": self.capacity}, retry_after_s=wait)
+                raise ApiError(
+                    503,
+                    "queue_full",
+                    f"the queue of model {self.name!r} is full ({self.capacity} requests)",
+                    {"queue_capacity": self.capacity},
+                    retry_after_s=wait,
+                )
             job.enqueued = time.monotonic()
             self._q.append(job)
             self.metrics.queue_depth.labels(self.name).set(len(self._q))
@@ -148,8 +163,13 @@ class Batcher:
             if not j.future.set_running_or_notify_cancel():
                 continue  # the caller went away
             if now > j.deadline:
-                j.future.set_exception(ApiError(504, "deadline_exceeded",
-                                                f"deadline passed after {1000 * (now - j.enqueued):.1f} ms in the queue; not computed"))
+                j.future.set_exception(
+                    ApiError(
+                        504,
+                        "deadline_exceeded",
+                        f"deadline passed after {1000 * (now - j.enqueued):.1f} ms in the queue; not computed",
+                    )
+                )
                 continue
             live.append(j)
         if not live:
@@ -159,8 +179,9 @@ class Batcher:
             obs = {k: np.stack([j.obs[k] for j in live]) for k in live[0].obs}
             noise = np.stack([sampler.draw_noise(j.seed, *self._noise_args, j.num_steps, self._k) for j in live])
             prefixes = [j.prefix for j in live]
-            actions = self.policy.predict(obs, noise, live[0].num_steps,
-                                          prefixes if any(p is not None and len(p) for p in prefixes) else None)
+            actions = self.policy.predict(
+                obs, noise, live[0].num_steps, prefixes if any(p is not None and len(p) for p in prefixes) else None
+            )
         except Exception as e:  # noqa: BLE001 - a failing graph must answer, not kill the worker
             log.exception("inference failed for model %s (batch of %d)", self.name, len(live))
             for j in live:
@@ -176,8 +197,14 @@ class Batcher:
             q = now - j.enqueued
             self.metrics.queue_wait.labels(self.name, j.transport).observe(q)
             if not finite[i]:  # no response ever carries a non-finite action (DESIGN.md §4)
-                j.future.set_exception(ApiError(422, "non_finite_actions", "the model produced non-finite actions "
-                                                "for this observation; nothing to execute"))
+                j.future.set_exception(
+                    ApiError(
+                        422,
+                        "non_finite_actions",
+                        "the model produced non-finite actions for this observation; nothing to execute",
+                    )
+                )
                 continue
-            j.future.set_result(Result(actions[i].copy(), q, dt, len(live),
-                                       None if j.prefix is None else len(j.prefix)))
+            j.future.set_result(
+                Result(actions[i].copy(), q, dt, len(live), None if j.prefix is None else len(j.prefix))
+            )

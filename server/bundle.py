@@ -7,6 +7,7 @@ external-data files, every one of them listed with its sha256 under ``model.json
 Importable with onnxruntime + numpy only (training.export uses :func:`write_bundle` and runs
 :class:`OrtPolicy` for its parity check); no web stack, no torch.
 """
+
 from __future__ import annotations
 
 import datetime as _dt
@@ -17,9 +18,10 @@ import math
 import os
 import re
 import shutil
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 
@@ -123,7 +125,9 @@ def validate_meta(meta: Mapping, *, require_files: bool = True) -> None:
     for key, want in (("type", "ddpm"), ("beta_schedule", "squaredcos_cap_v2"), ("prediction_type", "epsilon")):
         got = _field(sch, key, "scheduler")
         if got != want:
-            raise BundleError(f"field scheduler.{key} must be {want!r} (the only one this server implements), got {got!r}")
+            raise BundleError(
+                f"field scheduler.{key} must be {want!r} (the only one this server implements), got {got!r}"
+            )
     k = _int(sch, "num_train_timesteps", "scheduler")
     if not isinstance(_field(sch, "clip_sample", "scheduler"), bool):
         raise BundleError("field scheduler.clip_sample must be true or false")
@@ -222,8 +226,10 @@ class Bundle:
     @functools.cached_property
     def obs_limits(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
         """Low-dim key -> (scale, offset) of its normaliser as float64 arrays (parsed once, not per request)."""
-        return {k: (np.asarray(v["scale"], dtype=np.float64), np.asarray(v["offset"], dtype=np.float64))
-                for k, v in self.meta["normalizer"].get("obs", {}).items()}
+        return {
+            k: (np.asarray(v["scale"], dtype=np.float64), np.asarray(v["offset"], dtype=np.float64))
+            for k, v in self.meta["normalizer"].get("obs", {}).items()
+        }
 
     def public_info(self) -> dict:
         """What GET /v1/models/{name} shows: model.json without the file hashes, plus the request shapes."""
@@ -260,11 +266,14 @@ def read_bundle(bundle_dir: os.PathLike | str) -> Bundle:
         raise BundleError(f"{path}: {e}") from None
     recorded = meta.get(MANIFEST_DIGEST)
     if recorded is None:
-        raise BundleError(f"{path}: {MODEL_JSON} has no {MANIFEST_DIGEST} (written before manifests were hashed; "
-                          "re-export it)")
+        raise BundleError(
+            f"{path}: {MODEL_JSON} has no {MANIFEST_DIGEST} (written before manifests were hashed; re-export it)"
+        )
     if recorded != manifest_digest(meta):
-        raise BundleError(f"{path}: {MODEL_JSON} was changed after it was written: {MANIFEST_DIGEST} says "
-                          f"{recorded}, its content hashes to {manifest_digest(meta)}")
+        raise BundleError(
+            f"{path}: {MODEL_JSON} was changed after it was written: {MANIFEST_DIGEST} says "
+            f"{recorded}, its content hashes to {manifest_digest(meta)}"
+        )
     for fname, entry in meta["files"].items():
         fp = path / fname
         if not fp.is_file():
@@ -272,7 +281,9 @@ def read_bundle(bundle_dir: os.PathLike | str) -> Bundle:
         got = sha256_file(fp)
         if got != entry["sha256"]:
             raise BundleError(f"{path}: wrong sha256 of {fname}: model.json says {entry['sha256']}, file has {got}")
-    unlisted = sorted(p.name for p in path.iterdir() if p.is_file() and p.name != MODEL_JSON and p.name not in meta["files"])
+    unlisted = sorted(
+        p.name for p in path.iterdir() if p.is_file() and p.name != MODEL_JSON and p.name not in meta["files"]
+    )
     if unlisted:
         raise BundleError(f"{path}: files not listed (so not verified) in {MODEL_JSON}: {', '.join(unlisted)}")
     return Bundle(path=path, meta=meta)
@@ -288,7 +299,7 @@ def write_bundle(out_dir: os.PathLike | str, meta: Mapping, files: Mapping[str, 
     out.mkdir(parents=True, exist_ok=True)
     meta = json.loads(json.dumps(dict(meta)))  # deep copy, and proof it is JSON
     meta.setdefault("format_version", FORMAT_VERSION)
-    meta.setdefault("created", _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"))
+    meta.setdefault("created", _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"))
     meta.pop("files", None)
     validate_meta(meta, require_files=False)
     for fname in (OBS_ENCODER, NOISE_PRED):
@@ -371,7 +382,9 @@ class OrtPolicy:
         p = self.bundle.path
         enc_in = {i.name for i in self._enc.get_inputs()}
         if enc_in != set(self.bundle.obs_spec):
-            raise BundleError(f"{p}: {OBS_ENCODER} inputs {sorted(enc_in)} differ from obs_spec keys {sorted(self.bundle.obs_spec)}")
+            raise BundleError(
+                f"{p}: {OBS_ENCODER} inputs {sorted(enc_in)} differ from obs_spec keys {sorted(self.bundle.obs_spec)}"
+            )
         if "global_cond" not in {o.name for o in self._enc.get_outputs()}:
             raise BundleError(f"{p}: {OBS_ENCODER} has no output named global_cond")
         eps_in = {i.name for i in self._eps.get_inputs()}
@@ -383,7 +396,9 @@ class OrtPolicy:
     def noise(self, seeds: list[int], num_steps: int) -> np.ndarray:
         """Stacked per-seed noise, float32 (len(seeds), n_noise, horizon, action_dim)."""
         b = self.bundle
-        return np.stack([sampler.draw_noise(s, b.horizon, b.action_dim, num_steps, b.num_train_timesteps) for s in seeds])
+        return np.stack(
+            [sampler.draw_noise(s, b.horizon, b.action_dim, num_steps, b.num_train_timesteps) for s in seeds]
+        )
 
     def encode(self, obs: Mapping[str, np.ndarray]) -> np.ndarray:
         missing = set(self._dtypes) - set(obs)
@@ -405,8 +420,13 @@ class OrtPolicy:
                 mask[i, rows] = True
         return known, mask
 
-    def predict(self, obs: Mapping[str, np.ndarray], noise: np.ndarray, num_steps: int,
-                prefixes: list[np.ndarray | None] | None = None) -> np.ndarray:
+    def predict(
+        self,
+        obs: Mapping[str, np.ndarray],
+        noise: np.ndarray,
+        num_steps: int,
+        prefixes: list[np.ndarray | None] | None = None,
+    ) -> np.ndarray:
         """``prefixes``: per batch row, None or the (d, action_dim) actions its chunk must start with (env
         units); those rows of the answer are the prefix exactly, the rest are sampled around it."""
         cond = self.encode(obs)

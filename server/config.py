@@ -3,14 +3,15 @@
 ``Settings.from_env()`` raises ``ValueError`` naming the variable when a value cannot be used, so a
 misconfigured server refuses to start instead of running with a surprise.
 """
+
 from __future__ import annotations
 
 import os
 import socket
 import uuid
+from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Mapping
 
 from client.protocol import DEFAULT_ZENOH_PREFIX
 
@@ -42,7 +43,7 @@ class Settings:
     log_level: str = "info"
 
     @classmethod
-    def from_env(cls, env: Mapping[str, str] | None = None) -> "Settings":
+    def from_env(cls, env: Mapping[str, str] | None = None) -> Settings:
         env = os.environ if env is None else env
         kw: dict = {}
 
@@ -106,5 +107,5 @@ class Settings:
             kw["log_level"] = v.lower()
         return cls(**kw)
 
-    def replace(self, **kw) -> "Settings":
+    def replace(self, **kw) -> Settings:
         return type(self)(**{f.name: kw.get(f.name, getattr(self, f.name)) for f in fields(self)})

@@ -1,4 +1,5 @@
 """The one error type every transport turns into ``{"error": {"code", "message", "detail"?}}`` (DESIGN.md §4)."""
+
 from __future__ import annotations
 
 from typing import Any
@@ -17,7 +18,11 @@ class ApiError(Exception):
 
     def body(self, request_id: str | None = None) -> dict:
         err: dict[str, Any] = {"code": self.code, "message": self.message}
-        detail = dict(self.detail) if isinstance(self.detail, dict) else ({} if self.detail is None else {"info": self.detail})
+        detail = (
+            dict(self.detail)
+            if isinstance(self.detail, dict)
+            else ({} if self.detail is None else {"info": self.detail})
+        )
         if request_id is not None:
             detail.setdefault("request_id", request_id)
         detail.setdefault("status", self.status)

@@ -2,31 +2,68 @@
 
 Each app owns its registry, so several apps (tests, reloads) never clash on names.
 """
+
 from __future__ import annotations
 
 from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 
 #: 0.5 ms .. 2 s, so latency targets fall inside the buckets
-LATENCY_BUCKETS = (0.0005, 0.001, 0.002, 0.003, 0.005, 0.0075, 0.01, 0.015, 0.02, 0.03, 0.05, 0.075, 0.1, 0.15, 0.2,
-                   0.3, 0.5, 0.75, 1.0, 1.5, 2.0)
+LATENCY_BUCKETS = (
+    0.0005,
+    0.001,
+    0.002,
+    0.003,
+    0.005,
+    0.0075,
+    0.01,
+    0.015,
+    0.02,
+    0.03,
+    0.05,
+    0.075,
+    0.1,
+    0.15,
+    0.2,
+    0.3,
+    0.5,
+    0.75,
+    1.0,
+    1.5,
+    2.0,
+)
 BATCH_BUCKETS = (1, 2, 3, 4, 6, 8, 12, 16, 24, 32, 48, 64, 128)
 
 
 class Metrics:
     def __init__(self) -> None:
         r = self.registry = CollectorRegistry()
-        self.requests = Counter("dpag_requests", "Predict requests answered", ["model", "transport", "status"], registry=r)
+        self.requests = Counter(
+            "dpag_requests", "Predict requests answered", ["model", "transport", "status"], registry=r
+        )
         self.request_duration = Histogram(
-            "dpag_request_duration_seconds", "Predict request time in the server, receipt to answer",
-            ["model", "transport", "status"], buckets=LATENCY_BUCKETS, registry=r)
+            "dpag_request_duration_seconds",
+            "Predict request time in the server, receipt to answer",
+            ["model", "transport", "status"],
+            buckets=LATENCY_BUCKETS,
+            registry=r,
+        )
         self.queue_wait = Histogram(
-            "dpag_queue_wait_seconds", "Time a request waited in the batch queue", ["model", "transport"],
-            buckets=LATENCY_BUCKETS, registry=r)
+            "dpag_queue_wait_seconds",
+            "Time a request waited in the batch queue",
+            ["model", "transport"],
+            buckets=LATENCY_BUCKETS,
+            registry=r,
+        )
         self.inference = Histogram(
-            "dpag_inference_seconds", "Compute time of one batch (noise, encoder, all denoising steps)", ["model"],
-            buckets=LATENCY_BUCKETS, registry=r)
-        self.batch_size = Histogram("dpag_batch_size", "Requests computed together in one batch", ["model"],
-                                    buckets=BATCH_BUCKETS, registry=r)
+            "dpag_inference_seconds",
+            "Compute time of one batch (noise, encoder, all denoising steps)",
+            ["model"],
+            buckets=LATENCY_BUCKETS,
+            registry=r,
+        )
+        self.batch_size = Histogram(
+            "dpag_batch_size", "Requests computed together in one batch", ["model"], buckets=BATCH_BUCKETS, registry=r
+        )
         self.queue_depth = Gauge("dpag_queue_depth", "Requests waiting in the batch queue", ["model"], registry=r)
         self.models_loaded = Gauge("dpag_models_loaded", "Models being served", registry=r)
         self.reloads = Counter("dpag_reloads", "Model directory re-scans", ["result"], registry=r)

@@ -5,13 +5,14 @@ other names); every bundle that fails is reported with its :class:`~server.bundl
 A reload loads the new set first, then swaps it in under a lock; the old models' batchers stop taking
 work and finish what they hold, so in-flight requests complete on the old model.
 """
+
 from __future__ import annotations
 
 import logging
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 from server.batcher import Batcher, Job
 from server.bundle import MODEL_JSON, Bundle, BundleError, OrtPolicy, read_bundle
@@ -72,8 +73,12 @@ class Registry:
                 raise ApiError(503, "not_ready", f"no model is loaded (models directory {self.settings.models_dir})")
             return e[d]
         if name not in e:
-            raise ApiError(404, "unknown_model", f"unknown model {name!r}; served: {sorted(e) or 'none'}",
-                           {"model": name, "served": sorted(e)})
+            raise ApiError(
+                404,
+                "unknown_model",
+                f"unknown model {name!r}; served: {sorted(e) or 'none'}",
+                {"model": name, "served": sorted(e)},
+            )
         return e[name]
 
     def ready_problems(self) -> list[str]:
@@ -108,8 +113,11 @@ class Registry:
             errors.append(f"models directory {root} does not exist")
             return entries, names, errors, failed
         for name_dir in sorted(p for p in root.iterdir() if p.is_dir()):
-            versions = sorted((p for p in name_dir.iterdir() if p.is_dir() and (p / MODEL_JSON).exists()),
-                              key=lambda p: _version_key(p.name), reverse=True)
+            versions = sorted(
+                (p for p in name_dir.iterdir() if p.is_dir() and (p / MODEL_JSON).exists()),
+                key=lambda p: _version_key(p.name),
+                reverse=True,
+            )
             if not versions:
                 continue
             names.add(name_dir.name)
@@ -117,16 +125,26 @@ class Registry:
                 try:
                     bundle = read_bundle(vdir)
                     if (bundle.name, bundle.version) != (name_dir.name, vdir.name):
-                        raise BundleError(f"{vdir}: directory says {name_dir.name}/{vdir.name}, model.json says "
-                                          f"{bundle.name}/{bundle.version}")
-                    policy = OrtPolicy(bundle, intra_op_threads=s.ort_intra_threads, inter_op_threads=s.ort_inter_threads)
+                        raise BundleError(
+                            f"{vdir}: directory says {name_dir.name}/{vdir.name}, model.json says "
+                            f"{bundle.name}/{bundle.version}"
+                        )
+                    policy = OrtPolicy(
+                        bundle, intra_op_threads=s.ort_intra_threads, inter_op_threads=s.ort_inter_threads
+                    )
                 except BundleError as e:
                     errors.append(str(e))
                     failed.add((name_dir.name, vdir.name))
                     log.error("not serving %s: %s", vdir, e)
                     continue
-                batcher = Batcher(bundle.name, policy, self.metrics, max_batch_size=s.max_batch_size,
-                                  max_queue_delay_s=s.max_queue_delay_ms / 1000.0, capacity=s.queue_capacity)
+                batcher = Batcher(
+                    bundle.name,
+                    policy,
+                    self.metrics,
+                    max_batch_size=s.max_batch_size,
+                    max_queue_delay_s=s.max_queue_delay_ms / 1000.0,
+                    capacity=s.queue_capacity,
+                )
                 entries[bundle.name] = ModelEntry(bundle, policy, batcher)
                 break
         return entries, names, errors, failed
@@ -142,12 +160,15 @@ class Registry:
             for name, e in old.items():
                 new = entries.get(name)
                 if (name, e.bundle.version) in failed and (
-                        new is None or _version_key(new.bundle.version) < _version_key(e.bundle.version)):
+                    new is None or _version_key(new.bundle.version) < _version_key(e.bundle.version)
+                ):
                     if new is not None:
                         new.batcher.close(0.0)
                     entries[name] = e
-                    errors.append(f"kept serving {name}/{e.bundle.version} as loaded before: its files on disk "
-                                  "now fail verification (see above)")
+                    errors.append(
+                        f"kept serving {name}/{e.bundle.version} as loaded before: its files on disk "
+                        "now fail verification (see above)"
+                    )
             self._entries, self._names_found, self.errors = entries, names, errors
             self.loaded = True
             for name, e in old.items():
@@ -168,8 +189,10 @@ class Registry:
 
     def summary(self) -> dict:
         return {
-            "models": [{"name": e.name, "version": e.bundle.version, "algo": e.bundle.meta["algo"]}
-                       for e in self._entries.values()],
+            "models": [
+                {"name": e.name, "version": e.bundle.version, "algo": e.bundle.meta["algo"]}
+                for e in self._entries.values()
+            ],
             "default_model": self.default_name(),
             "errors": list(self.errors),
         }

@@ -8,10 +8,11 @@ Noise for one request with seed ``s``: ``rng = np.random.default_rng(s)``; row 0
 rows ``1..K-1`` are ``z_{K-1} .. z_1`` in that order.  So a request's answer depends on its seed only,
 never on which batch it was computed in.
 """
+
 from __future__ import annotations
 
 import math
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 

@@ -5,6 +5,7 @@ A predict request (DESIGN.md §4) is ``{"obs": {key: array}, "request_id"?, "obs
 spec dtype.  Every problem is an :class:`~server.errors.ApiError` (422 for content, naming the key, what
 was expected and what came).
 """
+
 from __future__ import annotations
 
 import asyncio
@@ -58,12 +59,17 @@ def decode(body: bytes, fmt: str, s: Settings) -> Any:
     if not body:
         raise ApiError(400, "bad_request", "empty body")
     if len(body) > s.max_body_bytes:
-        raise ApiError(413, "payload_too_large", f"body is {len(body)} bytes, over the limit of {s.max_body_bytes} "
-                       "bytes", {"limit": s.max_body_bytes})
+        raise ApiError(
+            413,
+            "payload_too_large",
+            f"body is {len(body)} bytes, over the limit of {s.max_body_bytes} bytes",
+            {"limit": s.max_body_bytes},
+        )
     if fmt == "msgpack":
         try:
-            return wire.unpackb(body, max_bytes=s.max_body_bytes, max_arrays=s.max_arrays,
-                                max_array_bytes=s.max_array_bytes)
+            return wire.unpackb(
+                body, max_bytes=s.max_body_bytes, max_arrays=s.max_arrays, max_array_bytes=s.max_array_bytes
+            )
         except wire.WireError as e:
             raise ApiError(400, "bad_request", f"undecodable msgpack body: {e}") from None
     try:
@@ -96,32 +102,51 @@ def _to_array(key: str, value: Any, dtype: np.dtype, want: tuple[int, ...]) -> n
     if isinstance(value, np.ndarray):
         arr = value
         if arr.dtype != dtype:
-            raise invalid(f"obs[{key!r}]: expected dtype {dtype}, got {arr.dtype}", key=key,
-                          expected={"dtype": str(dtype), "shape": list(want)}, got={"dtype": str(arr.dtype), "shape": list(arr.shape)})
+            raise invalid(
+                f"obs[{key!r}]: expected dtype {dtype}, got {arr.dtype}",
+                key=key,
+                expected={"dtype": str(dtype), "shape": list(want)},
+                got={"dtype": str(arr.dtype), "shape": list(arr.shape)},
+            )
     elif isinstance(value, list):
         try:
             arr = np.asarray(value)
         except (ValueError, TypeError, OverflowError, RecursionError) as e:
-            raise invalid(f"obs[{key!r}]: not a rectangular array of numbers ({str(e)[:120]}); expected shape {list(want)}",
-                          key=key, expected={"dtype": str(dtype), "shape": list(want)}) from None
+            raise invalid(
+                f"obs[{key!r}]: not a rectangular array of numbers ({str(e)[:120]}); expected shape {list(want)}",
+                key=key,
+                expected={"dtype": str(dtype), "shape": list(want)},
+            ) from None
         if arr.dtype.kind not in "iuf":
-            raise invalid(f"obs[{key!r}]: expected numbers of dtype {dtype} and shape {list(want)}, got elements of "
-                          f"kind {arr.dtype} (shape {list(arr.shape)})", key=key,
-                          expected={"dtype": str(dtype), "shape": list(want)})
+            raise invalid(
+                f"obs[{key!r}]: expected numbers of dtype {dtype} and shape {list(want)}, got elements of "
+                f"kind {arr.dtype} (shape {list(arr.shape)})",
+                key=key,
+                expected={"dtype": str(dtype), "shape": list(want)},
+            )
         if dtype == np.uint8:
             if arr.size and (arr.dtype.kind == "f" or arr.min() < 0 or arr.max() > 255):
-                raise invalid(f"obs[{key!r}]: expected integers in [0, 255] (uint8), got "
-                              f"{'non-integer values' if arr.dtype.kind == 'f' else 'values out of range'}", key=key,
-                              expected={"dtype": "uint8", "shape": list(want)})
+                raise invalid(
+                    f"obs[{key!r}]: expected integers in [0, 255] (uint8), got "
+                    f"{'non-integer values' if arr.dtype.kind == 'f' else 'values out of range'}",
+                    key=key,
+                    expected={"dtype": "uint8", "shape": list(want)},
+                )
         with np.errstate(over="ignore", invalid="ignore"):
             arr = arr.astype(dtype)
     else:
-        raise invalid(f"obs[{key!r}]: expected an array of dtype {dtype} and shape {list(want)}, got {_describe(value)}",
-                      key=key, expected={"dtype": str(dtype), "shape": list(want)})
+        raise invalid(
+            f"obs[{key!r}]: expected an array of dtype {dtype} and shape {list(want)}, got {_describe(value)}",
+            key=key,
+            expected={"dtype": str(dtype), "shape": list(want)},
+        )
     if arr.shape != want:
-        raise invalid(f"obs[{key!r}]: expected shape {list(want)} (n_obs_steps, *shape), got {list(arr.shape)}",
-                      key=key, expected={"dtype": str(dtype), "shape": list(want)},
-                      got={"dtype": str(arr.dtype), "shape": list(arr.shape)})
+        raise invalid(
+            f"obs[{key!r}]: expected shape {list(want)} (n_obs_steps, *shape), got {list(arr.shape)}",
+            key=key,
+            expected={"dtype": str(dtype), "shape": list(want)},
+            got={"dtype": str(arr.dtype), "shape": list(arr.shape)},
+        )
     if arr.dtype.kind == "f" and not np.isfinite(arr).all():
         bad = int(np.size(arr) - np.count_nonzero(np.isfinite(arr)))
         raise invalid(f"obs[{key!r}]: {bad} non-finite value(s) (NaN or inf); all values must be finite", key=key)
@@ -133,11 +158,17 @@ def _check_in_range(key: str, arr: np.ndarray, scale: np.ndarray, offset: np.nda
     x = arr.reshape(arr.shape[0], -1).astype(np.float64) * scale + offset
     worst = float(np.abs(x).max()) if x.size else 0.0
     if worst > MAX_NORMALIZED_OBS:
-        raise invalid(f"obs[{key!r}]: a value normalises to {worst:.3g}, beyond +-{MAX_NORMALIZED_OBS:g} (the "
-                      "training data spans +-1); the network would overflow", key=key, limit=MAX_NORMALIZED_OBS)
+        raise invalid(
+            f"obs[{key!r}]: a value normalises to {worst:.3g}, beyond +-{MAX_NORMALIZED_OBS:g} (the "
+            "training data spans +-1); the network would overflow",
+            key=key,
+            limit=MAX_NORMALIZED_OBS,
+        )
 
 
-def build_job(obj: Any, entry: ModelEntry, transport: str, deadline: float, *, extra_fields: tuple[str, ...] = ()) -> Job:
+def build_job(
+    obj: Any, entry: ModelEntry, transport: str, deadline: float, *, extra_fields: tuple[str, ...] = ()
+) -> Job:
     """Validate one decoded request against ``entry``'s spec; raise ApiError(422) naming the problem."""
     b = entry.bundle
     if not isinstance(obj, dict):
@@ -149,20 +180,32 @@ def build_job(obj: Any, entry: ModelEntry, transport: str, deadline: float, *, e
     if rid is None:
         rid = uuid.uuid4().hex
     elif not isinstance(rid, str) or not 0 < len(rid) <= MAX_REQUEST_ID or not rid.isprintable():
-        what = (_describe(rid) if not isinstance(rid, str) else
-                f"{len(rid)} characters" if not 0 < len(rid) <= MAX_REQUEST_ID else "a control character")
+        what = (
+            _describe(rid)
+            if not isinstance(rid, str)
+            else f"{len(rid)} characters"
+            if not 0 < len(rid) <= MAX_REQUEST_ID
+            else "a control character"
+        )
         raise invalid(f"request_id must be a string of 1..{MAX_REQUEST_ID} printable characters, got {what}")
     obs = obj.get("obs")
     if not isinstance(obs, dict):
-        raise invalid(f"field 'obs' must be a map of observation key -> array, got "
-                      f"{'nothing' if obs is None else _describe(obs)}", expected=sorted(b.obs_spec))
+        raise invalid(
+            f"field 'obs' must be a map of observation key -> array, got "
+            f"{'nothing' if obs is None else _describe(obs)}",
+            expected=sorted(b.obs_spec),
+        )
     spec = b.obs_spec
     missing = _few(sorted(k for k in spec if k not in obs))
     extra = _few(sorted(str(k) for k in obs if k not in spec))
     if missing or extra:
         parts = ([f"missing key(s) {missing}"] if missing else []) + ([f"unexpected key(s) {extra}"] if extra else [])
-        raise invalid(f"obs: {' and '.join(parts)}; model {b.name!r} expects {sorted(spec)}",
-                      missing=missing, unexpected=extra, expected=sorted(spec))
+        raise invalid(
+            f"obs: {' and '.join(parts)}; model {b.name!r} expects {sorted(spec)}",
+            missing=missing,
+            unexpected=extra,
+            expected=sorted(spec),
+        )
     arrays = {k: _to_array(k, obs[k], np.dtype(s["dtype"]), (b.n_obs_steps, *s["shape"])) for k, s in spec.items()}
     for k, (scale, offset) in b.obs_limits.items():
         _check_in_range(k, arrays[k], scale, offset)
@@ -172,8 +215,11 @@ def build_job(obj: Any, entry: ModelEntry, transport: str, deadline: float, *, e
     else:
         s = _as_int(seed)
         if s is None or not 0 <= s <= MAX_SEED:
-            raise invalid(f"seed must be an integer in [0, 2**64 - 1], got {seed!r:.40}"
-                          if s is not None else f"seed must be an integer, got {_describe(seed)}")
+            raise invalid(
+                f"seed must be an integer in [0, 2**64 - 1], got {seed!r:.40}"
+                if s is not None
+                else f"seed must be an integer, got {_describe(seed)}"
+            )
         seed = s
     steps = obj.get("num_inference_steps")
     if steps is None:
@@ -181,22 +227,35 @@ def build_job(obj: Any, entry: ModelEntry, transport: str, deadline: float, *, e
     else:
         n = _as_int(steps)
         if n is None or not 1 <= n <= b.max_steps:
-            raise invalid(f"num_inference_steps must be an integer in [1, {b.max_steps}], got "
-                          f"{steps!r:.40}" if n is not None else
-                          f"num_inference_steps must be an integer in [1, {b.max_steps}], got {_describe(steps)}",
-                          expected=[1, b.max_steps])
+            raise invalid(
+                f"num_inference_steps must be an integer in [1, {b.max_steps}], got {steps!r:.40}"
+                if n is not None
+                else f"num_inference_steps must be an integer in [1, {b.max_steps}], got {_describe(steps)}",
+                expected=[1, b.max_steps],
+            )
         steps = n
     ts = obj.get("obs_timestamp")
     if ts is not None:
-        if isinstance(ts, (bool, np.bool_)) or not isinstance(ts, (int, float, np.integer, np.floating)) \
-                or not math.isfinite(float(ts)):
+        if (
+            isinstance(ts, (bool, np.bool_))
+            or not isinstance(ts, (int, float, np.integer, np.floating))
+            or not math.isfinite(float(ts))
+        ):
             raise invalid(f"obs_timestamp must be a finite number, got {ts!r:.40}")
         ts = float(ts)
     prefix = obj.get("prefix_actions")
     if prefix is not None:
         prefix = _prefix(prefix, b)
-    return Job(obs=arrays, seed=seed, num_steps=steps, request_id=rid, transport=transport,
-               deadline=deadline, obs_timestamp=ts, prefix=prefix)
+    return Job(
+        obs=arrays,
+        seed=seed,
+        num_steps=steps,
+        request_id=rid,
+        transport=transport,
+        deadline=deadline,
+        obs_timestamp=ts,
+        prefix=prefix,
+    )
 
 
 def _prefix(value: Any, b) -> np.ndarray:
@@ -209,29 +268,46 @@ def _prefix(value: Any, b) -> np.ndarray:
         try:
             value = np.asarray(value, dtype=np.float64) if value else np.zeros((0, b.action_dim))
         except (ValueError, TypeError, OverflowError, RecursionError):
-            raise invalid(f"prefix_actions: not a rectangular array of numbers; expected {want}",
-                          key="prefix_actions", expected=expected) from None
+            raise invalid(
+                f"prefix_actions: not a rectangular array of numbers; expected {want}",
+                key="prefix_actions",
+                expected=expected,
+            ) from None
     if not isinstance(value, np.ndarray) or value.dtype.kind not in "iuf":
-        raise invalid(f"prefix_actions: expected a float array {want}, got {_describe(value)}", key="prefix_actions",
-                      expected=expected)
+        raise invalid(
+            f"prefix_actions: expected a float array {want}, got {_describe(value)}",
+            key="prefix_actions",
+            expected=expected,
+        )
     if value.ndim != 2 or value.shape[1] != b.action_dim or value.shape[0] > limit:
-        raise invalid(f"prefix_actions: expected shape {want}, got {list(value.shape)}", key="prefix_actions",
-                      expected=expected, got={"shape": list(value.shape)})
+        raise invalid(
+            f"prefix_actions: expected shape {want}, got {list(value.shape)}",
+            key="prefix_actions",
+            expected=expected,
+            got={"shape": list(value.shape)},
+        )
     with np.errstate(over="ignore", invalid="ignore"):
         prefix = value.astype(np.float32)
     if not np.isfinite(prefix).all():
-        raise invalid("prefix_actions: non-finite value(s) (NaN, inf, or beyond float32); all must be finite",
-                      key="prefix_actions")
+        raise invalid(
+            "prefix_actions: non-finite value(s) (NaN, inf, or beyond float32); all must be finite",
+            key="prefix_actions",
+        )
     scale, offset = (np.asarray(b.meta["normalizer"]["action"][k], np.float64) for k in ("scale", "offset"))
     worst = float(np.abs(prefix * scale + offset).max()) if prefix.size else 0.0
     if worst > MAX_NORMALIZED_OBS:
-        raise invalid(f"prefix_actions: a value normalises to {worst:.3g}, beyond +-{MAX_NORMALIZED_OBS:g} (the "
-                      "demonstrated actions span +-1)", key="prefix_actions", limit=MAX_NORMALIZED_OBS)
+        raise invalid(
+            f"prefix_actions: a value normalises to {worst:.3g}, beyond +-{MAX_NORMALIZED_OBS:g} (the "
+            "demonstrated actions span +-1)",
+            key="prefix_actions",
+            limit=MAX_NORMALIZED_OBS,
+        )
     return np.ascontiguousarray(prefix)
 
 
-def submit(registry: Registry, name: str | None, obj: Any, transport: str, deadline: float,
-           extra_fields: tuple[str, ...] = ()) -> tuple[ModelEntry, Job, Future]:
+def submit(
+    registry: Registry, name: str | None, obj: Any, transport: str, deadline: float, extra_fields: tuple[str, ...] = ()
+) -> tuple[ModelEntry, Job, Future]:
     """Validate against the model served now and queue; if a reload swapped it out meanwhile, redo on the new one."""
     for _ in range(5):
         entry = registry.get(name)

@@ -14,6 +14,7 @@ Validation, limits, batching and metrics (transport label ``websocket``) are the
 :mod:`server.service`. The API key is accepted as ``Authorization: Api-Key <key>`` (openpi-client's scheme)
 or ``Bearer <key>``.
 """
+
 from __future__ import annotations
 
 import json
@@ -58,8 +59,11 @@ async def serve(ws: WebSocket, name: str | None, registry: Registry, metrics: Me
         try:
             data = msg.get("bytes")
             if data is None:
-                raise ApiError(400, "bad_request", "send each observation as a binary msgpack frame "
-                               "(openpi-client's msgpack_numpy), not text")
+                raise ApiError(
+                    400,
+                    "bad_request",
+                    "send each observation as a binary msgpack frame (openpi-client's msgpack_numpy), not text",
+                )
             obj = service.decode(data, "msgpack", s)
             if isinstance(obj, dict) and "obs" not in obj:
                 obj = {"obs": obj}  # openpi-client sends the bare observation dict

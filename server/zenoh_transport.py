@@ -13,6 +13,7 @@ The session's mode, endpoints, TLS, user/password and access control come from t
 JSON5 config file named by ``DPAG_ZENOH_CONFIG``; without one the session is a peer listening on
 ``tcp/127.0.0.1:7447`` with multicast scouting off.
 """
+
 from __future__ import annotations
 
 import json
@@ -99,7 +100,8 @@ class ZenohTransport:
             for name in entries:
                 if name not in self._queryables:
                     self._queryables[name] = self.session.declare_queryable(
-                        f"{self.prefix}/models/{name}/predict", lambda q, n=name: self._on_query(n, q), complete=True)
+                        f"{self.prefix}/models/{name}/predict", lambda q, n=name: self._on_query(n, q), complete=True
+                    )
 
     def stop_intake(self) -> None:
         """Stop taking queries and observations (first step of shutdown); the session stays open to answer."""
@@ -158,8 +160,7 @@ class ZenohTransport:
                 self._finish_err(query, e, name, rid, t0)
                 return
             except BaseException as e:  # noqa: BLE001 - cancelled or inference crash
-                self._finish_err(query, ApiError(503, "cancelled", f"not computed: {type(e).__name__}"), name,
-                                 rid, t0)
+                self._finish_err(query, ApiError(503, "cancelled", f"not computed: {type(e).__name__}"), name, rid, t0)
                 return
             try:
                 query.reply(key, wire.packb(service.response(entry, rid, ts, res, t0)))
@@ -197,7 +198,9 @@ class ZenohTransport:
                 rid = obj.get("request_id") if isinstance(obj.get("request_id"), str) else None
                 name = obj.pop("model", None)
                 if name is not None and not isinstance(name, str):
-                    raise ApiError(422, "invalid_request", f"field 'model' must be a model name, got {type(name).__name__}")
+                    raise ApiError(
+                        422, "invalid_request", f"field 'model' must be a model name, got {type(name).__name__}"
+                    )
             entry, job, fut = service.submit(self.registry, name, obj, "zenoh", self._deadline())
         except ApiError as e:
             self._publish(out_key, e.body(rid))

@@ -1,10 +1,11 @@
 """Simulated UR5 (MuJoCo) with the DP-AG paper's real-robot tasks, their scripted experts and metrics.
 
-    import sim_robot
-    env = sim_robot.make("candy_push", images=False)
-    obs, info = env.reset(seed=0)
-    obs, reward, terminated, truncated, info = env.step(env.action_low)   # info["metrics"] at the end
+import sim_robot
+env = sim_robot.make("candy_push", images=False)
+obs, info = env.reset(seed=0)
+obs, reward, terminated, truncated, info = env.step(env.action_low)   # info["metrics"] at the end
 """
+
 from __future__ import annotations
 
 from .base import UR5Env

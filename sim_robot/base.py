@@ -6,6 +6,7 @@ is recorded at `record_hz` (100 Hz) for the jerk metric. Observations are dicts 
 and, with images=True, uint8 (H, W, 3) RGB frames from a scene camera ("scene_image") and a wrist camera
 ("wrist_image") rendered offscreen (EGL by default, shadows off).
 """
+
 from __future__ import annotations
 
 import os
@@ -46,8 +47,15 @@ class UR5Env:
     scene_camera_eye = (0.88, 0.0, 0.50)
     scene_camera_target = (0.40, 0.0, 0.0)
 
-    def __init__(self, images: bool = False, image_size: int = 96, control_hz: float = 10.0,
-                 physics_hz: float = 500.0, record_hz: float = 100.0, time_limit: float | None = None):
+    def __init__(
+        self,
+        images: bool = False,
+        image_size: int = 96,
+        control_hz: float = 10.0,
+        physics_hz: float = 500.0,
+        record_hz: float = 100.0,
+        time_limit: float | None = None,
+    ):
         if control_hz <= 0 or physics_hz <= 0 or record_hz <= 0:
             raise ValueError("control_hz, physics_hz and record_hz must be positive")
         self.images = bool(images)
@@ -84,8 +92,11 @@ class UR5Env:
         return ""
 
     def _model_xml(self) -> str:
-        wrist = ('<camera name="wrist" pos="0.06 0 0.0" quat="0 1 0 0" fovy="75"/>'
-                 if "wrist" not in self._tool_xml() else "")
+        wrist = (
+            '<camera name="wrist" pos="0.06 0 0.0" quat="0 1 0 0" fovy="75"/>'
+            if "wrist" not in self._tool_xml()
+            else ""
+        )
         arm = ur5.arm_xml(self._tool_xml() + wrist, base_pos=(0.0, 0.0, TABLE_TOP), base_yaw=np.pi)
         cam = look_at_xyaxes(self.scene_camera_eye, self.scene_camera_target)
         return f"""
@@ -108,7 +119,7 @@ class UR5Env:
           contype="0" conaffinity="0"/>
     <geom name="table_top" type="plane" size="0.6 0.6 0.01" pos="0.3 0 {TABLE_TOP}" rgba="0 0 0 0"
           friction="0.5 0.005 0.0001"/>
-    <camera name="scene" pos="{' '.join(map(str, self.scene_camera_eye))}" xyaxes="{cam}" fovy="50"/>
+    <camera name="scene" pos="{" ".join(map(str, self.scene_camera_eye))}" xyaxes="{cam}" fovy="50"/>
     {arm}
     {self._scene_xml()}
   </worldbody>
@@ -230,8 +241,14 @@ class UR5Env:
         return self._obs(), self._reward(), terminated, truncated, info
 
     def episode_metrics(self) -> dict:
-        return M.episode_metrics(np.array(self._ee_log), 1.0 / self.record_hz, self._success_time is not None,
-                                 self._success_time, self.t, **self._extra_metrics())
+        return M.episode_metrics(
+            np.array(self._ee_log),
+            1.0 / self.record_hz,
+            self._success_time is not None,
+            self._success_time,
+            self.t,
+            **self._extra_metrics(),
+        )
 
     @property
     def ee_log(self) -> np.ndarray:
@@ -259,7 +276,8 @@ class UR5Env:
             except Exception as e:  # pragma: no cover - depends on the machine's GL
                 raise RuntimeError(
                     f"offscreen rendering failed with MUJOCO_GL={os.environ.get('MUJOCO_GL')!r} ({e}); "
-                    "install EGL (libegl1) or set MUJOCO_GL=osmesa with libosmesa6 installed") from e
+                    "install EGL (libegl1) or set MUJOCO_GL=osmesa with libosmesa6 installed"
+                ) from e
         r = self._renderer
         r.update_scene(self.data, camera=camera, scene_option=self._scene_option)
         r.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
@@ -286,7 +304,13 @@ def add_segment(scene: mujoco.MjvScene, p0, p1, width: float, rgba) -> bool:
     c, s = (d / length) if length > 1e-9 else (1.0, 0.0)
     mat = np.array([c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0])
     size = np.array([length / 2 + width, width, 0.0002])
-    mujoco.mjv_initGeom(scene.geoms[scene.ngeom], mujoco.mjtGeom.mjGEOM_BOX, size, (p0 + p1) / 2, mat,
-                        np.asarray(rgba, dtype=np.float32))
+    mujoco.mjv_initGeom(
+        scene.geoms[scene.ngeom],
+        mujoco.mjtGeom.mjGEOM_BOX,
+        size,
+        (p0 + p1) / 2,
+        mat,
+        np.asarray(rgba, dtype=np.float32),
+    )
     scene.ngeom += 1
     return True

@@ -13,6 +13,7 @@ candy_push_dynamic adds a ball (r = 2 cm) sliding at constant speed in the candy
 off its borders; it knocks candies around (it does not touch the pusher), and adds
   ball    (2,)  x, y of the ball, world frame, m
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -55,21 +56,27 @@ class CandyPushEnv(UR5Env):
 
     def _scene_xml(self) -> str:
         colours = ["0.95 0.8 0.1 1", "0.2 0.7 0.3 1", "0.6 0.2 0.8 1"]
-        xml = [f'<geom name="goal_zone" type="box" size="{GOAL_HALF} {GOAL_HALF} 0.0005" '
-               f'pos="{GOAL_CENTER[0]} {GOAL_CENTER[1]} {TABLE_TOP + 0.0005}" rgba="0.2 0.5 0.9 0.6" '
-               'contype="0" conaffinity="0"/>']
+        xml = [
+            f'<geom name="goal_zone" type="box" size="{GOAL_HALF} {GOAL_HALF} 0.0005" '
+            f'pos="{GOAL_CENTER[0]} {GOAL_CENTER[1]} {TABLE_TOP + 0.0005}" rgba="0.2 0.5 0.9 0.6" '
+            'contype="0" conaffinity="0"/>'
+        ]
         for i in range(N_CANDIES):
-            xml.append(f'<body name="candy{i}" pos="0.5 0 {TABLE_TOP + CANDY_HALF_H}">'
-                       '<freejoint/>'
-                       f'<geom name="candy{i}_geom" type="cylinder" size="{CANDY_R} {CANDY_HALF_H}" mass="0.01" '
-                       f'rgba="{colours[i]}" friction="0.4 0.005 0.0001" contype="3" conaffinity="3"/></body>')
+            xml.append(
+                f'<body name="candy{i}" pos="0.5 0 {TABLE_TOP + CANDY_HALF_H}">'
+                "<freejoint/>"
+                f'<geom name="candy{i}_geom" type="cylinder" size="{CANDY_R} {CANDY_HALF_H}" mass="0.01" '
+                f'rgba="{colours[i]}" friction="0.4 0.005 0.0001" contype="3" conaffinity="3"/></body>'
+            )
         if self.dynamic:
-            xml.append(f'<body name="ball" mocap="true" pos="0.5 0.05 {TABLE_TOP + BALL_R}">'
-                       f'<geom name="ball_geom" type="sphere" size="{BALL_R}" rgba="0.9 0.1 0.1 1" '
-                       # a soft contact: a candy caught between the kinematic ball and the pusher
-                       # is squeezed out gently instead of being shot off the table
-                       'contype="2" conaffinity="2" solref="0.05 1" solimp="0.5 0.9 0.01" friction="0.2 0.005 0.0001"/>'
-                       '</body>')
+            xml.append(
+                f'<body name="ball" mocap="true" pos="0.5 0.05 {TABLE_TOP + BALL_R}">'
+                f'<geom name="ball_geom" type="sphere" size="{BALL_R}" rgba="0.9 0.1 0.1 1" '
+                # a soft contact: a candy caught between the kinematic ball and the pusher
+                # is squeezed out gently instead of being shot off the table
+                'contype="2" conaffinity="2" solref="0.05 1" solimp="0.5 0.9 0.01" friction="0.2 0.005 0.0001"/>'
+                "</body>"
+            )
         return "\n".join(xml)
 
     # -- spec ----------------------------------------------------------------------------------
@@ -103,8 +110,15 @@ class CandyPushEnv(UR5Env):
             adr = self.model.jnt_qposadr[jid]
             self._candy_qadr.append(adr)
             yaw = self.rng.uniform(-np.pi, np.pi)
-            self.data.qpos[adr:adr + 7] = [p[0], p[1], TABLE_TOP + CANDY_HALF_H, np.cos(yaw / 2), 0, 0,
-                                           np.sin(yaw / 2)]
+            self.data.qpos[adr : adr + 7] = [
+                p[0],
+                p[1],
+                TABLE_TOP + CANDY_HALF_H,
+                np.cos(yaw / 2),
+                0,
+                0,
+                np.sin(yaw / 2),
+            ]
         if self.dynamic:
             self._ball_mocap = self.model.body_mocapid[self.model.body("ball").id]
             while True:
@@ -136,7 +150,7 @@ class CandyPushEnv(UR5Env):
         self.data.mocap_pos[self._ball_mocap, :2] = p
 
     def candy_xy(self) -> np.ndarray:
-        return np.array([self.data.qpos[a:a + 2] for a in self._candy_qadr])
+        return np.array([self.data.qpos[a : a + 2] for a in self._candy_qadr])
 
     def _lowdim_obs(self):
         obs = {"ee_pos": self.controller.tcp_pos().copy(), "candies": self.candy_xy().ravel()}

@@ -9,6 +9,7 @@ are tried until --episodes have succeeded (at most 2 * episodes + 20 tries). Ste
 observation the expert saw and the action it took from it. The root attrs record the task,
 control rate, obs_spec, action_dim and `seeds_tried` [first, end) (evaluations use seeds outside it).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -52,12 +53,20 @@ def write_zarr(path: str, episodes: list[tuple[dict[str, list], list]], env, see
     act = np.concatenate([np.stack(acts) for _, acts in episodes]).astype(np.float32)
     data.array("action", act, chunks=(min(len(act), 4096), act.shape[1]), overwrite=True)
     meta.array("episode_ends", ends, dtype=np.int64, overwrite=True)
-    root.attrs.update({"task": env.name, "control_hz": env.control_hz, "obs_spec": json.loads(json.dumps(spec)),
-                       "action_dim": env.action_dim, "seeds_tried": list(seeds_tried)})
+    root.attrs.update(
+        {
+            "task": env.name,
+            "control_hz": env.control_hz,
+            "obs_spec": json.loads(json.dumps(spec)),
+            "action_dim": env.action_dim,
+            "seeds_tried": list(seeds_tried),
+        }
+    )
 
 
-def collect(task: str, episodes: int, out: str, images: bool = False, seed: int = 0,
-            progress: bool = True, **env_kwargs) -> dict:
+def collect(
+    task: str, episodes: int, out: str, images: bool = False, seed: int = 0, progress: bool = True, **env_kwargs
+) -> dict:
     """Collect `episodes` successful expert episodes; returns the expert's summary over all tries."""
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
@@ -77,8 +86,9 @@ def collect(task: str, episodes: int, out: str, images: bool = False, seed: int 
     bar.close()
     env.close()
     if len(kept) < episodes:
-        raise RuntimeError(f"{task}: only {len(kept)} of {len(all_metrics)} expert episodes succeeded "
-                           f"(wanted {episodes})")
+        raise RuntimeError(
+            f"{task}: only {len(kept)} of {len(all_metrics)} expert episodes succeeded (wanted {episodes})"
+        )
     write_zarr(out, kept, env, (seed, s))
     return summarize(all_metrics)
 

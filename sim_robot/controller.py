@@ -8,6 +8,7 @@ MuJoCo's site Jacobian (mj_jacSite) taken at the *measured* configuration, so a 
 winds the targets up; the resulting joint position targets are clipped to the joint range and
 rate-limited to the joint speed limit before they go to the position servos.
 """
+
 from __future__ import annotations
 
 import mujoco
@@ -35,19 +36,30 @@ def rotation_error(R: np.ndarray, R_des: np.ndarray) -> np.ndarray:
 
 
 class DiffIKController:
-    def __init__(self, model: mujoco.MjModel, data: mujoco.MjData, site: str = "tcp",
-                 physics_hz: float = 500.0, control_hz: float = 10.0, max_ee_speed: float = 0.25,
-                 damping: float = 1e-3, rot_weight: float = 0.5):
+    def __init__(
+        self,
+        model: mujoco.MjModel,
+        data: mujoco.MjData,
+        site: str = "tcp",
+        physics_hz: float = 500.0,
+        control_hz: float = 10.0,
+        max_ee_speed: float = 0.25,
+        damping: float = 1e-3,
+        rot_weight: float = 0.5,
+    ):
         self.model, self.data = model, data
         self.site_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, site)
         if self.site_id < 0:
             raise ValueError(f"model has no site named {site!r}")
-        self.qadr = np.array([model.jnt_qposadr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, n)]
-                              for n in ur5.JOINT_NAMES])
-        self.dadr = np.array([model.jnt_dofadr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, n)]
-                              for n in ur5.JOINT_NAMES])
-        self.act = np.array([mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, "act_" + n)
-                             for n in ur5.JOINT_NAMES])
+        self.qadr = np.array(
+            [model.jnt_qposadr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, n)] for n in ur5.JOINT_NAMES]
+        )
+        self.dadr = np.array(
+            [model.jnt_dofadr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, n)] for n in ur5.JOINT_NAMES]
+        )
+        self.act = np.array(
+            [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, "act_" + n) for n in ur5.JOINT_NAMES]
+        )
         self.dt = 1.0 / physics_hz
         self.substeps = int(round(physics_hz / control_hz))
         if self.substeps < 1 or abs(self.substeps * control_hz - physics_hz) > 1e-6:
@@ -59,7 +71,7 @@ class DiffIKController:
         self._jacp = np.zeros((3, model.nv))
         self._jacr = np.zeros((3, model.nv))
         self._J = np.zeros((6, 6))
-        self._reg = damping ** 2 * np.eye(6)
+        self._reg = damping**2 * np.eye(6)
         self._err = np.zeros(6)
         self.reset()
 
@@ -122,22 +134,31 @@ class DiffIKController:
         d.ctrl[self.act] = self.q_cmd
 
 
-def solve_ik(model: mujoco.MjModel, data: mujoco.MjData, pos: np.ndarray, yaw: float, q0: np.ndarray,
-             site: str = "tcp", iters: int = 200, tol: float = 1e-6) -> np.ndarray:
+def solve_ik(
+    model: mujoco.MjModel,
+    data: mujoco.MjData,
+    pos: np.ndarray,
+    yaw: float,
+    q0: np.ndarray,
+    site: str = "tcp",
+    iters: int = 200,
+    tol: float = 1e-6,
+) -> np.ndarray:
     """Kinematic IK (no dynamics) for a tool-down pose, used to place the arm at reset. Leaves data at the result."""
     site_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, site)
-    qadr = np.array([model.jnt_qposadr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, n)]
-                     for n in ur5.JOINT_NAMES])
-    dadr = np.array([model.jnt_dofadr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, n)]
-                     for n in ur5.JOINT_NAMES])
+    qadr = np.array(
+        [model.jnt_qposadr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, n)] for n in ur5.JOINT_NAMES]
+    )
+    dadr = np.array([model.jnt_dofadr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, n)] for n in ur5.JOINT_NAMES])
     jacp, jacr = np.zeros((3, model.nv)), np.zeros((3, model.nv))
     data.qpos[qadr] = q0
     R_des = tool_down_rotation(yaw)
     for _ in range(iters):
         mujoco.mj_kinematics(model, data)
         mujoco.mj_comPos(model, data)
-        err = np.concatenate([pos - data.site_xpos[site_id],
-                              rotation_error(data.site_xmat[site_id].reshape(3, 3), R_des)])
+        err = np.concatenate(
+            [pos - data.site_xpos[site_id], rotation_error(data.site_xmat[site_id].reshape(3, 3), R_des)]
+        )
         if np.linalg.norm(err) < tol:
             break
         mujoco.mj_jacSite(model, data, jacp, jacr, site_id)

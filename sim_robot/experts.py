@@ -6,15 +6,23 @@ human's: a per-episode speed, a slow speed drift, hand tremor (AR(1), a few mm),
 hesitations (the hand stops for a few ticks). Corrections come from the feedback itself: a push that
 slips, a drifted stroke or a peg that lands on the rim is fixed by the next actions.
 """
+
 from __future__ import annotations
 
 import numpy as np
 
 
 class HumanNoise:
-    def __init__(self, rng: np.random.Generator, dim: int, tremor_std: float = 0.0015, tremor_rho: float = 0.8,
-                 speed_range: tuple[float, float] = (0.8, 1.2), hesitate_prob: float = 0.015,
-                 hesitate_ticks: tuple[int, int] = (2, 6)):
+    def __init__(
+        self,
+        rng: np.random.Generator,
+        dim: int,
+        tremor_std: float = 0.0015,
+        tremor_rho: float = 0.8,
+        speed_range: tuple[float, float] = (0.8, 1.2),
+        hesitate_prob: float = 0.015,
+        hesitate_ticks: tuple[int, int] = (2, 6),
+    ):
         self.rng = rng
         self.dim = dim
         self.tremor_std = tremor_std
@@ -33,7 +41,7 @@ class HumanNoise:
         return self.base_speed * (1.0 + self.drift)
 
     def tremor(self) -> np.ndarray:
-        innov = self.rng.normal(0.0, self.tremor_std * np.sqrt(1 - self.rho ** 2), self.dim)
+        innov = self.rng.normal(0.0, self.tremor_std * np.sqrt(1 - self.rho**2), self.dim)
         self._tremor = self.rho * self._tremor + innov
         return self._tremor.copy()
 

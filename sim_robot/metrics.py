@@ -6,6 +6,7 @@
 - IoU (painting): |painted AND target| / |painted OR target| of two boolean masks.
 - success and time to complete (simulated seconds until the success condition first held).
 """
+
 from __future__ import annotations
 
 import math
@@ -22,7 +23,7 @@ def average_jerk(positions: np.ndarray, dt: float) -> float:
         raise ValueError(f"dt must be positive, got {dt}")
     if len(x) < 4:
         return float("nan")
-    j = (x[3:] - 3.0 * x[2:-1] + 3.0 * x[1:-2] - x[:-3]) / dt ** 3
+    j = (x[3:] - 3.0 * x[2:-1] + 3.0 * x[1:-2] - x[:-3]) / dt**3
     return float(np.linalg.norm(j, axis=1).mean())
 
 
@@ -34,8 +35,14 @@ def iou(mask_a: np.ndarray, mask_b: np.ndarray) -> float:
     return float(np.logical_and(a, b).sum() / union) if union else 0.0
 
 
-def episode_metrics(ee_positions: np.ndarray, record_dt: float, success: bool, success_time: float | None,
-                    sim_time: float, **extra: float) -> dict:
+def episode_metrics(
+    ee_positions: np.ndarray,
+    record_dt: float,
+    success: bool,
+    success_time: float | None,
+    sim_time: float,
+    **extra: float,
+) -> dict:
     """The metrics dict every env puts in `info["metrics"]` when an episode ends."""
     out = {
         "success": bool(success),

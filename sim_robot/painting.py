@@ -17,6 +17,7 @@ Observation (low-dim):
   tool   (2,)  [brush touching the canvas (0/1), fraction of the target stroke painted so far]
   target (4,)  [1 if heart else 0, shape centre x, centre y (world, m), size (m)]
 """
+
 from __future__ import annotations
 
 import cv2
@@ -77,8 +78,10 @@ class PaintingEnv(UR5Env):
 </body>"""
 
     def _scene_xml(self) -> str:
-        return (f'<geom name="canvas" type="box" size="{CANVAS_HALF} {CANVAS_HALF} 0.005" '
-                f'pos="{CANVAS_CENTER[0]} {CANVAS_CENTER[1]} {CANVAS_TOP - 0.005}" rgba="0.96 0.96 0.93 1"/>')
+        return (
+            f'<geom name="canvas" type="box" size="{CANVAS_HALF} {CANVAS_HALF} 0.005" '
+            f'pos="{CANVAS_CENTER[0]} {CANVAS_CENTER[1]} {CANVAS_TOP - 0.005}" rgba="0.96 0.96 0.93 1"/>'
+        )
 
     def _lowdim_spec(self):
         return {"ee_pos": 3, "tool": 2, "target": 4}
@@ -102,8 +105,9 @@ class PaintingEnv(UR5Env):
         self.contour = shape_contour(self.is_heart, self.center, self.size)
         self.target_mask = np.zeros((MASK_N, MASK_N), np.uint8)
         pts = np.round(to_px(self.contour) * 16).astype(np.int32)  # 4 fractional bits
-        cv2.polylines(self.target_mask, [pts], False, 1, thickness=int(round(STROKE_WIDTH / PX)),
-                      lineType=cv2.LINE_8, shift=4)
+        cv2.polylines(
+            self.target_mask, [pts], False, 1, thickness=int(round(STROKE_WIDTH / PX)), lineType=cv2.LINE_8, shift=4
+        )
         self.target_area = int(self.target_mask.sum())
         self.paint = np.zeros_like(self.target_mask)
         self.strokes: list[list[np.ndarray]] = []
@@ -142,9 +146,11 @@ class PaintingEnv(UR5Env):
 
     def _lowdim_obs(self):
         tip = self.controller.tcp_pos()
-        return {"ee_pos": tip.copy(),
-                "tool": np.array([float(self._touching(tip)), self._coverage]),
-                "target": np.array([float(self.is_heart), self.center[0], self.center[1], self.size])}
+        return {
+            "ee_pos": tip.copy(),
+            "tool": np.array([float(self._touching(tip)), self._coverage]),
+            "target": np.array([float(self.is_heart), self.center[0], self.center[1], self.size]),
+        }
 
     def iou_percent(self) -> float:
         return 100.0 * iou(self.paint, self.target_mask)

@@ -14,6 +14,7 @@ Observation (low-dim):
   ft       (6,)  wrist force (N) and torque (N m) the environment exerts on the peg, world frame,
                  tared at reset, with sensor noise (0.1 N, 0.005 N m)
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -55,16 +56,20 @@ class PegInHoleEnv(UR5Env):
     def _scene_xml(self) -> str:
         z_wall = BLOCK_TOP - HOLE_DEPTH / 2
         g = 'rgba="0.3 0.55 0.35 1" friction="0.3 0.005 0.0001"'
-        xml = ['<body name="block" mocap="true" pos="0.5 0 0">',
-               f'<geom name="block_floor" type="box" size="{BLOCK_HALF} {BLOCK_HALF} {(BLOCK_TOP - HOLE_DEPTH) / 2}" '
-               f'pos="0 0 {(BLOCK_TOP - HOLE_DEPTH) / 2}" {g}/>']
+        xml = [
+            '<body name="block" mocap="true" pos="0.5 0 0">',
+            f'<geom name="block_floor" type="box" size="{BLOCK_HALF} {BLOCK_HALF} {(BLOCK_TOP - HOLE_DEPTH) / 2}" '
+            f'pos="0 0 {(BLOCK_TOP - HOLE_DEPTH) / 2}" {g}/>',
+        ]
         w = 0.012
         half_t = HOLE_R * np.tan(np.pi / HOLE_SIDES) * 1.05 + 0.0005
         for k in range(HOLE_SIDES):
             a = 2 * np.pi * k / HOLE_SIDES
             c = (HOLE_R + w / 2) * np.array([np.cos(a), np.sin(a)])
-            xml.append(f'<geom name="hole_wall{k}" type="box" size="{w / 2} {half_t + w * np.tan(np.pi / HOLE_SIDES)} '
-                       f'{HOLE_DEPTH / 2}" pos="{c[0]:.6f} {c[1]:.6f} {z_wall}" euler="0 0 {a:.6f}" {g}/>')
+            xml.append(
+                f'<geom name="hole_wall{k}" type="box" size="{w / 2} {half_t + w * np.tan(np.pi / HOLE_SIDES)} '
+                f'{HOLE_DEPTH / 2}" pos="{c[0]:.6f} {c[1]:.6f} {z_wall}" euler="0 0 {a:.6f}" {g}/>'
+            )
         inner = HOLE_R + 0.008
         for sx, sy in ((1, 0), (-1, 0), (0, 1), (0, -1)):
             if sx:
@@ -73,14 +78,15 @@ class PegInHoleEnv(UR5Env):
             else:
                 size = (inner, (BLOCK_HALF - inner) / 2, HOLE_DEPTH / 2)
                 pos = (0.0, sy * (inner + BLOCK_HALF) / 2, z_wall)
-            xml.append(f'<geom type="box" size="{size[0]:.6f} {size[1]:.6f} {size[2]:.6f}" '
-                       f'pos="{pos[0]:.6f} {pos[1]:.6f} {pos[2]:.6f}" {g}/>')
-        xml.append('</body>')
+            xml.append(
+                f'<geom type="box" size="{size[0]:.6f} {size[1]:.6f} {size[2]:.6f}" '
+                f'pos="{pos[0]:.6f} {pos[1]:.6f} {pos[2]:.6f}" {g}/>'
+            )
+        xml.append("</body>")
         return "\n".join(xml)
 
     def _extra_xml(self) -> str:
-        return ('<sensor><force name="ft_force" site="tool_site"/><torque name="ft_torque" site="tool_site"/>'
-                '</sensor>')
+        return '<sensor><force name="ft_force" site="tool_site"/><torque name="ft_torque" site="tool_site"/></sensor>'
 
     def _lowdim_spec(self):
         return {"ee_pos": 3, "hole_est": 2, "ft": 6}
@@ -111,8 +117,8 @@ class PegInHoleEnv(UR5Env):
 
     def _raw_wrench(self) -> np.ndarray:
         R = self.data.site_xmat[self._site].reshape(3, 3)
-        f = R @ self.data.sensordata[self._fadr:self._fadr + 3]
-        t = R @ self.data.sensordata[self._tadr:self._tadr + 3]
+        f = R @ self.data.sensordata[self._fadr : self._fadr + 3]
+        t = R @ self.data.sensordata[self._tadr : self._tadr + 3]
         # MuJoCo's force sensor reports what the tool's parent exerts on it; the environment's
         # wrench on the tool is its negative once the tool's own weight is tared off.
         return -np.concatenate([f, t])

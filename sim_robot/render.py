@@ -5,6 +5,7 @@
 Frames come from the offscreen renderer (320x240 by default) at the control rate and are written with
 OpenCV's VideoWriter (mp4v); the episode's metrics are printed.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -35,8 +36,12 @@ def write_video(frames: list[np.ndarray], out: str, fps: float) -> None:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m sim_robot.render", description=__doc__.split("\n\n")[0])
     p.add_argument("--task", required=True, choices=sorted(TASKS))
-    p.add_argument("--policy", default="expert", choices=["expert"],
-                   help="the scripted expert (policies served by the server: see sim_robot.run)")
+    p.add_argument(
+        "--policy",
+        default="expert",
+        choices=["expert"],
+        help="the scripted expert (policies served by the server: see sim_robot.run)",
+    )
     p.add_argument("--out", required=True, help="output video (.mp4)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--camera", default="scene", choices=["scene", "wrist"])
@@ -45,8 +50,14 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     env = make(args.task)
     expert = env.make_expert(args.seed)
-    ep = Episode(env, seed=args.seed, n_obs_steps=1, record_frames=True, frame_size=(args.height, args.width),
-                 frame_camera=args.camera)
+    ep = Episode(
+        env,
+        seed=args.seed,
+        n_obs_steps=1,
+        record_frames=True,
+        frame_size=(args.height, args.width),
+        frame_camera=args.camera,
+    )
     while not ep.done:
         ep.tick(expert.act(ep.obs))
     write_video(ep.frames, args.out, env.control_hz)

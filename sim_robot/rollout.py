@@ -17,6 +17,7 @@ the latency counted in control ticks instead of wall time: the answer to a reque
 held back until tick k + 1 + delay_ticks. The outcome does not depend on the machine's speed (only on the
 episode seed and the server's noise draws), so asynchronous execution schemes can be compared on a slow machine.
 """
+
 from __future__ import annotations
 
 import threading
@@ -30,8 +31,15 @@ from .base import UR5Env
 
 
 class Episode:
-    def __init__(self, env: UR5Env, seed: int | None = None, n_obs_steps: int = 2, record_frames: bool = False,
-                 frame_size: tuple[int, int] = (240, 320), frame_camera: str = "scene"):
+    def __init__(
+        self,
+        env: UR5Env,
+        seed: int | None = None,
+        n_obs_steps: int = 2,
+        record_frames: bool = False,
+        frame_size: tuple[int, int] = (240, 320),
+        frame_camera: str = "scene",
+    ):
         if n_obs_steps < 1:
             raise ValueError(f"n_obs_steps must be >= 1, got {n_obs_steps}")
         self.env = env
@@ -74,8 +82,15 @@ class Episode:
         return dict(self.info["metrics"])
 
 
-def run_episode(env: UR5Env, policy, seed: int | None = None, n_obs_steps: int = 2, n_action_steps: int = 8,
-                record_frames: bool = False, frame_size: tuple[int, int] = (240, 320)) -> dict:
+def run_episode(
+    env: UR5Env,
+    policy,
+    seed: int | None = None,
+    n_obs_steps: int = 2,
+    n_action_steps: int = 8,
+    record_frames: bool = False,
+    frame_size: tuple[int, int] = (240, 320),
+) -> dict:
     """Run one episode with a chunk policy; returns its metrics (plus "frames" when record_frames)."""
     if n_action_steps < 1:
         raise ValueError(f"n_action_steps must be >= 1, got {n_action_steps}")
@@ -179,8 +194,9 @@ class TickDelayedPolicy:
             self._cv.notify_all()
 
 
-def run_delayed_episode(env: UR5Env, chunker, delayed: TickDelayedPolicy, seed: int | None = None,
-                        timeout_s: float = 30.0) -> dict:
+def run_delayed_episode(
+    env: UR5Env, chunker, delayed: TickDelayedPolicy, seed: int | None = None, timeout_s: float = 30.0
+) -> dict:
     """One episode of ``chunker`` (an ``ActionChunker`` around ``delayed``, with ``max_wait_s=0``) whose
     answers arrive ``delayed.delay_ticks`` ticks late; returns the episode metrics plus the chunker's stats."""
     ep = Episode(env, seed=seed, n_obs_steps=1)

@@ -22,6 +22,7 @@ The model's metadata (obs spec, n_obs_steps, n_action_steps) comes from the serv
 control tick, reset included],
 "summary", "latency"}`` (NaN written as null).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -29,8 +30,8 @@ import json
 import math
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import numpy as np
 
@@ -62,16 +63,22 @@ def model_meta(info: dict, model: str | None = None) -> ModelMeta:
         if model is not None:
             matches = [x for x in models if x.get("name") == model]
             if not matches:
-                raise ValueError(f"the server does not serve model {model!r}; it serves "
-                                 f"{sorted(x.get('name') for x in models)}")
+                raise ValueError(
+                    f"the server does not serve model {model!r}; it serves {sorted(x.get('name') for x in models)}"
+                )
             m = matches[0]
         else:
             default = info.get("default") or info.get("default_model")
             m = next((x for x in models if x.get("name") == default), models[0])
     try:
-        return ModelMeta(name=str(m["name"]), obs_spec=dict(m["obs_spec"]), n_obs_steps=int(m["n_obs_steps"]),
-                         n_action_steps=int(m["n_action_steps"]), horizon=int(m["horizon"]),
-                         action_dim=int(m["action_dim"]))
+        return ModelMeta(
+            name=str(m["name"]),
+            obs_spec=dict(m["obs_spec"]),
+            n_obs_steps=int(m["n_obs_steps"]),
+            n_action_steps=int(m["n_action_steps"]),
+            horizon=int(m["horizon"]),
+            action_dim=int(m["action_dim"]),
+        )
     except KeyError as e:
         raise ValueError(f"model metadata from the server lacks {e.args[0]!r}: {sorted(m)}") from None
 
@@ -83,8 +90,10 @@ def check_spec(env_spec: dict, model_spec: dict, action_dim_env: int, action_dim
         if k not in env_spec:
             problems.append(f"model needs obs {k!r}, the env has {sorted(env_spec)}")
         elif list(env_spec[k]["shape"]) != list(s["shape"]) or env_spec[k]["dtype"] != s["dtype"]:
-            problems.append(f"obs {k!r}: model expects {s['shape']} {s['dtype']}, env gives "
-                            f"{env_spec[k]['shape']} {env_spec[k]['dtype']}")
+            problems.append(
+                f"obs {k!r}: model expects {s['shape']} {s['dtype']}, env gives "
+                f"{env_spec[k]['shape']} {env_spec[k]['dtype']}"
+            )
     if action_dim_env != action_dim_model:
         problems.append(f"action_dim: model {action_dim_model}, env {action_dim_env}")
     if problems:
@@ -96,24 +105,31 @@ class LoopResult:
     metrics: dict
     ticks: int
     overruns: int
-    tick_s: list[float] = field(default_factory=list)     # wall time from one tick start to the next
-    act_s: list[float] = field(default_factory=list)      # time inside chunker.act
-    sources: list[str] = field(default_factory=list)      # "chunk" | "ensemble" | "hold" per tick
+    tick_s: list[float] = field(default_factory=list)  # wall time from one tick start to the next
+    act_s: list[float] = field(default_factory=list)  # time inside chunker.act
+    sources: list[str] = field(default_factory=list)  # "chunk" | "ensemble" | "hold" per tick
     chunker: dict = field(default_factory=dict)
     latency: dict = field(default_factory=dict)
     frames: list = field(default_factory=list)
 
 
-def run_wall_episode(env, chunker: ActionChunker, seed: int | None = None, *, record_frames: bool = False,
-                     on_tick: Callable[[int, Episode, ActionChunker], None] | None = None,
-                     latency: LatencyStats | None = None, policy_stats: LatencyStats | None = None) -> LoopResult:
+def run_wall_episode(
+    env,
+    chunker: ActionChunker,
+    seed: int | None = None,
+    *,
+    record_frames: bool = False,
+    on_tick: Callable[[int, Episode, ActionChunker], None] | None = None,
+    latency: LatencyStats | None = None,
+    policy_stats: LatencyStats | None = None,
+) -> LoopResult:
     """One wall-clock-paced episode (see the module docstring). ``on_tick(k, episode, chunker)`` runs after
     each tick's step (tests use it to stop/start the server mid-episode). ``policy_stats`` is the client's
     LatencyStats: the timings recorded during this episode are copied into ``latency``."""
     ep = Episode(env, seed=seed, n_obs_steps=1, record_frames=record_frames)
     chunker.reset()
     n_before = policy_stats.count if policy_stats is not None else 0
-    chunker.warmup(ep.obs)   # the robot does not start moving before a first chunk
+    chunker.warmup(ep.obs)  # the robot does not start moving before a first chunk
     period = chunker.period_s
     res = LoopResult(metrics={}, ticks=0, overruns=0)
     start = time.perf_counter()
@@ -144,7 +160,7 @@ def run_wall_episode(env, chunker: ActionChunker, seed: int | None = None, *, re
     res.chunker = chunker.stats()
     res.frames = ep.frames
     if policy_stats is not None:
-        new = policy_stats.timings()[-(policy_stats.count - n_before):] if policy_stats.count > n_before else []
+        new = policy_stats.timings()[-(policy_stats.count - n_before) :] if policy_stats.count > n_before else []
         ep_stats = LatencyStats(max(len(new), 1))
         for t in new:
             ep_stats.record(t)
@@ -159,11 +175,25 @@ def _pct(v, q):
 
 
 def format_rows(rows: list[dict]) -> str:
-    cols = [("episode", "{:d}"), ("seed", "{:d}"), ("success", "{}"), ("avg_jerk", "{:.3f}"), ("iou", "{:.3f}"),
-            ("time_to_complete", "{:.2f}"), ("ticks", "{:d}"), ("fresh_%", "{:.1f}"), ("holds", "{:d}"),
-            ("stale_skipped", "{:d}"), ("overruns", "{:d}"), ("tick_p50_ms", "{:.1f}"), ("tick_p99_ms", "{:.1f}"),
-            ("rtt_p50_ms", "{:.1f}"), ("rtt_p99_ms", "{:.1f}"), ("infer_p50_ms", "{:.1f}"),
-            ("infer_p99_ms", "{:.1f}")]
+    cols = [
+        ("episode", "{:d}"),
+        ("seed", "{:d}"),
+        ("success", "{}"),
+        ("avg_jerk", "{:.3f}"),
+        ("iou", "{:.3f}"),
+        ("time_to_complete", "{:.2f}"),
+        ("ticks", "{:d}"),
+        ("fresh_%", "{:.1f}"),
+        ("holds", "{:d}"),
+        ("stale_skipped", "{:d}"),
+        ("overruns", "{:d}"),
+        ("tick_p50_ms", "{:.1f}"),
+        ("tick_p99_ms", "{:.1f}"),
+        ("rtt_p50_ms", "{:.1f}"),
+        ("rtt_p99_ms", "{:.1f}"),
+        ("infer_p50_ms", "{:.1f}"),
+        ("infer_p99_ms", "{:.1f}"),
+    ]
     cols = [(c, f) for c, f in cols if any(c in r for r in rows)]
     cells = [[c for c, _ in cols]]
     for r in rows:
@@ -180,17 +210,34 @@ def format_rows(rows: list[dict]) -> str:
 
 
 def episode_row(i: int, seed: int, metrics: dict, loop: LoopResult | None = None, latency: dict | None = None):
-    row = {"episode": i, "seed": seed, "success": bool(metrics["success"]), "avg_jerk": metrics.get("avg_jerk"),
-           "iou": metrics.get("iou", float("nan")), "time_to_complete": metrics.get("time_to_complete")}
+    row = {
+        "episode": i,
+        "seed": seed,
+        "success": bool(metrics["success"]),
+        "avg_jerk": metrics.get("avg_jerk"),
+        "iou": metrics.get("iou", float("nan")),
+        "time_to_complete": metrics.get("time_to_complete"),
+    }
     if loop is not None:
-        row.update(ticks=loop.ticks, overruns=loop.overruns, holds=loop.chunker["holds"],
-                   stale_skipped=loop.chunker["actions_dropped_stale"],
-                   **{"fresh_%": 100.0 * loop.chunker["fresh_fraction"],
-                      "tick_p50_ms": 1e3 * _pct(loop.tick_s, 50), "tick_p99_ms": 1e3 * _pct(loop.tick_s, 99)})
+        row.update(
+            ticks=loop.ticks,
+            overruns=loop.overruns,
+            holds=loop.chunker["holds"],
+            stale_skipped=loop.chunker["actions_dropped_stale"],
+            **{
+                "fresh_%": 100.0 * loop.chunker["fresh_fraction"],
+                "tick_p50_ms": 1e3 * _pct(loop.tick_s, 50),
+                "tick_p99_ms": 1e3 * _pct(loop.tick_s, 99),
+            },
+        )
     lat = latency if latency is not None else (loop.latency if loop is not None else {})
     if lat:
-        row.update(rtt_p50_ms=lat["round_trip_ms"]["p50"], rtt_p99_ms=lat["round_trip_ms"]["p99"],
-                   infer_p50_ms=lat["inference_ms"]["p50"], infer_p99_ms=lat["inference_ms"]["p99"])
+        row.update(
+            rtt_p50_ms=lat["round_trip_ms"]["p50"],
+            rtt_p99_ms=lat["round_trip_ms"]["p99"],
+            infer_p50_ms=lat["inference_ms"]["p50"],
+            infer_p99_ms=lat["inference_ms"]["p99"],
+        )
     return row
 
 
@@ -199,12 +246,21 @@ def summary_row(rows: list[dict], latency: LatencyStats) -> dict:
         v = [r[k] for r in rows if r.get(k) is not None and not (isinstance(r[k], float) and math.isnan(r[k]))]
         return float(np.mean(v)) if v else float("nan")
 
-    out = {"success_rate_%": 100.0 * mean("success"), "avg_jerk": mean("avg_jerk"), "iou": mean("iou"),
-           "time_to_complete": mean("time_to_complete")}
+    out = {
+        "success_rate_%": 100.0 * mean("success"),
+        "avg_jerk": mean("avg_jerk"),
+        "iou": mean("iou"),
+        "time_to_complete": mean("time_to_complete"),
+    }
     s = latency.summary()
-    out.update(rtt_p50_ms=s["round_trip_ms"]["p50"], rtt_p99_ms=s["round_trip_ms"]["p99"],
-               infer_p50_ms=s["inference_ms"]["p50"], infer_p99_ms=s["inference_ms"]["p99"],
-               server_p50_ms=s["server_ms"]["p50"], server_p99_ms=s["server_ms"]["p99"])
+    out.update(
+        rtt_p50_ms=s["round_trip_ms"]["p50"],
+        rtt_p99_ms=s["round_trip_ms"]["p99"],
+        infer_p50_ms=s["inference_ms"]["p50"],
+        infer_p99_ms=s["inference_ms"]["p99"],
+        server_p50_ms=s["server_ms"]["p50"],
+        server_p99_ms=s["server_ms"]["p99"],
+    )
     if any("fresh_%" in r for r in rows):
         out["fresh_%"] = mean("fresh_%")
         out["overruns"] = int(sum(r.get("overruns", 0) for r in rows))
@@ -212,8 +268,11 @@ def summary_row(rows: list[dict], latency: LatencyStats) -> dict:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m sim_robot.run", description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="python -m sim_robot.run",
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("--server", required=True, help="the server's HTTP URL, e.g. http://127.0.0.1:8000")
     p.add_argument("--transport", choices=("http", "zenoh"), default="http")
     p.add_argument("--model", default=None, help="model name (default: the server's default model)")
@@ -228,19 +287,36 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--n-action-steps", type=int, default=None, help="default: the model's")
     p.add_argument("--prefetch-ticks", type=int, default=None, help="default: n_action_steps // 2; 0 = off")
     p.add_argument("--ensemble-m", type=float, default=None, help="ACT temporal ensembling weight (default off)")
-    p.add_argument("--inpaint", action="store_true",
-                   help="real-time chunking: send the actions still to run as prefix_actions (wall pace)")
-    p.add_argument("--fallback", choices=FALLBACKS, default="hold",
-                   help="what the chunker commands when no chunk covers a tick (wall pace)")
-    p.add_argument("--delay-ms", type=float, default=0.0,
-                   help="inject this much reply latency into every answer (wall pace)")
+    p.add_argument(
+        "--inpaint",
+        action="store_true",
+        help="real-time chunking: send the actions still to run as prefix_actions (wall pace)",
+    )
+    p.add_argument(
+        "--fallback",
+        choices=FALLBACKS,
+        default="hold",
+        help="what the chunker commands when no chunk covers a tick (wall pace)",
+    )
+    p.add_argument(
+        "--delay-ms", type=float, default=0.0, help="inject this much reply latency into every answer (wall pace)"
+    )
     p.add_argument("--num-inference-steps", type=int, default=None)
     p.add_argument("--timeout-s", type=float, default=5.0)
-    p.add_argument("--zenoh-connect", action="append", default=None, metavar="ENDPOINT",
-                   help=f"Zenoh endpoint to connect to (repeatable; default {DEFAULT_ZENOH_ENDPOINT})")
+    p.add_argument(
+        "--zenoh-connect",
+        action="append",
+        default=None,
+        metavar="ENDPOINT",
+        help=f"Zenoh endpoint to connect to (repeatable; default {DEFAULT_ZENOH_ENDPOINT})",
+    )
     p.add_argument("--zenoh-prefix", default=DEFAULT_ZENOH_PREFIX)
-    p.add_argument("--json", default=None, metavar="OUT.json",
-                   help="also write per-episode metrics, each episode's end-effector xy path, summary and latency")
+    p.add_argument(
+        "--json",
+        default=None,
+        metavar="OUT.json",
+        help="also write per-episode metrics, each episode's end-effector xy path, summary and latency",
+    )
     return p
 
 
@@ -297,8 +373,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"cannot get the model's metadata from {args.server}: {e}", file=sys.stderr)
         return 1
     if args.transport == "zenoh":
-        policy = ZenohPolicyClient(meta.name, prefix=args.zenoh_prefix, timeout_s=args.timeout_s,
-                                   connect=args.zenoh_connect or [DEFAULT_ZENOH_ENDPOINT])
+        policy = ZenohPolicyClient(
+            meta.name,
+            prefix=args.zenoh_prefix,
+            timeout_s=args.timeout_s,
+            connect=args.zenoh_connect or [DEFAULT_ZENOH_ENDPOINT],
+        )
     else:
         policy = http
     images = [k for k, s in meta.obs_spec.items() if s.get("image")]
@@ -320,27 +400,45 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     n_act = args.n_action_steps or meta.n_action_steps
     kw = {} if args.num_inference_steps is None else {"num_inference_steps": args.num_inference_steps}
-    print(f"model {meta.name}: horizon {meta.horizon}, n_obs_steps {meta.n_obs_steps}, n_action_steps {n_act}; "
-          f"task {args.task} at {env.control_hz:g} Hz, pace {args.pace}, transport {args.transport}", flush=True)
+    print(
+        f"model {meta.name}: horizon {meta.horizon}, n_obs_steps {meta.n_obs_steps}, n_action_steps {n_act}; "
+        f"task {args.task} at {env.control_hz:g} Hz, pace {args.pace}, transport {args.transport}",
+        flush=True,
+    )
     latency = LatencyStats(100_000)
     rows, frames = [], []
     chunk_policy = DelayedReplies(policy, args.delay_ms / 1000.0) if args.delay_ms > 0 else policy
-    chunker = ActionChunker(chunk_policy, n_act, env.control_hz, n_obs_steps=meta.n_obs_steps,
-                            prefetch_ticks=args.prefetch_ticks, ensemble_m=args.ensemble_m, predict_kwargs=kw,
-                            inpaint=args.inpaint, fallback=args.fallback)
+    chunker = ActionChunker(
+        chunk_policy,
+        n_act,
+        env.control_hz,
+        n_obs_steps=meta.n_obs_steps,
+        prefetch_ticks=args.prefetch_ticks,
+        ensemble_m=args.ensemble_m,
+        predict_kwargs=kw,
+        inpaint=args.inpaint,
+        fallback=args.fallback,
+    )
     try:
         for i in range(args.episodes):
             seed = args.seed + i
             if args.pace == "wall":
-                loop = run_wall_episode(env, chunker, seed, record_frames=bool(args.render), latency=latency,
-                                        policy_stats=policy.stats)
+                loop = run_wall_episode(
+                    env, chunker, seed, record_frames=bool(args.render), latency=latency, policy_stats=policy.stats
+                )
                 rows.append(episode_row(i, seed, loop.metrics, loop))
                 frames += loop.frames
             else:
                 n0 = policy.stats.count
-                out = run_episode(env, _KwPolicy(policy, kw), seed=seed, n_obs_steps=meta.n_obs_steps,
-                                  n_action_steps=n_act, record_frames=bool(args.render))
-                new = policy.stats.timings()[-(policy.stats.count - n0):]
+                out = run_episode(
+                    env,
+                    _KwPolicy(policy, kw),
+                    seed=seed,
+                    n_obs_steps=meta.n_obs_steps,
+                    n_action_steps=n_act,
+                    record_frames=bool(args.render),
+                )
+                new = policy.stats.timings()[-(policy.stats.count - n0) :]
                 ep = LatencyStats(max(len(new), 1))
                 for t in new:
                     ep.record(t)
@@ -367,9 +465,16 @@ def main(argv: list[str] | None = None) -> int:
         write_video(frames, args.render, env.control_hz)
         print(f"wrote {args.render} ({len(frames)} frames)")
     if args.json:
-        doc = {"model": meta.name, "task": args.task, "pace": args.pace, "transport": args.transport,
-               "args": vars(args), "episodes": [{**r, "metrics": m, "ee_xy": p} for r, (p, m) in zip(rows, paths)],
-               "summary": s, "latency": latency.summary()}
+        doc = {
+            "model": meta.name,
+            "task": args.task,
+            "pace": args.pace,
+            "transport": args.transport,
+            "args": vars(args),
+            "episodes": [{**r, "metrics": m, "ee_xy": p} for r, (p, m) in zip(rows, paths)],
+            "summary": s,
+            "latency": latency.summary(),
+        }
         with open(args.json, "w") as f:
             json.dump(_jsonable(doc), f)
         print(f"wrote {args.json}")

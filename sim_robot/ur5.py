@@ -5,6 +5,7 @@ Tz(d_k) Tx(a_k) Rx(alpha_k) in body k, and joint k+1 turns about body k+1's z ax
 So the MJCF forward kinematics equals the DH forward kinematics with zero joint
 offsets (tests/test_sim_kinematics.py checks it at random configurations).
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -30,12 +31,14 @@ HOME_Q = np.array([0.0, -1.9, 1.9, -1.571, -1.571, 0.0])
 def dh_transform(theta: float, d: float, a: float, alpha: float) -> np.ndarray:
     """Standard DH: Rz(theta) Tz(d) Tx(a) Rx(alpha)."""
     ct, st, ca, sa = np.cos(theta), np.sin(theta), np.cos(alpha), np.sin(alpha)
-    return np.array([
-        [ct, -st * ca, st * sa, a * ct],
-        [st, ct * ca, -ct * sa, a * st],
-        [0.0, sa, ca, d],
-        [0.0, 0.0, 0.0, 1.0],
-    ])
+    return np.array(
+        [
+            [ct, -st * ca, st * sa, a * ct],
+            [st, ct * ca, -ct * sa, a * st],
+            [0.0, sa, ca, d],
+            [0.0, 0.0, 0.0, 1.0],
+        ]
+    )
 
 
 def dh_fk(q: np.ndarray, base: np.ndarray | None = None) -> np.ndarray:
@@ -55,8 +58,8 @@ def _fmt(v) -> str:
 
 def _rod_inertia(mass: float, length: float, radius: float) -> np.ndarray:
     """Diagonal inertia of a solid cylinder along local x with the given mass."""
-    ix = 0.5 * mass * radius ** 2
-    iyz = mass * (3 * radius ** 2 + length ** 2) / 12.0
+    ix = 0.5 * mass * radius**2
+    iyz = mass * (3 * radius**2 + length**2) / 12.0
     return np.array([ix, iyz, iyz])
 
 
@@ -68,12 +71,20 @@ def arm_xml(tool_xml: str, base_pos=(0.0, 0.0, 0.0), base_yaw: float = 0.0) -> s
     the arm from snagging the scene; the controller keeps the tool above the table.
     """
     radii = [0.06, 0.054, 0.045, 0.04, 0.04, 0.035]
-    colours = ["0.2 0.4 0.7 1", "0.75 0.75 0.78 1", "0.75 0.75 0.78 1", "0.2 0.4 0.7 1",
-               "0.2 0.4 0.7 1", "0.3 0.3 0.3 1"]
+    colours = [
+        "0.2 0.4 0.7 1",
+        "0.75 0.75 0.78 1",
+        "0.75 0.75 0.78 1",
+        "0.2 0.4 0.7 1",
+        "0.2 0.4 0.7 1",
+        "0.3 0.3 0.3 1",
+    ]
     qw, qz = np.cos(base_yaw / 2), np.sin(base_yaw / 2)
-    out = [f'<body name="ur5_base" pos="{_fmt(base_pos)}" quat="{qw:.9g} 0 0 {qz:.9g}">',
-           '<geom name="base_geom" type="cylinder" size="0.075 0.03" pos="0 0 0.03" rgba="0.2 0.2 0.2 1" '
-           'contype="0" conaffinity="0"/>']
+    out = [
+        f'<body name="ur5_base" pos="{_fmt(base_pos)}" quat="{qw:.9g} 0 0 {qz:.9g}">',
+        '<geom name="base_geom" type="cylinder" size="0.075 0.03" pos="0 0 0.03" rgba="0.2 0.2 0.2 1" '
+        'contype="0" conaffinity="0"/>',
+    ]
     for k in range(6):
         if k == 0:
             pos, quat = np.zeros(3), np.array([1.0, 0, 0, 0])
@@ -89,8 +100,10 @@ def arm_xml(tool_xml: str, base_pos=(0.0, 0.0, 0.0), base_yaw: float = 0.0) -> s
         lim = JOINT_LIMIT[k]
         out.append(f'<body name="link{k + 1}" pos="{_fmt(pos)}" quat="{_fmt(quat)}" gravcomp="1">')
         out.append(f'<inertial pos="{_fmt(com)}" mass="{LINK_MASS[k]}" diaginertia="{_fmt(inertia)}"/>')
-        out.append(f'<joint name="{JOINT_NAMES[k]}" type="hinge" axis="0 0 1" range="{-lim:.9g} {lim:.9g}" '
-                   f'armature="{ARMATURE[k]}" damping="0.5"/>')
+        out.append(
+            f'<joint name="{JOINT_NAMES[k]}" type="hinge" axis="0 0 1" range="{-lim:.9g} {lim:.9g}" '
+            f'armature="{ARMATURE[k]}" damping="0.5"/>'
+        )
         g = f'contype="0" conaffinity="0" rgba="{colours[k]}"'
         out.append(f'<geom type="cylinder" size="{r:.4g} {r * 1.1:.4g}" {g}/>')
         if abs(d) > 1e-9:
@@ -113,6 +126,7 @@ def actuators_xml() -> str:
         lim = JOINT_LIMIT[k]
         lines.append(
             f'<position name="act_{JOINT_NAMES[k]}" joint="{JOINT_NAMES[k]}" kp="{SERVO_KP[k]}" kv="{SERVO_KV[k]}" '
-            f'ctrlrange="{-lim:.9g} {lim:.9g}" forcerange="{-JOINT_TORQUE_LIMIT[k]} {JOINT_TORQUE_LIMIT[k]}"/>')
+            f'ctrlrange="{-lim:.9g} {lim:.9g}" forcerange="{-JOINT_TORQUE_LIMIT[k]} {JOINT_TORQUE_LIMIT[k]}"/>'
+        )
     lines.append("</actuator>")
     return "\n".join(lines)

@@ -1,4 +1,5 @@
 """Shared fixtures: a tiny synthetic replay buffer, a tiny trained DP-AG run and its exported bundle."""
+
 from __future__ import annotations
 
 import os
@@ -36,14 +37,36 @@ def write_reaching_zarr(path: Path, n_episodes: int = 8, length: int = 40, seed:
 
 
 def run_module(*args: str, timeout: float = 600, env: dict | None = None) -> subprocess.CompletedProcess:
-    proc = subprocess.run([sys.executable, "-m", *args], cwd=REPO, capture_output=True, text=True,
-                          timeout=timeout, env={**os.environ, **(env or {})})
+    proc = subprocess.run(
+        [sys.executable, "-m", *args],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env={**os.environ, **(env or {})},
+    )
     assert proc.returncode == 0, f"{args} failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
     return proc
 
 
-TINY_TRAIN_ARGS = ("--down-dims", "16", "32", "64", "--lowdim-hidden", "64", "--batch-size", "32",
-                   "--warmup-steps", "10", "--lr", "1e-3", "--val-every", "5", "--val-batches", "1")
+TINY_TRAIN_ARGS = (
+    "--down-dims",
+    "16",
+    "32",
+    "64",
+    "--lowdim-hidden",
+    "64",
+    "--batch-size",
+    "32",
+    "--warmup-steps",
+    "10",
+    "--lr",
+    "1e-3",
+    "--val-every",
+    "5",
+    "--val-batches",
+    "1",
+)
 
 
 @pytest.fixture(scope="session")
@@ -55,8 +78,22 @@ def reaching_zarr(tmp_path_factory) -> Path:
 def tiny_run(tmp_path_factory, reaching_zarr) -> Path:
     """A DP-AG run trained for a few seconds on the reaching data."""
     out = tmp_path_factory.mktemp("runs") / "tiny"
-    run_module("training.train", "--data", str(reaching_zarr), "--out", str(out), "--algo", "dpag",
-               "--epochs", "10", "--num-inference-steps", "10", "--task", "reaching", *TINY_TRAIN_ARGS)
+    run_module(
+        "training.train",
+        "--data",
+        str(reaching_zarr),
+        "--out",
+        str(out),
+        "--algo",
+        "dpag",
+        "--epochs",
+        "10",
+        "--num-inference-steps",
+        "10",
+        "--task",
+        "reaching",
+        *TINY_TRAIN_ARGS,
+    )
     return out
 
 
@@ -78,12 +115,56 @@ def tiny_torch_policy(tiny_run):
 
 @pytest.fixture(scope="session")
 def ur5_bundle(tmp_path_factory) -> Path:
-    """A tiny DP-AG trained in this session on scripted-expert UR5 candy_push demos, exported to <models>/candy_tiny/1."""
+    """A tiny DP-AG trained in this session on scripted-expert UR5 candy_push demos, exported to
+    <models>/candy_tiny/1."""
     root = tmp_path_factory.mktemp("ur5")
     data = root / "candy_push.zarr"
     run_module("sim_robot.collect", "--task", "candy_push", "--episodes", "4", "--out", str(data), "--seed", "0")
-    run_module("training.train", "--data", str(data), "--out", str(root / "run"), "--algo", "dpag", "--epochs", "2",
-               "--num-inference-steps", "10", "--task", "candy_push", *TINY_TRAIN_ARGS)
+    run_module(
+        "training.train",
+        "--data",
+        str(data),
+        "--out",
+        str(root / "run"),
+        "--algo",
+        "dpag",
+        "--epochs",
+        "2",
+        "--num-inference-steps",
+        "10",
+        "--task",
+        "candy_push",
+        *TINY_TRAIN_ARGS,
+    )
     out = root / "models" / "candy_tiny" / "1"
     run_module("training.export", str(root / "run"), "--out", str(out))
     return out
+
+
+@pytest.fixture(scope="session")
+def source_bundle(tmp_path_factory) -> Path:
+    """The hand-built ONNX bundle of tests/server_tiny_bundle.py: what the server tests serve (no training needed;
+    the exported ``tiny_bundle`` is checked against torch in test_server_torch_parity.py)."""
+    from server_tiny_bundle import make_tiny_bundle
+
+    return make_tiny_bundle(tmp_path_factory.mktemp("src_models"))
+
+
+@pytest.fixture()
+def models_dir(source_bundle, tmp_path) -> Path:
+    """A fresh models dir holding a copy of the source bundle (tests may add versions and reload)."""
+    from server_harness import copy_bundle
+
+    d = tmp_path / "models"
+    copy_bundle(source_bundle, d)
+    return d
+
+
+TRAINED_FIXTURES = {"tiny_run", "tiny_bundle", "tiny_torch_policy", "ur5_bundle"}
+
+
+def pytest_collection_modifyitems(items):
+    """A test that needs a model trained in this session is slow (the training is the cost)."""
+    for item in items:
+        if TRAINED_FIXTURES & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.slow)

@@ -1,4 +1,5 @@
 """Helpers for the server tests: a real uvicorn server in a thread, a bundle copier, obs makers, Zenoh configs."""
+
 from __future__ import annotations
 
 import json
@@ -7,7 +8,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-import pytest
 import uvicorn
 
 from server.app import create_app
@@ -42,8 +42,12 @@ def obs_for(bundle: Bundle, seed: int = 0) -> dict[str, np.ndarray]:
 
 
 def zenoh_config(path: Path, *, listen=(), connect=(), extra: dict | None = None) -> Path:
-    cfg = {"mode": "peer", "listen": {"endpoints": list(listen)}, "connect": {"endpoints": list(connect)},
-           "scouting": {"multicast": {"enabled": False}}}
+    cfg = {
+        "mode": "peer",
+        "listen": {"endpoints": list(listen)},
+        "connect": {"endpoints": list(connect)},
+        "scouting": {"multicast": {"enabled": False}},
+    }
     if extra:
         cfg.update(extra)
     path.write_text(json.dumps(cfg, indent=2))
@@ -51,7 +55,8 @@ def zenoh_config(path: Path, *, listen=(), connect=(), extra: dict | None = None
 
 
 class ServerThread:
-    """``with ServerThread(settings) as srv:`` a real uvicorn server on 127.0.0.1:<free port>; ``srv.url``, ``srv.app``."""
+    """``with ServerThread(settings) as srv:`` a real uvicorn server on 127.0.0.1:<free port>; ``srv.url``,
+    ``srv.app``."""
 
     def __init__(self, settings: Settings):
         self.port = free_port()
@@ -61,7 +66,7 @@ class ServerThread:
         self.server = uvicorn.Server(cfg)
         self.thread = threading.Thread(target=self.server.run, daemon=True)
 
-    def __enter__(self) -> "ServerThread":
+    def __enter__(self) -> ServerThread:
         self.thread.start()
         deadline = time.monotonic() + 30
         while not self.server.started:
@@ -80,22 +85,3 @@ class ServerThread:
 
     def batcher(self, name: str):
         return self.registry.entries[name].batcher
-
-
-@pytest.fixture(scope="session")
-def source_bundle(request, tmp_path_factory) -> Path:
-    """The lead's trained+exported ``tiny_bundle`` when conftest has it, else the hand-built ONNX bundle."""
-    try:
-        return Path(request.getfixturevalue("tiny_bundle"))
-    except pytest.FixtureLookupError:
-        from server_tiny_bundle import make_tiny_bundle
-
-        return make_tiny_bundle(tmp_path_factory.mktemp("src_models"))
-
-
-@pytest.fixture()
-def models_dir(source_bundle, tmp_path) -> Path:
-    """A fresh models dir holding a copy of the source bundle (tests may add versions and reload)."""
-    d = tmp_path / "models"
-    copy_bundle(source_bundle, d)
-    return d

@@ -4,6 +4,7 @@
 server.bundle.write_bundle and returns its path; ``reference_eps`` / ``reference_cond`` are the same
 graphs in numpy, so a test can check the ORT policy against an independent computation.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -123,7 +124,7 @@ def tiny_meta(name: str = "tiny", version: str = "1") -> dict:
         "inference": {"default_steps": 10, "max_steps": 100},
         "normalizer": {
             "action": {"scale": [2.0, 0.5], "offset": [0.1, -0.2]},
-            "obs": {},
+            "obs": {"agent_pos": {"scale": [1.0, 1.0], "offset": [0.0, 0.0]}},  # identity: the graph takes raw values
         },
         "training": {"task": "tiny", "episodes": 0, "epochs": 0, "final_losses": {}},
     }

@@ -3,6 +3,7 @@ with the expert's own future, recorded from one expert episode. Replaying the re
 episode exactly, so any loop that executes a row other than the newest observation's (``n_obs_steps - 1``,
 shifted by the ticks since the observation) drives the arm off the recorded path and the oracle, which finds its
 place by the observation it is given, raises."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -74,8 +75,9 @@ def test_executed_rows_start_at_the_newest_observations_row():
 def test_sync_loop_executes_the_oracles_rows_and_reproduces_the_expert(expert_episode):
     obs_path, actions, metrics = expert_episode
     env = ActionLog(sim_robot.make("candy_push"))
-    out = run_episode(env, OracleChunkPolicy(obs_path, actions, HORIZON, N_OBS), seed=SEED, n_obs_steps=N_OBS,
-                      n_action_steps=N_ACT)
+    out = run_episode(
+        env, OracleChunkPolicy(obs_path, actions, HORIZON, N_OBS), seed=SEED, n_obs_steps=N_OBS, n_action_steps=N_ACT
+    )
     np.testing.assert_array_equal(np.stack(env.actions), actions)
     assert out["success"] and out["time_to_complete"] == metrics["time_to_complete"]
 
@@ -83,8 +85,7 @@ def test_sync_loop_executes_the_oracles_rows_and_reproduces_the_expert(expert_ep
 def test_chunker_executes_the_oracles_rows_and_reproduces_the_expert(expert_episode):
     obs_path, actions, metrics = expert_episode
     env = sim_robot.make("candy_push")
-    ch = ActionChunker(OracleChunkPolicy(obs_path, actions, HORIZON, N_OBS), N_ACT, env.control_hz,
-                       n_obs_steps=N_OBS)
+    ch = ActionChunker(OracleChunkPolicy(obs_path, actions, HORIZON, N_OBS), N_ACT, env.control_hz, n_obs_steps=N_OBS)
     ep = Episode(env, seed=SEED, n_obs_steps=1)
     executed, sources = [], []
     try:
@@ -93,7 +94,7 @@ def test_chunker_executes_the_oracles_rows_and_reproduces_the_expert(expert_epis
             executed.append(ch.act(ep.obs))
             sources.append(ch.last_step.source)
             ep.tick(executed[-1])
-            assert ch.wait_answer(5) or not ch.in_flight     # no latency: every answer is in before the next tick
+            assert ch.wait_answer(5) or not ch.in_flight  # no latency: every answer is in before the next tick
     finally:
         ch.close()
     assert set(sources) == {"chunk"}

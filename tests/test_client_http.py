@@ -16,9 +16,7 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 import numpy as np
 import pytest
 
-from client import (PolicyClient, PolicyError, PolicyRejected, PolicyServerError, PolicyTimeout,
-                    PolicyUnavailable)
-from client import wire
+from client import PolicyClient, PolicyError, PolicyRejected, PolicyServerError, PolicyTimeout, PolicyUnavailable, wire
 
 OBS = {"agent_pos": np.zeros((2, 2), np.float32)}
 
@@ -78,14 +76,21 @@ def make_handler(script: Script):
             kind, *arg = step if isinstance(step, tuple) else (step,)
             if kind == "ok":
                 rid = req["request_id"] if not arg else arg[0]
-                self._send(200, {"actions": np.ones((8, 2), np.float32), "n_action_steps": 4, "model": "m",
-                                 "version": "1", "request_id": rid,
-                                 "timing": {"queue_ms": 1.0, "inference_ms": 2.0, "server_ms": 3.5}})
+                self._send(
+                    200,
+                    {
+                        "actions": np.ones((8, 2), np.float32),
+                        "n_action_steps": 4,
+                        "model": "m",
+                        "version": "1",
+                        "request_id": rid,
+                        "timing": {"queue_ms": 1.0, "inference_ms": 2.0, "server_ms": 3.5},
+                    },
+                )
             elif kind == "error":
                 status, code = arg[:2]
                 extra = arg[2] if len(arg) > 2 else None
-                self._send(status, {"error": {"code": code, "message": f"{code} happened", "detail": {"k": 1}}},
-                           extra)
+                self._send(status, {"error": {"code": code, "message": f"{code} happened", "detail": {"k": 1}}}, extra)
             elif kind == "text":
                 self._send(arg[0], b"<html>bad gateway</html>", ctype="text/html")
             elif kind == "hang":
@@ -93,9 +98,12 @@ def make_handler(script: Script):
             elif kind == "drop":
                 self.close_connection = True
                 self.connection.shutdown(socket.SHUT_RDWR)
-            elif kind == "close_after":                 # answer, then close the kept-alive connection
-                self._send(200, {"actions": np.ones((8, 2), np.float32), "request_id": req["request_id"]},
-                           {"Connection": "close"} if arg and arg[0] == "header" else None)
+            elif kind == "close_after":  # answer, then close the kept-alive connection
+                self._send(
+                    200,
+                    {"actions": np.ones((8, 2), np.float32), "request_id": req["request_id"]},
+                    {"Connection": "close"} if arg and arg[0] == "header" else None,
+                )
                 self.close_connection = True
 
     return H
@@ -125,7 +133,7 @@ def test_predict_sends_the_design_request_and_fills_timings(server):
     assert "seed" not in server.arrivals[1]
     assert server.headers[0]["Authorization"] == "Bearer k3y"
     assert server.headers[0]["Content-Type"] == "application/msgpack"
-    assert server.connections == 1                      # kept alive
+    assert server.connections == 1  # kept alive
     t = c.last_timing
     assert t.server_ms == 3.5 and t.inference_ms == 2.0 and t.round_trip_ms > 0
     assert t.network_ms == pytest.approx(max(t.round_trip_ms - 3.5, 0))
@@ -135,13 +143,20 @@ def test_predict_sends_the_design_request_and_fills_timings(server):
     c.close()
 
 
-@pytest.mark.parametrize("status,code,cls", [
-    (400, "bad_request", PolicyRejected), (401, "unauthorized", PolicyRejected),
-    (404, "unknown_model", PolicyRejected), (413, "too_large", PolicyRejected),
-    (415, "unsupported_media_type", PolicyRejected), (422, "invalid_obs", PolicyRejected),
-    (500, "internal", PolicyServerError), (503, "not_ready", PolicyUnavailable),
-    (504, "deadline_exceeded", PolicyTimeout),
-])
+@pytest.mark.parametrize(
+    "status,code,cls",
+    [
+        (400, "bad_request", PolicyRejected),
+        (401, "unauthorized", PolicyRejected),
+        (404, "unknown_model", PolicyRejected),
+        (413, "too_large", PolicyRejected),
+        (415, "unsupported_media_type", PolicyRejected),
+        (422, "invalid_obs", PolicyRejected),
+        (500, "internal", PolicyServerError),
+        (503, "not_ready", PolicyUnavailable),
+        (504, "deadline_exceeded", PolicyTimeout),
+    ],
+)
 def test_error_codes_become_typed_errors_and_are_not_resent(server, status, code, cls):
     server.steps = [("error", status, code)]
     c = PolicyClient(server.url, timeout_s=2)
@@ -166,7 +181,7 @@ def test_503_with_retry_after_is_bounded(server):
     with pytest.raises(PolicyUnavailable) as ei:
         c.predict(OBS)
     assert ei.value.code == "queue_full" and ei.value.retry_after_s == 0
-    assert len(server.arrivals) == 3                    # 1 + max_retries
+    assert len(server.arrivals) == 3  # 1 + max_retries
 
 
 def test_read_timeout_after_sending_is_not_resent(server):
@@ -176,7 +191,7 @@ def test_read_timeout_after_sending_is_not_resent(server):
         c.predict(OBS)
     time.sleep(0.2)
     assert len(server.arrivals) == 1
-    assert c.predict(OBS).shape == (8, 2)               # a fresh connection afterwards
+    assert c.predict(OBS).shape == (8, 2)  # a fresh connection afterwards
     assert len(server.arrivals) == 2
 
 
@@ -187,16 +202,16 @@ def test_connection_dropped_after_the_request_arrived_is_not_resent(server):
         c.predict(OBS)
     assert "not resent" in str(ei.value)
     assert len(server.arrivals) == 1
-    c.predict(OBS)                                      # reconnects
+    c.predict(OBS)  # reconnects
     assert len(server.arrivals) == 2
 
 
 @pytest.mark.parametrize("how", ["header", "silent"])
 def test_kept_alive_connection_closed_by_the_server_is_reopened_before_sending(server, how):
     server.steps = [("close_after", how), "ok"]
-    c = PolicyClient(server.url, timeout_s=2, max_retries=0)   # no retries: the reopen is not a resend
+    c = PolicyClient(server.url, timeout_s=2, max_retries=0)  # no retries: the reopen is not a resend
     c.predict(OBS)
-    time.sleep(0.05)                                    # the server's FIN arrives
+    time.sleep(0.05)  # the server's FIN arrives
     c.predict(OBS)
     assert len(server.arrivals) == 2 and server.connections == 2
 
@@ -205,7 +220,7 @@ def test_connection_refused_is_retried_a_bounded_number_of_times():
     s = socket.socket()
     s.bind(("127.0.0.1", 0))
     port = s.getsockname()[1]
-    s.close()                                           # nothing listens on port now
+    s.close()  # nothing listens on port now
     c = PolicyClient(f"http://127.0.0.1:{port}", timeout_s=2, max_retries=2, backoff_s=(0.01, 0.02))
     with pytest.raises(PolicyUnavailable) as ei:
         c.predict(OBS)

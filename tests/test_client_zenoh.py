@@ -14,16 +14,27 @@ import pytest
 
 zenoh = pytest.importorskip("zenoh")
 
-from client import PolicyRejected, PolicyTimeout, PolicyUnavailable, ZenohPolicyClient  # noqa: E402
-from client import wire  # noqa: E402
+from client import (  # noqa: E402
+    PolicyRejected,
+    PolicyTimeout,
+    PolicyUnavailable,
+    ZenohPolicyClient,
+    wire,  # noqa: E402
+)
 from sim_robot.demo import free_port  # noqa: E402
 
 OBS = {"agent_pos": np.zeros((2, 2), np.float32)}
 
 
 def ok_reply(req):
-    return {"actions": np.full((8, 2), 3.0, np.float32), "n_action_steps": 4, "model": "m", "version": "1",
-            "request_id": req["request_id"], "timing": {"queue_ms": 0.5, "inference_ms": 1.5, "server_ms": 2.5}}
+    return {
+        "actions": np.full((8, 2), 3.0, np.float32),
+        "n_action_steps": 4,
+        "model": "m",
+        "version": "1",
+        "request_id": req["request_id"],
+        "timing": {"queue_ms": 0.5, "inference_ms": 1.5, "server_ms": 2.5},
+    }
 
 
 class FakeServer:
@@ -50,11 +61,20 @@ class FakeServer:
         if self.mode == "ok":
             q.reply("dpag/models/m/predict", wire.packb(ok_reply(req)))
         elif self.mode == "hang":
-            time.sleep(1.0)                   # longer than the client's timeout: no answer in time
+            time.sleep(1.0)  # longer than the client's timeout: no answer in time
         else:
             status, code = self.mode
-            q.reply_err(wire.packb({"error": {"code": code, "message": f"{code}!",
-                                              "detail": {"status": status, "request_id": req["request_id"]}}}))
+            q.reply_err(
+                wire.packb(
+                    {
+                        "error": {
+                            "code": code,
+                            "message": f"{code}!",
+                            "detail": {"status": status, "request_id": req["request_id"]},
+                        }
+                    }
+                )
+            )
 
     def serve_stream(self):
         pub_key = "dpag/robots/r1/actions"
@@ -63,14 +83,23 @@ class FakeServer:
             req = wire.unpackb(sample.payload.to_bytes())
             self.arrivals.append(req)
             other = dict(ok_reply(req), request_id="someone-else", actions=np.zeros((8, 2), np.float32))
-            self.session.put(pub_key, wire.packb(other))      # an unrelated message first
+            self.session.put(pub_key, wire.packb(other))  # an unrelated message first
             if self.mode == "ok":
                 self.session.put(pub_key, wire.packb(ok_reply(req)))
             elif self.mode != "hang":
                 status, code = self.mode
-                self.session.put(pub_key, wire.packb({"error": {"code": code, "message": "no",
-                                                                "detail": {"status": status,
-                                                                           "request_id": req["request_id"]}}}))
+                self.session.put(
+                    pub_key,
+                    wire.packb(
+                        {
+                            "error": {
+                                "code": code,
+                                "message": "no",
+                                "detail": {"status": status, "request_id": req["request_id"]},
+                            }
+                        }
+                    ),
+                )
 
         self.subscriber = self.session.declare_subscriber("dpag/robots/*/obs", on_obs)
 
@@ -109,9 +138,14 @@ def test_query_mode_predict_and_timings(fake):
         assert c.info()["key"] == "dpag/models/m/predict"
 
 
-@pytest.mark.parametrize("status,code,cls", [(422, "invalid_request", PolicyRejected),
-                                             (503, "queue_full", PolicyUnavailable),
-                                             (504, "deadline_exceeded", PolicyTimeout)])
+@pytest.mark.parametrize(
+    "status,code,cls",
+    [
+        (422, "invalid_request", PolicyRejected),
+        (503, "queue_full", PolicyUnavailable),
+        (504, "deadline_exceeded", PolicyTimeout),
+    ],
+)
 def test_query_error_replies_are_typed_and_not_resent(fake, status, code, cls):
     fake.serve_queries()
     fake.mode = (status, code)
@@ -134,7 +168,7 @@ def test_query_timeout_is_not_resent(fake):
 
 
 def test_no_server_is_unavailable_and_nothing_is_sent(fake):
-    with client(fake, model="m", timeout_s=0.3) as c:       # the peer is up but serves no queryable
+    with client(fake, model="m", timeout_s=0.3) as c:  # the peer is up but serves no queryable
         with pytest.raises(PolicyUnavailable, match="nothing was sent"):
             c.predict(OBS)
         assert c.health() == {"live": False, "ready": False, "servers": []}
@@ -145,7 +179,7 @@ def test_streaming_mode_matches_request_ids(fake):
     fake.serve_stream()
     with client(fake, robot_id="r1", model="m", timeout_s=3) as c:
         a = c.predict(OBS)
-        assert np.all(a == 3.0)                              # not the unrelated all-zeros message
+        assert np.all(a == 3.0)  # not the unrelated all-zeros message
         assert fake.arrivals[0]["model"] == "m"
         fake.mode = (422, "invalid_request")
         with pytest.raises(PolicyRejected):

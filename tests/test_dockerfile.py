@@ -6,6 +6,7 @@ wheel and unpacked like ``pip install .`` would (so the embedded ``server/defaul
 through the package data), and the server stage's CMD runs from an empty working dir with the stage's ENV and
 its Zenoh config, only bound to 127.0.0.1 and free ports instead of 0.0.0.0:8000 / 0.0.0.0:7447.
 """
+
 from __future__ import annotations
 
 import json
@@ -64,7 +65,9 @@ for _n, _i, _a in INSTR:
     elif _i == "FROM":
         _m = re.fullmatch(r"(?:--\S+\s+)*(\S+)(?:\s+AS\s+(\S+))?", _a, re.I)
         STAGES[_m.group(2) or f"#{len(STAGES)}"] = {
-            "from": re.sub(r"\$\{?(\w+)\}?", lambda v: GLOBAL_ARGS[v.group(1)], _m.group(1)), "body": []}
+            "from": re.sub(r"\$\{?(\w+)\}?", lambda v: GLOBAL_ARGS[v.group(1)], _m.group(1)),
+            "body": [],
+        }
     else:
         STAGES[list(STAGES)[-1]]["body"].append((_n, _i, _a))
 
@@ -136,8 +139,19 @@ def shell_commands(run_args: str) -> list[list[str]]:
     return [c for c in cmds + [cur] if c]
 
 
-PIP_VALUE_OPTS = {"-i", "--index-url", "--extra-index-url", "-r", "--requirement", "-c", "--constraint",
-                  "-f", "--find-links", "-t", "--target"}
+PIP_VALUE_OPTS = {
+    "-i",
+    "--index-url",
+    "--extra-index-url",
+    "-r",
+    "--requirement",
+    "-c",
+    "--constraint",
+    "-f",
+    "--find-links",
+    "-t",
+    "--target",
+}
 
 
 def pip_installs(stage: str) -> list[tuple[list[str], dict[str, str]]]:
@@ -146,7 +160,7 @@ def pip_installs(stage: str) -> list[tuple[list[str], dict[str, str]]]:
     for args in body(stage, "RUN"):
         for cmd in shell_commands(args):
             if cmd[:2] == ["pip", "install"] or cmd[:4] == ["python", "-m", "pip", "install"]:
-                words = cmd[cmd.index("install") + 1:]
+                words = cmd[cmd.index("install") + 1 :]
                 reqs, opts = [], {}
                 while words:
                     w = words.pop(0)
@@ -199,9 +213,11 @@ def _pattern(p: str) -> re.Pattern:
     return re.compile(rx)
 
 
-RULES = [(line.startswith("!"), _pattern(line.lstrip("!")))
-         for line in (raw.strip() for raw in (REPO / ".dockerignore").read_text().splitlines())
-         if line and not line.startswith("#")]
+RULES = [
+    (line.startswith("!"), _pattern(line.lstrip("!")))
+    for line in (raw.strip() for raw in (REPO / ".dockerignore").read_text().splitlines())
+    if line and not line.startswith("#")
+]
 
 
 def in_context(rel: str) -> bool:
@@ -329,8 +345,14 @@ def lay_out_server_build(dest: Path) -> None:
             path = REPO / src
             target = dest / to
             if path.is_dir():
-                shutil.copytree(path, target, dirs_exist_ok=True, ignore=lambda d, names: [
-                    n for n in names if not in_context((Path(d) / n).relative_to(REPO).as_posix())])
+                shutil.copytree(
+                    path,
+                    target,
+                    dirs_exist_ok=True,
+                    ignore=lambda d, names: [
+                        n for n in names if not in_context((Path(d) / n).relative_to(REPO).as_posix())
+                    ],
+                )
                 continue
             if to.endswith("/"):
                 target = target / path.name
@@ -338,6 +360,7 @@ def lay_out_server_build(dest: Path) -> None:
             shutil.copy2(path, target)
 
 
+@pytest.mark.slow
 def test_server_command_starts_serves_and_stops_on_sigterm(tmp_path):
     src, wheels, site, home = (tmp_path / d for d in ("src", "wheels", "site", "home"))
     for d in (src, wheels, site, home):
@@ -353,8 +376,24 @@ def test_server_command_starts_serves_and_stops_on_sigterm(tmp_path):
     expected = sorted(f"{p.parent.parent.name}/{p.parent.name}" for p in embedded.glob("*/*/model.json"))
 
     # what `pip install .` does, offline: build the wheel from exactly the copied files and unpack it
-    build = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "--no-index",
-                            "-q", "-w", str(wheels), str(src)], capture_output=True, text=True, timeout=120)
+    build = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "wheel",
+            "--no-deps",
+            "--no-build-isolation",
+            "--no-index",
+            "-q",
+            "-w",
+            str(wheels),
+            str(src),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert build.returncode == 0, build.stdout[-2000:] + build.stderr[-2000:]
     (wheel,) = wheels.glob(f"{PROJECT}-*.whl")
     with zipfile.ZipFile(wheel) as z:

@@ -1,19 +1,22 @@
 """DP-AG's readings pinned: the loss reductions of each preset, the released code's target scale and stop-gradients,
 and a trained DP-AG policy that still depends on its observation."""
+
 from __future__ import annotations
 
 import numpy as np
 import pytest
 import torch
-
 from conftest import write_reaching_zarr
+
 from training import data as data_lib
 from training import diffusion
 from training.config import PolicyConfig
 from training.model import DiffusionPolicy
 
-SPEC = {"agent_pos": {"shape": [2], "dtype": "float32", "image": False},
-        "goal": {"shape": [2], "dtype": "float32", "image": False}}
+SPEC = {
+    "agent_pos": {"shape": [2], "dtype": "float32", "image": False},
+    "goal": {"shape": [2], "dtype": "float32", "image": False},
+}
 H, A = 16, 2
 
 
@@ -79,8 +82,9 @@ def test_reference_likelihood_term_reaches_the_network():
     """--lambda-lh under the reference preset: the likelihood is taken before eps~ becomes a stop-gradient."""
     b = batch()
     p, _, t = terms_of(cfg(preset="reference", lambda_lh=1.0), b)
-    grads = torch.autograd.grad(t["loss_lh"], list(p.unet.parameters()) + list(p.logvar_head.parameters()),
-                                allow_unused=True)
+    grads = torch.autograd.grad(
+        t["loss_lh"], list(p.unet.parameters()) + list(p.logvar_head.parameters()), allow_unused=True
+    )
     assert all(g is not None for g in grads) and sum(g.abs().sum() for g in grads) > 0
 
 
@@ -90,8 +94,10 @@ def test_stop_gradient_on_the_prior_mean_changes_only_the_encoder_gradient_of_th
     for stop in (False, True):
         p, _, t = terms_of(cfg(kl_stop_prior_grad=stop), b)
         enc = list(p.obs_encoder.mlp.parameters())
-        grads[stop] = (torch.autograd.grad(t["loss_kl"], enc, retain_graph=True),
-                       torch.autograd.grad(t["loss_kl"], list(p.mu_head.parameters())))
+        grads[stop] = (
+            torch.autograd.grad(t["loss_kl"], enc, retain_graph=True),
+            torch.autograd.grad(t["loss_kl"], list(p.mu_head.parameters())),
+        )
     assert any(not torch.allclose(g0, g1) for g0, g1 in zip(grads[False][0], grads[True][0]))
     for g0, g1 in zip(grads[False][1], grads[True][1]):  # mu's own gradient is the same
         torch.testing.assert_close(g0, g1)
@@ -111,6 +117,7 @@ def shuffle_sensitivity(p: DiffusionPolicy, b: dict) -> float:
     return ((e - e_shuffled).pow(2).mean() / e.pow(2).mean()).sqrt().item()
 
 
+@pytest.mark.slow
 def test_trained_paper_dpag_still_depends_on_its_observation(tmp_path):
     """The mean reading of L_DP beside summed KL and InfoNCE made the U-Net ignore the observation (sensitivity
     0.008 after these 200 steps; DP's is 0.34). The paper's sum reading keeps it (0.15)."""

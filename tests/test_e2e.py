@@ -19,11 +19,20 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from client import (ActionChunker, LatencyStats, PolicyClient, PolicyRejected, PolicyTimeout, PolicyUnavailable,
-                    ZenohPolicyClient)
-from client import wire
+from client import (
+    ActionChunker,
+    LatencyStats,
+    PolicyClient,
+    PolicyRejected,
+    PolicyTimeout,
+    PolicyUnavailable,
+    ZenohPolicyClient,
+    wire,
+)
 
 REPO = Path(__file__).resolve().parents[1]
+
+pytestmark = [pytest.mark.e2e, pytest.mark.slow]
 
 
 sys.path.insert(0, str(REPO / "bench"))
@@ -112,8 +121,9 @@ def assert_no_stale_action(executed, sources, rec: Recorder, meta: dict, n_actio
     for t, (a, src) in enumerate(zip(executed, sources)):
         if src != "chunk":
             continue
-        ok = any(0 <= t - k < n_action_steps and np.allclose(a, chunk[offset + t - k], atol=1e-6)
-                 for k, chunk in rec.chunks)
+        ok = any(
+            0 <= t - k < n_action_steps and np.allclose(a, chunk[offset + t - k], atol=1e-6) for k, chunk in rec.chunks
+        )
         assert ok, f"tick {t} executed an action that no chunk predicted for tick {t}"
         checked += 1
     return checked
@@ -133,7 +143,7 @@ def test_http_predict_info_health_and_server_metrics(server, meta):
         assert c.health()["ready"] is True
         s = c.stats.summary()
         assert s["round_trip_ms"]["n"] == 3 and s["server_ms"]["n"] == 3 and s["inference_ms"]["p50"] > 0
-    with PolicyClient(server.url, timeout_s=10) as c:                       # default model: POST /v1/predict
+    with PolicyClient(server.url, timeout_s=10) as c:  # default model: POST /v1/predict
         assert c.predict(make_obs(meta)).shape == a.shape
     assert server.requests_total("http", "200") - before == 4
 
@@ -160,14 +170,16 @@ def test_http_typed_errors_from_the_real_server(server, meta):
     assert server.requests_total("http") - before == 4
     # content type and undecodable bodies: what another client could send; the same typed errors
     import http.client as hc
+
     from client.errors import error_from_body
 
     conn = hc.HTTPConnection("127.0.0.1", server.port, timeout=10)
     for ctype, body, status in (("text/plain", b"hi", 415), ("application/msgpack", b"\xc1", 400)):
         conn.request("POST", f"/v1/models/{meta['name']}/predict", body=body, headers={"Content-Type": ctype})
         r = conn.getresponse()
-        err = error_from_body(r.status, wire.unpackb(r.read()) if "msgpack" in r.getheader("content-type")
-                              else json.loads(r.read()))
+        err = error_from_body(
+            r.status, wire.unpackb(r.read()) if "msgpack" in r.getheader("content-type") else json.loads(r.read())
+        )
         assert r.status == status and isinstance(err, PolicyRejected) and err.code
     conn.close()
 
@@ -176,9 +188,18 @@ def test_http_typed_errors_from_the_real_server(server, meta):
 def strict_server(models_dir, tmp_path_factory):
     """API key set, 4 KiB body limit, queue of 1 whose batches gather 300 ms, 1 ms request deadline:
     every valid request is queued past its deadline (504); a second one meanwhile finds the queue full (503)."""
-    s = ServerProcess(models_dir, tmp_path_factory.mktemp("strict"), zenoh=False,
-                      env={"DPAG_API_KEY": "s3cret", "DPAG_MAX_BODY_BYTES": "4096", "DPAG_QUEUE_CAPACITY": "1",
-                           "DPAG_MAX_QUEUE_DELAY_MS": "300", "DPAG_REQUEST_TIMEOUT_MS": "1"}).start()
+    s = ServerProcess(
+        models_dir,
+        tmp_path_factory.mktemp("strict"),
+        zenoh=False,
+        env={
+            "DPAG_API_KEY": "s3cret",
+            "DPAG_MAX_BODY_BYTES": "4096",
+            "DPAG_QUEUE_CAPACITY": "1",
+            "DPAG_MAX_QUEUE_DELAY_MS": "300",
+            "DPAG_REQUEST_TIMEOUT_MS": "1",
+        },
+    ).start()
     try:
         yield s.wait_ready()
     finally:
@@ -201,7 +222,7 @@ def test_http_auth_size_queue_and_deadline_errors(strict_server, meta):
     assert ei.value.status == 413
     before = s.requests_total("http", "504")
     with pytest.raises(PolicyTimeout) as ei:
-        c.predict(obs)                                   # queued 300 ms > its 1 ms deadline: never computed
+        c.predict(obs)  # queued 300 ms > its 1 ms deadline: never computed
     assert ei.value.status == 504 and ei.value.code == "deadline_exceeded"
     assert s.requests_total("http", "504") - before == 1  # a 504 is not resent
     # 503 queue_full: one request sits in the queue (300 ms gather), the other finds it full
@@ -228,8 +249,12 @@ def test_http_auth_size_queue_and_deadline_errors(strict_server, meta):
 
 # ---------------------------------------------------------------------------------------------- Zenoh
 def zenoh_client(server, meta, **kw):
-    return ZenohPolicyClient(kw.pop("model", meta["name"]), connect=[f"tcp/127.0.0.1:{kw.pop('port', server.zenoh_port)}"],
-                             timeout_s=kw.pop("timeout_s", 10), **kw)
+    return ZenohPolicyClient(
+        kw.pop("model", meta["name"]),
+        connect=[f"tcp/127.0.0.1:{kw.pop('port', server.zenoh_port)}"],
+        timeout_s=kw.pop("timeout_s", 10),
+        **kw,
+    )
 
 
 def test_zenoh_query_and_stream_against_the_real_server(server, meta):
@@ -239,7 +264,7 @@ def test_zenoh_query_and_stream_against_the_real_server(server, meta):
         a = c.predict(make_obs(meta), seed=5)
         assert a.shape == (meta["horizon"], meta["action_dim"])
         with PolicyClient(server.url, model=meta["name"], timeout_s=10) as h:
-            assert np.array_equal(a, h.predict(make_obs(meta), seed=5))   # same seed, same chunk on both
+            assert np.array_equal(a, h.predict(make_obs(meta), seed=5))  # same seed, same chunk on both
         with pytest.raises(PolicyRejected) as ei:
             c.predict({**make_obs(meta), "bogus": np.zeros(1, np.float32)})
         assert ei.value.status == 422 and "bogus" in ei.value.message
@@ -254,8 +279,14 @@ def test_zenoh_query_and_stream_against_the_real_server(server, meta):
 
 # ---------------------------------------------------------------------------------------------- chunker + real server
 def chunker_for(policy, meta, hz: float, **kw) -> ActionChunker:
-    return ActionChunker(policy, meta["n_action_steps"], hz, n_obs_steps=meta["n_obs_steps"],
-                         hold_action=np.zeros(meta["action_dim"]), **kw)
+    return ActionChunker(
+        policy,
+        meta["n_action_steps"],
+        hz,
+        n_obs_steps=meta["n_obs_steps"],
+        hold_action=np.zeros(meta["action_dim"]),
+        **kw,
+    )
 
 
 @pytest.mark.parametrize("transport", ["http", "zenoh"])
@@ -280,9 +311,9 @@ def test_slow_server_loop_keeps_its_period_and_executes_no_stale_action(server, 
         client.close()
     finally:
         proxy.close()
-    assert max(act_s) < 1.5 / hz                     # structural: act() never held the loop beyond a tick
+    assert max(act_s) < 1.5 / hz  # structural: act() never held the loop beyond a tick
     assert s["chunks_received"] >= 3 and s["errors"] == 0
-    assert s["actions_dropped_stale"] > 0            # answers came ticks after their observation...
+    assert s["actions_dropped_stale"] > 0  # answers came ticks after their observation...
     assert assert_no_stale_action(executed, sources, rec, meta, meta["n_action_steps"]) > 0  # ...none ran late
     assert min(rt for rt in client.stats.values("round_trip_ms")) >= delay * 1e3
 
@@ -315,7 +346,7 @@ def test_server_killed_mid_episode_holds_then_resumes_with_fresh_chunks(models_d
         if k > kill_tick and outage["restart_tick"] is None:
             outage["holds"] += chunker.last_step.source == "hold"
             if outage["holds"] >= held_ticks:
-                srv.start()                                   # boots while the episode goes on
+                srv.start()  # boots while the episode goes on
                 outage["restart_tick"] = k
 
     try:
@@ -326,13 +357,13 @@ def test_server_killed_mid_episode_holds_then_resumes_with_fresh_chunks(models_d
         client.close()
         srv.stop()
     src = res.sources
-    assert res.ticks == 200 and "avg_jerk" in res.metrics           # the episode completed
+    assert res.ticks == 200 and "avg_jerk" in res.metrics  # the episode completed
     restart = outage["restart_tick"]
     assert restart is not None, f"the chunker never held while the server was down: {src}"
-    assert src[kill_tick + 1:restart + 1].count("hold") == held_ticks
-    assert "chunk" not in src[src.index("hold", kill_tick):restart + 1]   # no chunk while no server existed
+    assert src[kill_tick + 1 : restart + 1].count("hold") == held_ticks
+    assert "chunk" not in src[src.index("hold", kill_tick) : restart + 1]  # no chunk while no server existed
     assert src[restart:].count("chunk") >= 10, f"too few fresh ticks after the restart: {src}\n{srv.log()}"
-    assert answered_after_restart >= 1                               # ...from the restarted process
+    assert answered_after_restart >= 1  # ...from the restarted process
     # a request in flight at the restart may be answered by the new process, so an error need not surface
     assert all(isinstance(e, (PolicyUnavailable, PolicyTimeout)) for e in errors), errors
     assert max(res.act_s) < 1.5 / env.control_hz
@@ -375,8 +406,9 @@ class ReachEnv:
         truncated = self.t >= self.time_limit - 1e-9
         info = {}
         if truncated:
-            info["metrics"] = episode_metrics(np.array(self.log), 1.0 / self.control_hz, self.t_success is not None,
-                                              self.t_success, self.t)
+            info["metrics"] = episode_metrics(
+                np.array(self.log), 1.0 / self.control_hz, self.t_success is not None, self.t_success, self.t
+            )
         return self._obs(), 0.0, False, truncated, info
 
 
@@ -401,8 +433,11 @@ def test_closed_loop_episodes_complete_with_metrics_and_latency(server, meta, tr
     from sim_robot.run import episode_row, format_rows, run_wall_episode
 
     env = episode_env(meta, time_limit=2.5)
-    client = (PolicyClient(server.url, model=meta["name"], timeout_s=10) if transport == "http"
-              else zenoh_client(server, meta))
+    client = (
+        PolicyClient(server.url, model=meta["name"], timeout_s=10)
+        if transport == "http"
+        else zenoh_client(server, meta)
+    )
     ch = ActionChunker(client, meta["n_action_steps"], env.control_hz, n_obs_steps=meta["n_obs_steps"])
     before = server.requests_total(transport, "200")
     total = LatencyStats(10_000)
@@ -421,14 +456,19 @@ def test_closed_loop_episodes_complete_with_metrics_and_latency(server, meta, tr
         assert r.chunker["fresh_fraction"] > 0
     answered = server.requests_total(transport, "200") - before
     sent = sum(r.chunker["requests"] for r in results)
-    assert total.count <= answered <= sent               # every chunk the client got was counted by the server
+    assert total.count <= answered <= sent  # every chunk the client got was counted by the server
 
 
 def test_sim_robot_run_cli_refuses_a_model_that_does_not_fit_the_task(server, meta):
     """`python -m sim_robot.run` names the spec mismatch (the reaching model on a UR5 task) and exits 1."""
     task = "candy_push"
-    out = subprocess.run([sys.executable, "-m", "sim_robot.run", "--server", server.url, "--task", task,
-                          "--episodes", "1"], cwd=REPO, capture_output=True, text=True, timeout=120)
+    out = subprocess.run(
+        [sys.executable, "-m", "sim_robot.run", "--server", server.url, "--task", task, "--episodes", "1"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     if "do not fit" not in out.stderr:
         pytest.skip(f"the tiny model fits {task}")
     assert out.returncode == 1 and "obs" in out.stderr
@@ -451,19 +491,34 @@ def test_sim_robot_run_cli_drives_ur5_episodes_through_the_real_server(ur5_serve
 
     before = ur5_server.requests_total(transport, "200")
     video = tmp_path / "out.mp4"
-    args = [sys.executable, "-m", "sim_robot.run", "--server", ur5_server.url, "--task", "candy_push",
-            "--episodes", "2", "--time-limit", "1.5", "--transport", transport,
-            "--zenoh-connect", f"tcp/127.0.0.1:{ur5_server.zenoh_port}"]
+    args = [
+        sys.executable,
+        "-m",
+        "sim_robot.run",
+        "--server",
+        ur5_server.url,
+        "--task",
+        "candy_push",
+        "--episodes",
+        "2",
+        "--time-limit",
+        "1.5",
+        "--transport",
+        transport,
+        "--zenoh-connect",
+        f"tcp/127.0.0.1:{ur5_server.zenoh_port}",
+    ]
     if transport == "http":
         args += ["--render", str(video)]
-    out = subprocess.run(args, cwd=REPO, capture_output=True, text=True, timeout=180,
-                         env={**os.environ, "MUJOCO_GL": "egl"})
+    out = subprocess.run(
+        args, cwd=REPO, capture_output=True, text=True, timeout=180, env={**os.environ, "MUJOCO_GL": "egl"}
+    )
     print(out.stdout)
     assert out.returncode == 0, out.stderr[-3000:]
     lines = out.stdout.splitlines()
     header = next(i for i, line in enumerate(lines) if line.split()[:2] == ["episode", "seed"])
     cols = lines[header].split()
-    rows = [dict(zip(cols, line.split())) for line in lines[header + 1:header + 3]]
+    rows = [dict(zip(cols, line.split())) for line in lines[header + 1 : header + 3]]
     assert [r["episode"] for r in rows] == ["0", "1"] and all(r["ticks"] == "15" for r in rows)
     assert all(float(r["avg_jerk"]) > 0 and float(r["rtt_p50_ms"]) > 0 and r["infer_p99_ms"] != "-" for r in rows)
     assert any(line.startswith("summary: success_rate_%") for line in lines)

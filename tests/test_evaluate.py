@@ -4,14 +4,13 @@ The miniature run is the real pipeline (sim_robot.collect, training.train, train
 sim_robot.run --pace sync --json) on one task with 2 demos, 1 epoch and one 2-second episode per method, then a
 second call on the same OUT that must reuse everything, and a third with other training settings that must refuse.
 """
+
 from __future__ import annotations
 
 import csv
 import json
 import math
-from pathlib import Path
 
-import numpy as np
 import pytest
 
 from training import evaluate as ev
@@ -42,19 +41,31 @@ def test_epochs_to_threshold_and_not_reached():
 
 def synthetic_results() -> list[ev.RunResult]:
     """2 tasks x (dp, dpag) x 3 seeds. DP's val MSE decays as 1/epoch, DP-AG's twice as fast on candy_push and
-    never below 0.5 on painting (DP-AG's curves differ by 1 % per seed). Success: candy_push DP 40/50/60, DP-AG 70/80/90; painting DP 80, DP-AG 20."""
+    never below 0.5 on painting (DP-AG's curves differ by 1 % per seed). Success: candy_push DP 40/50/60,
+    DP-AG 70/80/90; painting DP 80, DP-AG 20."""
     out = []
     for seed in range(3):
         for task, method, succ, val in (
-                ("candy_push", "dp", 40 + 10 * seed, lambda e: 1.0 / e),
-                ("candy_push", "dpag", 70 + 10 * seed, lambda e: 0.5 / e),
-                ("painting", "dp", 80, lambda e: 1.0 / e),
-                ("painting", "dpag", 20, lambda e: 0.5 + 1.0 / e)):
+            ("candy_push", "dp", 40 + 10 * seed, lambda e: 1.0 / e),
+            ("candy_push", "dpag", 70 + 10 * seed, lambda e: 0.5 / e),
+            ("painting", "dp", 80, lambda e: 1.0 / e),
+            ("painting", "dpag", 20, lambda e: 0.5 + 1.0 / e),
+        ):
             curve = [(e, val(e) * (1 + 0.01 * seed * (method == "dpag"))) for e in range(1, 11)]
             path = [[0.1 * k, 0.05 * k * (1 if method == "dp" else -1)] for k in range(20)]
-            out.append(ev.RunResult(task, method, seed, success=float(succ), avg_jerk=10.0 + seed, iou=50.0 + seed,
-                                    time_to_complete=float(seed + 5), val_curve=curve,
-                                    paths=[(path, True), (path[::-1], False)]))
+            out.append(
+                ev.RunResult(
+                    task,
+                    method,
+                    seed,
+                    success=float(succ),
+                    avg_jerk=10.0 + seed,
+                    iou=50.0 + seed,
+                    time_to_complete=float(seed + 5),
+                    val_curve=curve,
+                    paths=[(path, True), (path[::-1], False)],
+                )
+            )
     return out
 
 
@@ -83,8 +94,12 @@ def test_thresholds_aggregate_table_csv_and_verdicts(tmp_path):
 
     ev.write_csv(rows, tmp_path / "results.csv")
     got = list(csv.DictReader(open(tmp_path / "results.csv")))
-    assert [(r["task"], r["variant"]) for r in got] == [("candy_push", "dp"), ("candy_push", "dpag"),
-                                                        ("painting", "dp"), ("painting", "dpag")]
+    assert [(r["task"], r["variant"]) for r in got] == [
+        ("candy_push", "dp"),
+        ("candy_push", "dpag"),
+        ("painting", "dp"),
+        ("painting", "dpag"),
+    ]
     assert float(got[1]["success_mean"]) == 80.0 and float(got[1]["success_std"]) == pytest.approx(10.0)
     assert got[1]["epochs_to_threshold_per_seed"] == "3 3 3" and got[3]["epochs_to_threshold_per_seed"] == "- - -"
     assert got[3]["seeds_reaching_threshold"] == "0"
@@ -107,9 +122,16 @@ def test_plots_are_written(tmp_path):
 
 def test_load_run_reads_the_run_json_and_metrics_csv(tmp_path):
     eval_json = tmp_path / "e.json"
-    eval_json.write_text(json.dumps({"episodes": [
-        {"success": True, "avg_jerk": 2.0, "iou": None, "time_to_complete": 4.0, "ee_xy": [[0, 0], [1, 1]]},
-        {"success": False, "avg_jerk": 4.0, "iou": None, "time_to_complete": None, "ee_xy": [[0, 0]]}]}))
+    eval_json.write_text(
+        json.dumps(
+            {
+                "episodes": [
+                    {"success": True, "avg_jerk": 2.0, "iou": None, "time_to_complete": 4.0, "ee_xy": [[0, 0], [1, 1]]},
+                    {"success": False, "avg_jerk": 4.0, "iou": None, "time_to_complete": None, "ee_xy": [[0, 0]]},
+                ]
+            }
+        )
+    )
     mc = tmp_path / "metrics.csv"
     mc.write_text("epoch,step,val_action_mse\n0,5,\n1,10,0.5\n2,15,nan\n3,20,0.25\n")
     r = ev.load_run("candy_push", "dp", 0, eval_json, mc)
@@ -140,11 +162,32 @@ def test_resume_forgets_metrics_rows_after_the_checkpoint(tmp_path):
 
 
 # ---------------------------------------------------------------------------------------------- end to end
+@pytest.mark.slow
 @pytest.mark.timeout(600)
 def test_miniature_end_to_end_then_resume(tmp_path, capsys):
     out = tmp_path / "ev"
-    argv = ["--out", str(out), "--tasks", "peg_in_hole", "--seeds", "1", "--demos", "2", "--epochs", "1",
-            "--episodes", "1", "--time-limit", "2", "--batch-size", "64", "--ablations", "none", "--val-batches", "1"]
+    argv = [
+        "--out",
+        str(out),
+        "--tasks",
+        "peg_in_hole",
+        "--seeds",
+        "1",
+        "--demos",
+        "2",
+        "--epochs",
+        "1",
+        "--episodes",
+        "1",
+        "--time-limit",
+        "2",
+        "--batch-size",
+        "64",
+        "--ablations",
+        "none",
+        "--val-batches",
+        "1",
+    ]
     assert ev.main(argv) == 0
     printed = capsys.readouterr().out
     assert "| peg_in_hole | DP | 1 |" in printed and "| peg_in_hole | DP-AG | 1 |" in printed
@@ -159,8 +202,9 @@ def test_miniature_end_to_end_then_resume(tmp_path, capsys):
         assert len(ep["ee_xy"]) == 21 and all(len(p) == 2 and abs(p[0]) < 2 and abs(p[1]) < 2 for p in ep["ee_xy"])
         cfg = json.loads((out / "runs" / "peg_in_hole" / method / "s0" / "config.json").read_text())
         assert cfg["policy"]["algo"] == method and cfg["train"]["lr"] == 1e-3 and cfg["train"]["epochs"] == 1
-        assert json.loads((out / "models" / f"peg_in_hole_{method}_s0" / "1" / "model.json").read_text())["algo"] \
-            == method
+        assert (
+            json.loads((out / "models" / f"peg_in_hole_{method}_s0" / "1" / "model.json").read_text())["algo"] == method
+        )
     before = {p: p.stat().st_mtime_ns for p in (out / "evals").iterdir()}
 
     assert ev.main(argv) == 0  # everything is found finished: nothing reruns
@@ -172,4 +216,3 @@ def test_miniature_end_to_end_then_resume(tmp_path, capsys):
     other[other.index("--epochs") + 1] = "2"
     with pytest.raises(SystemExit, match="epochs"):  # other training settings: refuse to mix them in one OUT
         ev.main(other)
-

@@ -1,6 +1,7 @@
 """Real-time chunking: the server inpaints ``prefix_actions`` on every transport, reproducibly and batched with
 plain requests, refuses bad prefixes by name, and agrees with the torch sampler; the chunker uses it, falls back
 and refuses a model change."""
+
 from __future__ import annotations
 
 import re
@@ -10,17 +11,24 @@ import httpx
 import numpy as np
 import pytest
 import torch
+from server_harness import ServerThread, free_port, obs_for, zenoh_config
+from test_server_http import metric
 
 from client import ActionChunker, ModelChanged, PolicyClient, PolicyRejected, ZenohPolicyClient, wire
 from client.protocol import max_prefix_len, prefix_rows
 from server.bundle import OrtPolicy, read_bundle
 from server.config import Settings
 from server.sampler import draw_noise
-from server_harness import ServerThread, free_port, models_dir, obs_for, source_bundle, zenoh_config  # noqa: F401
-from test_server_http import metric
 from training.export import example_obs
 
 MP = {"content-type": "application/msgpack"}
+
+
+@pytest.fixture(scope="module")
+def source_bundle(tiny_bundle):
+    """The exported U-Net bundle: its rows mix in time, so the rows after a prefix depend on it (the hand-built
+    linear bundle of the other server tests treats each row alone)."""
+    return tiny_bundle
 
 
 @pytest.fixture()
@@ -30,7 +38,9 @@ def bundle(models_dir):
 
 
 def settings(models_dir, **kw) -> Settings:
-    return Settings(models_dir=models_dir, ort_intra_threads=1, log_level="warning", **{"max_queue_delay_ms": 0.0, **kw})
+    return Settings(
+        models_dir=models_dir, ort_intra_threads=1, log_level="warning", **{"max_queue_delay_ms": 0.0, **kw}
+    )
 
 
 def post(url: str, body: dict, fmt: str = "msgpack") -> httpx.Response:
@@ -50,20 +60,26 @@ def test_prefix_rows_equal_the_prefix_and_d0_is_the_plain_request(models_dir, bu
         plain = post(srv.url, {"obs": obs, "seed": 9})
         assert plain.status_code == 200 and "prefix_len" not in wire.unpackb(plain.content)
         plain = wire.unpackb(plain.content)["actions"]
-        empty = wire.unpackb(post(srv.url, {"obs": obs, "seed": 9,
-                                            "prefix_actions": np.zeros((0, bundle.action_dim), np.float32)}).content)
+        empty = wire.unpackb(
+            post(
+                srv.url, {"obs": obs, "seed": 9, "prefix_actions": np.zeros((0, bundle.action_dim), np.float32)}
+            ).content
+        )
         assert empty["prefix_len"] == 0 and np.array_equal(empty["actions"], plain)  # bit for bit
         prefix = a_prefix(bundle, 3)
         for fmt in ("msgpack", "json"):
-            body = {"obs": {k: v.tolist() for k, v in obs.items()} if fmt == "json" else obs, "seed": 9,
-                    "prefix_actions": prefix.tolist() if fmt == "json" else prefix}
+            body = {
+                "obs": {k: v.tolist() for k, v in obs.items()} if fmt == "json" else obs,
+                "seed": 9,
+                "prefix_actions": prefix.tolist() if fmt == "json" else prefix,
+            }
             r = post(srv.url, body, fmt)
             assert r.status_code == 200, r.text
             reply = wire.unpackb(r.content) if fmt == "msgpack" else r.json()
             got = np.asarray(reply["actions"], np.float32)
             assert reply["prefix_len"] == 3
             assert np.array_equal(got[rows], prefix)  # exactly, in the robot's units
-            assert not np.allclose(got[rows.stop:], plain[rows.stop:], atol=1e-6)  # the rest is conditioned on it
+            assert not np.allclose(got[rows.stop :], plain[rows.stop :], atol=1e-6)  # the rest is conditioned on it
         again = wire.unpackb(post(srv.url, {"obs": obs, "seed": 9, "prefix_actions": prefix}).content)["actions"]
         assert np.array_equal(again, got)  # reproducible from the seed
 
@@ -72,10 +88,16 @@ def test_inpainted_and_plain_requests_batch_together_with_solo_answers(models_di
     obs = obs_for(bundle, 5)
     pol = OrtPolicy(bundle, intra_op_threads=1)
     steps = bundle.default_steps
-    bodies = [{"obs": obs, "seed": 100 + i, **({"prefix_actions": a_prefix(bundle, 1 + i % 4, i)} if i % 2 else {})}
-              for i in range(8)]
-    solo = [pol.predict({k: v[None] for k, v in obs.items()}, pol.noise([b["seed"]], steps), steps,
-                        [b.get("prefix_actions")])[0] for b in bodies]
+    bodies = [
+        {"obs": obs, "seed": 100 + i, **({"prefix_actions": a_prefix(bundle, 1 + i % 4, i)} if i % 2 else {})}
+        for i in range(8)
+    ]
+    solo = [
+        pol.predict(
+            {k: v[None] for k, v in obs.items()}, pol.noise([b["seed"]], steps), steps, [b.get("prefix_actions")]
+        )[0]
+        for b in bodies
+    ]
     with ServerThread(settings(models_dir, max_queue_delay_ms=200.0, max_batch_size=8)) as srv:
         barrier = threading.Barrier(len(bodies))
         out = [None] * len(bodies)
@@ -88,29 +110,42 @@ def test_inpainted_and_plain_requests_batch_together_with_solo_answers(models_di
         [t.start() for t in threads]
         [t.join(60) for t in threads]
         text = httpx.get(srv.url + "/metrics").text
-    assert metric(text, "dpag_batch_size_bucket", model=bundle.name, le="1.0") < \
-        metric(text, "dpag_batch_size_count", model=bundle.name), "no batch of more than one request was formed"
+    assert metric(text, "dpag_batch_size_bucket", model=bundle.name, le="1.0") < metric(
+        text, "dpag_batch_size_count", model=bundle.name
+    ), "no batch of more than one request was formed"
     for b, o, want in zip(bodies, out, solo):  # onnxruntime may round differently per batch size
         np.testing.assert_allclose(o["actions"], want, atol=1e-4)
         if "prefix_actions" in b:
-            assert np.array_equal(o["actions"][prefix_rows(bundle.n_obs_steps, len(b["prefix_actions"]))],
-                                  b["prefix_actions"])
+            assert np.array_equal(
+                o["actions"][prefix_rows(bundle.n_obs_steps, len(b["prefix_actions"]))], b["prefix_actions"]
+            )
 
 
-@pytest.mark.parametrize("prefix, match", [
-    (np.zeros((2, 7), np.float32), r"expected shape \(d, \d\)"),
-    (np.zeros(3, np.float32), r"expected shape \(d, \d\)"),
-    ("over", "with 0 <= d <= "),
-    (np.array([[np.nan, 0.0]], np.float32), "non-finite"),
-    ("big", "non-finite"),
-    ([[1, "a"]], "not a rectangular array of numbers|expected a float array"),
-    ("huge", "normalises to"),
-], ids=["width", "1-d", "d-over-limit", "nan", "beyond-float32", "strings", "overflowing"])
+@pytest.mark.parametrize(
+    "prefix, match",
+    [
+        (np.zeros((2, 7), np.float32), r"expected shape \(d, \d\)"),
+        (np.zeros(3, np.float32), r"expected shape \(d, \d\)"),
+        ("over", "with 0 <= d <= "),
+        (np.array([[np.nan, 0.0]], np.float32), "non-finite"),
+        ("big", "non-finite"),
+        ([[1, "a"]], "not a rectangular array of numbers|expected a float array"),
+        ("huge", "normalises to"),
+    ],
+    ids=["width", "1-d", "d-over-limit", "nan", "beyond-float32", "strings", "overflowing"],
+)
 def test_bad_prefixes_are_422s_naming_the_field(models_dir, bundle, prefix, match):
     a = bundle.action_dim
     limit = max_prefix_len(bundle.horizon, bundle.n_obs_steps)
-    prefix = {"over": np.zeros((limit + 1, a), np.float32), "big": np.full((1, a), 1e300),
-              "huge": np.full((1, a), 1e30, np.float32)}.get(prefix, prefix) if isinstance(prefix, str) else prefix
+    prefix = (
+        {
+            "over": np.zeros((limit + 1, a), np.float32),
+            "big": np.full((1, a), 1e300),
+            "huge": np.full((1, a), 1e30, np.float32),
+        }.get(prefix, prefix)
+        if isinstance(prefix, str)
+        else prefix
+    )
     if isinstance(prefix, np.ndarray) and prefix.ndim == 2 and prefix.shape[1] == 2 and a != 2:
         prefix = np.full((1, a), np.nan, np.float32)
     with ServerThread(settings(models_dir)) as srv:
@@ -132,9 +167,13 @@ def test_server_inpainting_matches_the_torch_sampler(tiny_bundle, tiny_torch_pol
     for steps in (cfg.num_train_timesteps, 10):
         noise = draw_noise(5, cfg.horizon, cfg.action_dim, steps, cfg.num_train_timesteps)[None]
         served = ort.predict({k: v[None] for k, v in obs.items()}, noise, steps, [prefix])[0]
-        want = policy.predict_action({k: torch.from_numpy(v)[None] for k, v in obs.items()},
-                                     noise=torch.from_numpy(noise), num_steps=steps, known=torch.from_numpy(known),
-                                     mask=torch.from_numpy(mask))[0].numpy()
+        want = policy.predict_action(
+            {k: torch.from_numpy(v)[None] for k, v in obs.items()},
+            noise=torch.from_numpy(noise),
+            num_steps=steps,
+            known=torch.from_numpy(known),
+            mask=torch.from_numpy(mask),
+        )[0].numpy()
         scale = policy.action_normalizer.action_scale.numpy()
         assert np.abs((served - want) * scale).max() <= 1e-4  # normalised units, as export checks
         assert np.abs((want[prefix_rows(cfg.n_obs_steps, 4)] - prefix) * scale).max() <= 1e-5
@@ -145,8 +184,12 @@ def test_prefix_over_both_clients_and_zenoh_streaming(models_dir, bundle, tmp_pa
     obs = obs_for(bundle, 1)
     prefix = a_prefix(bundle, 2)
     rows = prefix_rows(bundle.n_obs_steps, 2)
-    s = settings(models_dir, zenoh=True, zenoh_prefix="rtctest",
-                 zenoh_config=zenoh_config(tmp_path / "server.json5", listen=[f"tcp/127.0.0.1:{port}"]))
+    s = settings(
+        models_dir,
+        zenoh=True,
+        zenoh_prefix="rtctest",
+        zenoh_config=zenoh_config(tmp_path / "server.json5", listen=[f"tcp/127.0.0.1:{port}"]),
+    )
     with ServerThread(s) as srv:
         http = PolicyClient(srv.url, timeout_s=30)
         assert np.array_equal(http.predict(obs, seed=1, prefix_actions=prefix)[rows], prefix)
@@ -178,7 +221,7 @@ class RecordingPolicy:
         self.prefixes.append(prefix_actions)
         t = float(obs["t"][-1, 0])
         a = np.zeros((self.horizon, 1), np.float32)
-        a[self.n_obs - 1:, 0] = 10 * t + np.arange(self.horizon - self.n_obs + 1)
+        a[self.n_obs - 1 :, 0] = 10 * t + np.arange(self.horizon - self.n_obs + 1)
         if prefix_actions is not None:
             a[prefix_rows(self.n_obs, len(prefix_actions))] = prefix_actions
         self.last_response = {"model": self.model[0], "version": self.model[1]}
@@ -237,8 +280,15 @@ def test_weighted_average_blends_old_and_new_chunk_like_lerobot():
 @pytest.mark.parametrize("fallback, want", [("hold", 3.0), ("zero", 0.0)])
 def test_fallback_modes_when_the_server_is_gone(fallback, want):
     pol = RecordingPolicy()
-    with ActionChunker(pol, n_action_steps=4, control_hz=10, n_obs_steps=2, prefetch_ticks=0,
-                       fallback=fallback, retry_backoff_s=(0.01, 0.01)) as ch:
+    with ActionChunker(
+        pol,
+        n_action_steps=4,
+        control_hz=10,
+        n_obs_steps=2,
+        prefetch_ticks=0,
+        fallback=fallback,
+        retry_backoff_s=(0.01, 0.01),
+    ) as ch:
         ch.warmup({"t": np.array([0], np.float32)})
         pol.fail = True
         out = drive(ch, 7)
@@ -251,8 +301,9 @@ def test_fallback_modes_when_the_server_is_gone(fallback, want):
 
 def test_a_chunk_from_another_model_is_refused_until_reset():
     pol = RecordingPolicy()
-    with ActionChunker(pol, n_action_steps=4, control_hz=10, n_obs_steps=2, prefetch_ticks=1,
-                       retry_backoff_s=(0.01, 0.01)) as ch:
+    with ActionChunker(
+        pol, n_action_steps=4, control_hz=10, n_obs_steps=2, prefetch_ticks=1, retry_backoff_s=(0.01, 0.01)
+    ) as ch:
         ch.warmup({"t": np.array([0], np.float32)})
         pol.model = ("m", "2")  # a reload swapped the version under the episode
         out = drive(ch, 8)

@@ -1,4 +1,5 @@
 """server/sampler.py and server/bundle.py: the sampler contract, bundle refusals and the ORT policy."""
+
 import json
 import math
 import subprocess
@@ -6,10 +7,10 @@ import sys
 
 import numpy as np
 import pytest
+from server_tiny_bundle import make_tiny_bundle, random_obs, reference_cond, reference_eps, tiny_meta, weights
 
 from server import sampler
 from server.bundle import BundleError, OrtPolicy, read_bundle, write_bundle
-from server_tiny_bundle import make_tiny_bundle, random_obs, reference_cond, reference_eps, tiny_meta, weights
 
 K = 100
 

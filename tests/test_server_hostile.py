@@ -1,5 +1,6 @@
 """Regression tests for the hostile-input findings (issue "Robustness"): each once gave a 5xx, a dropped
 connection, an accepted nonsense header, NaN actions with status 200, or an open admin route."""
+
 from __future__ import annotations
 
 import math
@@ -8,20 +9,20 @@ import urllib.parse
 import httpx
 import numpy as np
 import pytest
+from server_harness import ServerThread, obs_for
 
-from client import PolicyClient, PolicyServerError
-from client import wire
+from client import PolicyClient, PolicyServerError, wire
 from client.protocol import accept_response
 from server.bundle import read_bundle
 from server.config import Settings
-from server_harness import ServerThread, models_dir, obs_for, source_bundle  # noqa: F401 (fixtures)
 
 MP = {"content-type": "application/msgpack"}
 
 
 def settings(models_dir, **kw) -> Settings:
-    return Settings(**{**dict(models_dir=models_dir, max_queue_delay_ms=0.0, ort_intra_threads=1,
-                              log_level="warning"), **kw})
+    return Settings(
+        **{**dict(models_dir=models_dir, max_queue_delay_ms=0.0, ort_intra_threads=1, log_level="warning"), **kw}
+    )
 
 
 @pytest.fixture()
@@ -44,13 +45,14 @@ def lowdim_key(bundle) -> str:
 def test_request_id_never_breaks_the_reply(srv, bundle, fmt):
     obs = obs_for(bundle)
     with httpx.Client(base_url=srv.url, timeout=30) as c:
+
         def send(rid):
             body = {"obs": obs, "request_id": rid, "seed": 1}
             if fmt == "json":
                 return c.post("/v1/predict", json={**body, "obs": {k: v.tolist() for k, v in obs.items()}})
             return c.post("/v1/predict", content=wire.packb(body), headers=MP)
 
-        r = send("€ünïcode-id")                                          # printable, not Latin-1: served
+        r = send("€ünïcode-id")  # printable, not Latin-1: served
         assert r.status_code == 200 and urllib.parse.unquote(r.headers["x-request-id"]) == "€ünïcode-id"
         assert r.headers["x-request-id"].isascii()
         for rid in ("a\r\nX-Injected: 1", "nul\x00", "tab\tid", "x" * 129):
@@ -99,6 +101,7 @@ def test_api_key_alone_also_guards_admin(models_dir, bundle):
 
 def test_readyz_warns_when_zenoh_is_open_beside_an_api_key(models_dir, tmp_path):
     from server_harness import zenoh_config
+
     from sim_robot.demo import free_port
 
     cfg = zenoh_config(tmp_path / "z.json5", listen=[f"tcp/127.0.0.1:{free_port()}"])
@@ -142,7 +145,7 @@ def test_reload_that_finds_the_served_bundle_corrupted_keeps_serving_it(models_d
         onnx = bundle.path / "noise_pred.onnx"
         data = bytearray(onnx.read_bytes())
         data[len(data) // 2] ^= 0xFF
-        onnx.write_bytes(bytes(data))                                     # corrupted on disk while served
+        onnx.write_bytes(bytes(data))  # corrupted on disk while served
         reply = c.post("/v1/admin/reload").json()
         assert [m["version"] for m in reply["models"]] == [bundle.version]
         assert any("sha256" in e for e in reply["errors"]) and any("kept serving" in e for e in reply["errors"])
@@ -162,20 +165,23 @@ def test_a_model_retired_by_reload_is_freed_without_a_gc_pass_after_zenoh_traffi
 
     import zenoh
     from server_harness import zenoh_config
+
     from sim_robot.demo import free_port
 
     port = free_port()
     cfg = zenoh_config(tmp_path / "s.json5", listen=[f"tcp/127.0.0.1:{port}"])
     ccfg = zenoh_config(tmp_path / "c.json5", connect=[f"tcp/127.0.0.1:{port}"])
     payload = wire.packb({"obs": obs_for(bundle), "seed": 1})
-    with ServerThread(settings(models_dir, zenoh=True, zenoh_config=str(cfg), zenoh_prefix="leak")) as s, \
-            zenoh.open(zenoh.Config.from_file(str(ccfg))) as z:
+    with (
+        ServerThread(settings(models_dir, zenoh=True, zenoh_config=str(cfg), zenoh_prefix="leak")) as s,
+        zenoh.open(zenoh.Config.from_file(str(ccfg))) as z,
+    ):
         time.sleep(0.5)
         gc.disable()
         try:
             old = s.registry.entries[bundle.name]
             gone = weakref.ref(old.policy)
-            for i in range(5):
+            for _i in range(5):
                 replies = list(z.get(f"leak/models/{bundle.name}/predict", payload=payload, timeout=10))
                 assert len(replies) == 1 and replies[0].ok is not None
             batcher = old.batcher
@@ -201,7 +207,7 @@ def test_an_edited_manifest_is_refused_and_its_digest_is_served(models_dir, bund
     assert info["manifest_sha256"] == manifest_digest(bundle.meta) == bundle.meta["manifest_sha256"]
     mj = bundle.path / "model.json"
     meta = _json.loads(mj.read_text())
-    meta["normalizer"]["action"]["offset"][0] += 1.0                  # served silently before
+    meta["normalizer"]["action"]["offset"][0] += 1.0  # served silently before
     mj.write_text(_json.dumps(meta, indent=2))
     with pytest.raises(BundleError, match="changed after it was written"):
         read_bundle(bundle.path)
@@ -226,9 +232,10 @@ def test_a_map_with_a_million_keys_is_refused_at_decode_with_a_small_error(srv, 
         if fmt == "msgpack":
             r = c.post("/v1/predict", content=msgpack.packb({"obs": big}), headers=MP)
         else:
-            r = c.post("/v1/predict", content=_json.dumps({"obs": big}).encode(),
-                       headers={"content-type": "application/json"})
+            r = c.post(
+                "/v1/predict", content=_json.dumps({"obs": big}).encode(), headers={"content-type": "application/json"}
+            )
         assert r.status_code == 400 and len(r.content) < 4096, (r.status_code, len(r.content))
-        many = {f"k{i}": 0 for i in range(500)}                            # under the map limit: a 422, capped
+        many = {f"k{i}": 0 for i in range(500)}  # under the map limit: a 422, capped
         r = c.post("/v1/predict", content=msgpack.packb({"obs": many}), headers=MP)
         assert r.status_code == 422 and len(r.content) < 4096 and "more" in wire.unpackb(r.content)["error"]["message"]

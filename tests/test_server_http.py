@@ -1,4 +1,6 @@
-"""The HTTP server (uvicorn in a thread, real sockets): predict, refusals, auth, batching, reload, queue, deadline, metrics."""
+"""The HTTP server (uvicorn in a thread, real sockets): predict, refusals, auth, batching, reload, queue, deadline,
+metrics."""
+
 from __future__ import annotations
 
 import json
@@ -11,11 +13,11 @@ import httpx
 import msgpack
 import numpy as np
 import pytest
+from server_harness import ServerThread, copy_bundle, obs_for
 
 from client import wire
 from server.bundle import OrtPolicy, read_bundle
 from server.config import Settings
-from server_harness import ServerThread, copy_bundle, models_dir, obs_for, source_bundle  # noqa: F401 (fixtures)
 
 MP = {"content-type": "application/msgpack"}
 
@@ -62,7 +64,9 @@ def test_predict_msgpack_and_json_same_seed_same_chunk(srv, bundle):
     obs = obs_for(bundle, 1)
     want = reference(bundle, obs, seed=5)
     with httpx.Client(base_url=srv.url) as c:
-        r = post(c, f"/v1/models/{bundle.name}/predict", {"obs": obs, "seed": 5, "request_id": "abc", "obs_timestamp": 12.5})
+        r = post(
+            c, f"/v1/models/{bundle.name}/predict", {"obs": obs, "seed": 5, "request_id": "abc", "obs_timestamp": 12.5}
+        )
         assert r.status_code == 200 and r.headers["content-type"] == "application/msgpack"
         body = wire.unpackb(r.content)
         a = body["actions"]
@@ -147,27 +151,65 @@ def _bad_cases(b):
         ("top-list", path, mp([1, 2]), MP, 422, "must be a map"),
         ("no-obs", path, mp({"seed": 1}), MP, 422, "field 'obs'"),
         ("obs-not-map", path, mp({"obs": [1]}), MP, 422, "field 'obs'"),
-        ("missing-key", path, mp({"obs": {k: v for k, v in obs.items() if k != key0}}), MP, 422, f"missing key(s) ['{key0}']"),
+        (
+            "missing-key",
+            path,
+            mp({"obs": {k: v for k, v in obs.items() if k != key0}}),
+            MP,
+            422,
+            f"missing key(s) ['{key0}']",
+        ),
         ("extra-key", path, mp(with_obs(bogus=np.zeros(2, np.float32))), MP, 422, "unexpected key(s) ['bogus']"),
-        ("wrong-shape", path, mp(with_obs(**{key0: wrong_shape})), MP, 422,
-         f"obs['{key0}']: expected shape {good_shape}"),
+        (
+            "wrong-shape",
+            path,
+            mp(with_obs(**{key0: wrong_shape})),
+            MP,
+            422,
+            f"obs['{key0}']: expected shape {good_shape}",
+        ),
         ("wrong-type", path, mp(with_obs(**{key0: "hello"})), MP, 422, f"obs['{key0}']: expected an array"),
-        ("unknown-field", path, mp({"obs": obs, "temperature": 1}), MP, 422, "unknown request field(s) ['temperature']"),
+        (
+            "unknown-field",
+            path,
+            mp({"obs": obs, "temperature": 1}),
+            MP,
+            422,
+            "unknown request field(s) ['temperature']",
+        ),
         ("seed-str", path, mp({"obs": obs, "seed": "abc"}), MP, 422, "seed must be an integer"),
         ("seed-float", path, mp({"obs": obs, "seed": 1.5}), MP, 422, "seed must be an integer"),
         ("seed-bool", path, mp({"obs": obs, "seed": True}), MP, 422, "seed must be an integer"),
         ("seed-neg", path, mp({"obs": obs, "seed": -1}), MP, 422, "seed must be an integer in [0, 2**64 - 1]"),
-        ("seed-huge", path, json.dumps({"obs": {k: v.tolist() for k, v in obs.items()}, "seed": 2**70}).encode(), js, 422,
-         "seed must be an integer in"),
+        (
+            "seed-huge",
+            path,
+            json.dumps({"obs": {k: v.tolist() for k, v in obs.items()}, "seed": 2**70}).encode(),
+            js,
+            422,
+            "seed must be an integer in",
+        ),
         ("steps-0", path, mp({"obs": obs, "num_inference_steps": 0}), MP, 422, f"[1, {b.max_steps}]"),
         ("steps-high", path, mp({"obs": obs, "num_inference_steps": b.max_steps + 1}), MP, 422, f"[1, {b.max_steps}]"),
         ("steps-str", path, mp({"obs": obs, "num_inference_steps": "ten"}), MP, 422, "num_inference_steps must be"),
         ("request-id-int", path, mp({"obs": obs, "request_id": 7}), MP, 422, "request_id must be a string"),
         ("timestamp-str", path, mp({"obs": obs, "obs_timestamp": "now"}), MP, 422, "obs_timestamp must be"),
-        ("json-ragged", path, json.dumps({"obs": {**{k: v.tolist() for k, v in obs.items()}, key0: [[1], [1, 2]]}}).encode(),
-         js, 422, f"obs['{key0}']: not a rectangular array"),
-        ("json-strings", path, json.dumps({"obs": {**{k: v.tolist() for k, v in obs.items()}, key0: [["a"]]}}).encode(),
-         js, 422, f"obs['{key0}']: expected numbers"),
+        (
+            "json-ragged",
+            path,
+            json.dumps({"obs": {**{k: v.tolist() for k, v in obs.items()}, key0: [[1], [1, 2]]}}).encode(),
+            js,
+            422,
+            f"obs['{key0}']: not a rectangular array",
+        ),
+        (
+            "json-strings",
+            path,
+            json.dumps({"obs": {**{k: v.tolist() for k, v in obs.items()}, key0: [["a"]]}}).encode(),
+            js,
+            422,
+            f"obs['{key0}']: expected numbers",
+        ),
         ("unknown-model", "/v1/models/nope/predict", mp({"obs": obs}), MP, 404, "unknown model 'nope'"),
         ("timeout-header", path, mp({"obs": obs}), {**MP, "x-dpag-timeout-ms": "soon"}, 400, "X-DPAG-Timeout-Ms"),
     ]
@@ -175,22 +217,48 @@ def _bad_cases(b):
         nan = obs[fk].copy()
         nan.flat[0] = np.nan
         cases += [
-            ("wrong-dtype", path, mp(with_obs(**{fk: obs[fk].astype(np.float64)})), MP, 422,
-             f"obs['{fk}']: expected dtype float32, got float64"),
+            (
+                "wrong-dtype",
+                path,
+                mp(with_obs(**{fk: obs[fk].astype(np.float64)})),
+                MP,
+                422,
+                f"obs['{fk}']: expected dtype float32, got float64",
+            ),
             ("nan", path, mp(with_obs(**{fk: nan})), MP, 422, f"obs['{fk}']: 1 non-finite value(s)"),
-            ("json-inf", path, json.dumps({"obs": {**{k: v.tolist() for k, v in obs.items()},
-                                                   fk: np.full(obs[fk].shape, 1e39).tolist()}}).encode(),
-             js, 422, f"obs['{fk}']"),
+            (
+                "json-inf",
+                path,
+                json.dumps(
+                    {"obs": {**{k: v.tolist() for k, v in obs.items()}, fk: np.full(obs[fk].shape, 1e39).tolist()}}
+                ).encode(),
+                js,
+                422,
+                f"obs['{fk}']",
+            ),
         ]
     ukeys = [k for k, s in b.obs_spec.items() if s["dtype"] == "uint8"]
     if ukeys:
         uk = ukeys[0]
         cases += [
-            ("json-u8-range", path, json.dumps({"obs": {**{k: v.tolist() for k, v in obs.items()},
-                                                        uk: np.full(obs[uk].shape, 300).tolist()}}).encode(),
-             js, 422, f"obs['{uk}']: expected integers in [0, 255]"),
-            ("u8-as-float", path, mp(with_obs(**{uk: obs[uk].astype(np.float32)})), MP, 422,
-             f"obs['{uk}']: expected dtype uint8, got float32"),
+            (
+                "json-u8-range",
+                path,
+                json.dumps(
+                    {"obs": {**{k: v.tolist() for k, v in obs.items()}, uk: np.full(obs[uk].shape, 300).tolist()}}
+                ).encode(),
+                js,
+                422,
+                f"obs['{uk}']: expected integers in [0, 255]",
+            ),
+            (
+                "u8-as-float",
+                path,
+                mp(with_obs(**{uk: obs[uk].astype(np.float32)})),
+                MP,
+                422,
+                f"obs['{uk}']: expected dtype uint8, got float32",
+            ),
         ]
     return cases
 
@@ -228,12 +296,20 @@ def test_auth_on(models_dir, bundle):
     obs = obs_for(bundle)
     s = settings(models_dir, api_key="k-predict", admin_key="k-admin")
     with ServerThread(s) as srv, httpx.Client(base_url=srv.url) as c:
-        for headers, status in [({}, 401), ({"authorization": "Bearer nope"}, 401), ({"authorization": "Basic k-predict"}, 401),
-                                ({"authorization": "Bearer k-admin"}, 401), ({"authorization": "Bearer k-predict"}, 200)]:
+        for headers, status in [
+            ({}, 401),
+            ({"authorization": "Bearer nope"}, 401),
+            ({"authorization": "Basic k-predict"}, 401),
+            ({"authorization": "Bearer k-admin"}, 401),
+            ({"authorization": "Bearer k-predict"}, 200),
+        ]:
             r = post(c, "/v1/predict", {"obs": obs}, headers={**MP, **headers})
             assert r.status_code == status, headers
             if status == 401:
-                assert r.headers["www-authenticate"] == "Bearer" and wire.unpackb(r.content)["error"]["code"] == "unauthorized"
+                assert (
+                    r.headers["www-authenticate"] == "Bearer"
+                    and wire.unpackb(r.content)["error"]["code"] == "unauthorized"
+                )
         assert c.post("/v1/admin/reload").status_code == 401
         assert c.post("/v1/admin/reload", headers={"authorization": "Bearer k-predict"}).status_code == 401
         r = c.post("/v1/admin/reload", headers={"authorization": "Bearer k-admin"})
@@ -327,8 +403,13 @@ def test_queue_full_answers_503_with_retry_after(models_dir, bundle):
     with ServerThread(s) as srv, ThreadPoolExecutor(2) as ex:
         futs = []
         for i in range(2):
-            futs.append(ex.submit(lambda i=i: httpx.post(srv.url + "/v1/predict", content=wire.packb({"obs": obs, "seed": i}),
-                                                         headers=MP, timeout=30)))
+            futs.append(
+                ex.submit(
+                    lambda i=i: httpx.post(
+                        srv.url + "/v1/predict", content=wire.packb({"obs": obs, "seed": i}), headers=MP, timeout=30
+                    )
+                )
+            )
             _wait_queued(srv, bundle.name, i + 1)
         r = httpx.post(srv.url + "/v1/predict", content=wire.packb({"obs": obs}), headers=MP)
         assert r.status_code == 503 and int(r.headers["retry-after"]) >= 1
@@ -342,11 +423,20 @@ def test_deadline_passed_in_queue_answers_504_not_computed(models_dir, bundle):
     s = settings(models_dir, max_queue_delay_ms=400.0, max_batch_size=16)
     obs = obs_for(bundle)
     with ServerThread(s) as srv, ThreadPoolExecutor(2) as ex:
-        late = ex.submit(lambda: httpx.post(srv.url + "/v1/predict", content=wire.packb({"obs": obs, "seed": 1}),
-                                            headers={**MP, "x-dpag-timeout-ms": "50"}, timeout=30))
+        late = ex.submit(
+            lambda: httpx.post(
+                srv.url + "/v1/predict",
+                content=wire.packb({"obs": obs, "seed": 1}),
+                headers={**MP, "x-dpag-timeout-ms": "50"},
+                timeout=30,
+            )
+        )
         _wait_queued(srv, bundle.name, 1)
-        ok = ex.submit(lambda: httpx.post(srv.url + "/v1/predict", content=wire.packb({"obs": obs, "seed": 2}),
-                                          headers=MP, timeout=30))
+        ok = ex.submit(
+            lambda: httpx.post(
+                srv.url + "/v1/predict", content=wire.packb({"obs": obs, "seed": 2}), headers=MP, timeout=30
+            )
+        )
         r = late.result()
         assert r.status_code == 504
         assert wire.unpackb(r.content)["error"]["code"] == "deadline_exceeded"

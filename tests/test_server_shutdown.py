@@ -1,4 +1,5 @@
 """A real `uvicorn server.app:app` subprocess with Zenoh on stops cleanly within 5 s of SIGTERM, under load."""
+
 from __future__ import annotations
 
 import os
@@ -10,10 +11,10 @@ import time
 
 import httpx
 import zenoh
+from server_harness import REPO, free_port, obs_for, zenoh_config
 
 from client import wire
 from server.bundle import read_bundle
-from server_harness import REPO, free_port, models_dir, obs_for, source_bundle, zenoh_config  # noqa: F401
 
 
 def test_sigterm_under_load_with_zenoh_exits_cleanly_within_5s(models_dir, tmp_path):
@@ -21,10 +22,23 @@ def test_sigterm_under_load_with_zenoh_exits_cleanly_within_5s(models_dir, tmp_p
     port, zport = free_port(), free_port()
     cfg = zenoh_config(tmp_path / "server.json5", listen=[f"tcp/127.0.0.1:{zport}"])
     ccfg = zenoh_config(tmp_path / "client.json5", connect=[f"tcp/127.0.0.1:{zport}"])
-    env = {**os.environ, "DPAG_MODELS_DIR": str(models_dir), "DPAG_ZENOH": "1", "DPAG_ZENOH_CONFIG": str(cfg),
-           "DPAG_ZENOH_PREFIX": "dpagstop", "DPAG_ORT_INTRA_THREADS": "1", "DPAG_LOG_LEVEL": "info"}
-    proc = subprocess.Popen([sys.executable, "-m", "uvicorn", "server.app:app", "--host", "127.0.0.1", "--port", str(port)],
-                            cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    env = {
+        **os.environ,
+        "DPAG_MODELS_DIR": str(models_dir),
+        "DPAG_ZENOH": "1",
+        "DPAG_ZENOH_CONFIG": str(cfg),
+        "DPAG_ZENOH_PREFIX": "dpagstop",
+        "DPAG_ORT_INTRA_THREADS": "1",
+        "DPAG_LOG_LEVEL": "info",
+    }
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "uvicorn", "server.app:app", "--host", "127.0.0.1", "--port", str(port)],
+        cwd=REPO,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     url = f"http://127.0.0.1:{port}"
     statuses: list = []
     stop = threading.Event()
@@ -47,8 +61,11 @@ def test_sigterm_under_load_with_zenoh_exits_cleanly_within_5s(models_dir, tmp_p
                     if stop.is_set():
                         return
                     try:
-                        statuses.append(c.post("/v1/predict", content=body,
-                                               headers={"content-type": "application/msgpack"}).status_code)
+                        statuses.append(
+                            c.post(
+                                "/v1/predict", content=body, headers={"content-type": "application/msgpack"}
+                            ).status_code
+                        )
                     except httpx.HTTPError:
                         return  # the server closed its socket: expected once it is stopping
 
@@ -63,7 +80,9 @@ def test_sigterm_under_load_with_zenoh_exits_cleanly_within_5s(models_dir, tmp_p
                         statuses.append(wire.unpackb(r.err.payload.to_bytes())["error"]["detail"]["status"])
 
         with zenoh.open(zenoh.Config.from_file(str(ccfg))) as z:
-            threads = [threading.Thread(target=http_load) for _ in range(2)] + [threading.Thread(target=zenoh_load, args=(z,))]
+            threads = [threading.Thread(target=http_load) for _ in range(2)] + [
+                threading.Thread(target=zenoh_load, args=(z,))
+            ]
             for t in threads:
                 t.start()
             while len(statuses) < 4:

@@ -1,22 +1,22 @@
 """The openpi-compatible WebSocket: a client written to openpi-client's protocol (connect, read the metadata,
 send packb(obs), read the reply) works unchanged; bad input gets the error map, auth takes openpi's scheme."""
+
 from __future__ import annotations
 
-import functools
 import json
 
 import httpx
 import msgpack
 import numpy as np
 import pytest
+from server_harness import ServerThread, obs_for
+from test_server_http import metric
 from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect
 
 from client import wire
 from server.bundle import read_bundle
 from server.config import Settings
-from server_harness import ServerThread, models_dir, obs_for, source_bundle  # noqa: F401
-from test_server_http import metric
 
 # openpi-client opens the sync connection without a context manager, as this replica does
 pytestmark = pytest.mark.filterwarnings("ignore:connect\\(\\) must be used as a context manager")
@@ -72,8 +72,13 @@ def test_openpi_style_client_gets_metadata_and_the_http_chunk(models_dir, bundle
     obs = obs_for(bundle, 3)
     with ServerThread(settings(models_dir)) as srv:
         ws_url = srv.url.replace("http://", "ws://")
-        http = wire.unpackb(httpx.post(srv.url + "/v1/predict", content=wire.packb({"obs": obs, "seed": 5}),
-                                       headers={"content-type": "application/msgpack"}).content)
+        http = wire.unpackb(
+            httpx.post(
+                srv.url + "/v1/predict",
+                content=wire.packb({"obs": obs, "seed": 5}),
+                headers={"content-type": "application/msgpack"},
+            ).content
+        )
         for uri in (ws_url, f"{ws_url}/v1/models/{bundle.name}/ws"):
             c = OpenpiStyleClient(uri)
             try:
@@ -94,9 +99,11 @@ def test_bad_messages_get_the_error_map_and_the_connection_stays_usable(models_d
     with ServerThread(settings(models_dir)) as srv:
         c = OpenpiStyleClient(srv.url.replace("http://", "ws://"))
         try:
-            for bad, code in (({"x": np.zeros(2)}, "invalid_request"),
-                              ({"obs": obs_for(bundle), "seed": -1}, "invalid_request"),
-                              ({k: np.full_like(v, np.nan) for k, v in obs_for(bundle).items()}, "invalid_request")):
+            for bad, code in (
+                ({"x": np.zeros(2)}, "invalid_request"),
+                ({"obs": obs_for(bundle), "seed": -1}, "invalid_request"),
+                ({k: np.full_like(v, np.nan) for k, v in obs_for(bundle).items()}, "invalid_request"),
+            ):
                 with pytest.raises(RuntimeError) as e:
                     c.infer(bad)
                 body = json.loads(str(e.value).split("\n", 1)[1])

@@ -1,7 +1,9 @@
-"""The Zenoh transport in the server process: queryable predict, streaming obs -> actions, liveliness, TLS + user/password.
+"""The Zenoh transport in the server process: queryable predict, streaming obs -> actions, liveliness,
+TLS + user/password.
 
 Peer mode, multicast scouting off, explicit tcp/127.0.0.1:<free port> (tls/... for the TLS test) endpoints.
 """
+
 from __future__ import annotations
 
 import shutil
@@ -13,18 +15,27 @@ import httpx
 import numpy as np
 import pytest
 import zenoh
+from server_harness import ServerThread, free_port, obs_for, zenoh_config
 
 from client import wire
 from server.bundle import OrtPolicy, read_bundle, write_bundle
 from server.config import Settings
-from server_harness import ServerThread, free_port, models_dir, obs_for, source_bundle, zenoh_config  # noqa: F401
 
 MP = {"content-type": "application/msgpack"}
 
 
 def zsettings(models_dir, cfg, **kw) -> Settings:
-    return Settings(models_dir=models_dir, max_queue_delay_ms=0.0, ort_intra_threads=1, log_level="warning",
-                    zenoh=True, zenoh_config=cfg, zenoh_prefix="dpagtest", server_id="replica-a", **kw)
+    return Settings(
+        models_dir=models_dir,
+        max_queue_delay_ms=0.0,
+        ort_intra_threads=1,
+        log_level="warning",
+        zenoh=True,
+        zenoh_config=cfg,
+        zenoh_prefix="dpagtest",
+        server_id="replica-a",
+        **kw,
+    )
 
 
 @pytest.fixture()
@@ -55,13 +66,19 @@ def test_zenoh_predict_stream_liveliness_and_errors(models_dir, bundle, tmp_path
     ccfg = zenoh_config(tmp_path / "client.json5", connect=[f"tcp/127.0.0.1:{port}"])
     obs = obs_for(bundle, 4)
     pol = OrtPolicy(bundle, intra_op_threads=1)
-    want = pol.predict({k: v[None] for k, v in obs.items()}, pol.noise([21], bundle.default_steps), bundle.default_steps)[0]
+    want = pol.predict(
+        {k: v[None] for k, v in obs.items()}, pol.noise([21], bundle.default_steps), bundle.default_steps
+    )[0]
     key = f"dpagtest/models/{bundle.name}/predict"
     with ServerThread(zsettings(models_dir, cfg)) as srv, zenoh.open(zenoh.Config.from_file(str(ccfg))) as z:
         assert httpx.get(srv.url + "/readyz").json()["zenoh"] == {"up": True, "error": None}
         # liveliness token of this replica
-        wait_for(lambda: [str(r.ok.key_expr) for r in z.liveliness().get("dpagtest/servers/*", timeout=2) if r.ok]
-                 == ["dpagtest/servers/replica-a"])
+        wait_for(
+            lambda: (
+                [str(r.ok.key_expr) for r in z.liveliness().get("dpagtest/servers/*", timeout=2) if r.ok]
+                == ["dpagtest/servers/replica-a"]
+            )
+        )
         kind, body = query(z, key, wire.packb({"obs": obs, "seed": 21, "request_id": "zq1", "obs_timestamp": 1.25}))
         assert kind == "ok" and body["request_id"] == "zq1" and body["obs_timestamp"] == 1.25
         assert body["actions"].shape == (bundle.horizon, bundle.action_dim) and body["actions"].dtype == np.float32
@@ -73,7 +90,11 @@ def test_zenoh_predict_stream_liveliness_and_errors(models_dir, bundle, tmp_path
         kind, body = query(z, key, b"\xc1garbage")
         assert kind == "err" and body["error"]["code"] == "bad_request" and body["error"]["detail"]["status"] == 400
         kind, body = query(z, key, wire.packb({"obs": {}, "request_id": "bad1"}))
-        assert kind == "err" and body["error"]["detail"] == {**body["error"]["detail"], "status": 422, "request_id": "bad1"}
+        assert kind == "err" and body["error"]["detail"] == {
+            **body["error"]["detail"],
+            "status": 422,
+            "request_id": "bad1",
+        }
         assert "missing key(s)" in body["error"]["message"]
         kind, body = query(z, key, wire.packb({"obs": obs, "num_inference_steps": 0}))
         assert kind == "err" and "num_inference_steps" in body["error"]["message"]
@@ -90,6 +111,7 @@ def test_zenoh_predict_stream_liveliness_and_errors(models_dir, bundle, tmp_path
         sub = z.declare_subscriber("dpagtest/robots/r7/actions", on_actions)
         pub = z.declare_publisher("dpagtest/robots/r7/obs")
         wait_for(lambda: pub.matching_status.matching)
+
         def send(msg: dict) -> dict:
             with cv:
                 n = len(got)
@@ -136,14 +158,58 @@ def _make_certs(d):
     def run(*args):
         subprocess.run(["openssl", *args], cwd=d, check=True, capture_output=True)
 
-    run("req", "-x509", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes", "-keyout", "ca.key",
-        "-out", "ca.pem", "-days", "2", "-subj", "/CN=dpag-test-ca")
-    run("req", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes", "-keyout", "server.key",
-        "-out", "server.csr", "-subj", "/CN=localhost")
-    (d / "ext.cnf").write_text("subjectAltName=DNS:localhost,IP:127.0.0.1\nbasicConstraints=CA:FALSE\n"
-                               "keyUsage=digitalSignature\nextendedKeyUsage=serverAuth\n")
-    run("x509", "-req", "-in", "server.csr", "-CA", "ca.pem", "-CAkey", "ca.key", "-CAcreateserial", "-out",
-        "server.pem", "-days", "2", "-extfile", "ext.cnf")
+    run(
+        "req",
+        "-x509",
+        "-newkey",
+        "ec",
+        "-pkeyopt",
+        "ec_paramgen_curve:prime256v1",
+        "-nodes",
+        "-keyout",
+        "ca.key",
+        "-out",
+        "ca.pem",
+        "-days",
+        "2",
+        "-subj",
+        "/CN=dpag-test-ca",
+    )
+    run(
+        "req",
+        "-newkey",
+        "ec",
+        "-pkeyopt",
+        "ec_paramgen_curve:prime256v1",
+        "-nodes",
+        "-keyout",
+        "server.key",
+        "-out",
+        "server.csr",
+        "-subj",
+        "/CN=localhost",
+    )
+    (d / "ext.cnf").write_text(
+        "subjectAltName=DNS:localhost,IP:127.0.0.1\nbasicConstraints=CA:FALSE\n"
+        "keyUsage=digitalSignature\nextendedKeyUsage=serverAuth\n"
+    )
+    run(
+        "x509",
+        "-req",
+        "-in",
+        "server.csr",
+        "-CA",
+        "ca.pem",
+        "-CAkey",
+        "ca.key",
+        "-CAcreateserial",
+        "-out",
+        "server.pem",
+        "-days",
+        "2",
+        "-extfile",
+        "ext.cnf",
+    )
 
 
 @pytest.mark.skipif(shutil.which("openssl") is None, reason="needs the openssl CLI to make a throwaway CA")
@@ -152,16 +218,35 @@ def test_zenoh_tls_and_user_password(models_dir, bundle, tmp_path):
     (tmp_path / "users.txt").write_text("robot:s3cret\n")
     port = free_port()
     ep = f"tls/127.0.0.1:{port}"
-    server_cfg = zenoh_config(tmp_path / "server.json5", listen=[ep], extra={"transport": {
-        "link": {"tls": {"listen_private_key": str(tmp_path / "server.key"),
-                         "listen_certificate": str(tmp_path / "server.pem")}},
-        "auth": {"usrpwd": {"user": "dpag-server", "password": "server-pw",
-                            "dictionary_file": str(tmp_path / "users.txt")}}}})
+    server_cfg = zenoh_config(
+        tmp_path / "server.json5",
+        listen=[ep],
+        extra={
+            "transport": {
+                "link": {
+                    "tls": {
+                        "listen_private_key": str(tmp_path / "server.key"),
+                        "listen_certificate": str(tmp_path / "server.pem"),
+                    }
+                },
+                "auth": {
+                    "usrpwd": {
+                        "user": "dpag-server",
+                        "password": "server-pw",
+                        "dictionary_file": str(tmp_path / "users.txt"),
+                    }
+                },
+            }
+        },
+    )
 
     def client_cfg(name, password, ca=True):
         link = {"tls": {"root_ca_certificate": str(tmp_path / "ca.pem")}} if ca else {}
-        return zenoh_config(tmp_path / f"{name}.json5", connect=[ep], extra={"transport": {
-            "link": link, "auth": {"usrpwd": {"user": "robot", "password": password}}}})
+        return zenoh_config(
+            tmp_path / f"{name}.json5",
+            connect=[ep],
+            extra={"transport": {"link": link, "auth": {"usrpwd": {"user": "robot", "password": password}}}},
+        )
 
     payload = wire.packb({"obs": obs_for(bundle), "seed": 3})
     key = f"dpagtest/models/{bundle.name}/predict"

@@ -1,4 +1,5 @@
 """Demonstrations on disk (DESIGN.md section 1), rendering, and the CLI entry points."""
+
 from __future__ import annotations
 
 import importlib.util
@@ -58,8 +59,10 @@ def test_zarr_steps_replay_the_recorded_episode(peg_zarr):
     assert term  # the kept episode succeeded on its last step
 
 
-@pytest.mark.skipif(importlib.util.find_spec("torch") is None or not (REPO / "training" / "data.py").exists(),
-                    reason="training.data (and torch) not available")
+@pytest.mark.skipif(
+    importlib.util.find_spec("torch") is None or not (REPO / "training" / "data.py").exists(),
+    reason="training.data (and torch) not available",
+)
 def test_training_reader_loads_the_demos(peg_zarr):
     from training.data import SequenceDataset, infer_obs_spec, read_replay_buffer
 
@@ -106,8 +109,25 @@ def test_paint_shows_up_in_the_rendered_canvas():
 
 def test_collect_cli_prints_the_expert_table(tmp_path):
     out = tmp_path / "cp.zarr"
-    r = subprocess.run([sys.executable, "-m", "sim_robot.collect", "--task", "peg_in_hole", "--episodes", "2",
-                        "--out", str(out), "--seed", "3"], cwd=REPO, capture_output=True, text=True, timeout=300)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "sim_robot.collect",
+            "--task",
+            "peg_in_hole",
+            "--episodes",
+            "2",
+            "--out",
+            str(out),
+            "--seed",
+            "3",
+        ],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert r.returncode == 0, r.stderr
     assert "success_rate" in r.stdout and "avg_jerk" in r.stdout and "expert" in r.stdout
     assert len(zarr.open(str(out), mode="r")["meta/episode_ends"]) == 2
@@ -115,9 +135,27 @@ def test_collect_cli_prints_the_expert_table(tmp_path):
 
 def test_render_cli_writes_a_video(tmp_path):
     out = tmp_path / "ep.mp4"
-    r = subprocess.run([sys.executable, "-m", "sim_robot.render", "--task", "peg_in_hole", "--policy", "expert",
-                        "--out", str(out), "--width", "160", "--height", "120"],
-                       cwd=REPO, capture_output=True, text=True, timeout=300)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "sim_robot.render",
+            "--task",
+            "peg_in_hole",
+            "--policy",
+            "expert",
+            "--out",
+            str(out),
+            "--width",
+            "160",
+            "--height",
+            "120",
+        ],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert r.returncode == 0, r.stderr
     cap = cv2.VideoCapture(str(out))
     frames = []

@@ -1,4 +1,5 @@
 """The simulated UR5: MJCF kinematics vs Universal Robots' DH table, and the differential-IK controller."""
+
 from __future__ import annotations
 
 import mujoco

@@ -1,4 +1,5 @@
 """The metrics module every policy (expert, DP, DP-AG) is scored with."""
+
 from __future__ import annotations
 
 import math
@@ -19,15 +20,15 @@ def test_jerk_of_a_cubic_matches_hand_computation():
     # x(t) = (2 t^3, -t^3, 0.5 t^3 + t): the third difference of a cubic is exact, j = (12, -6, 3) m/s^3
     dt = 0.01
     t = np.arange(0, 1.5, dt)[:, None]
-    x = np.hstack([2 * t ** 3, -(t ** 3), 0.5 * t ** 3 + t])
-    assert average_jerk(x, dt) == pytest.approx(math.sqrt(12 ** 2 + 6 ** 2 + 3 ** 2), rel=1e-6)
+    x = np.hstack([2 * t**3, -(t**3), 0.5 * t**3 + t])
+    assert average_jerk(x, dt) == pytest.approx(math.sqrt(12**2 + 6**2 + 3**2), rel=1e-6)
 
 
 def test_jerk_is_the_papers_finite_difference_formula():
     rng = np.random.default_rng(0)
     x = rng.normal(size=(50, 3))
     dt = 0.01
-    j = [(x[i + 3] - 3 * x[i + 2] + 3 * x[i + 1] - x[i]) / dt ** 3 for i in range(len(x) - 3)]
+    j = [(x[i + 3] - 3 * x[i + 2] + 3 * x[i + 1] - x[i]) / dt**3 for i in range(len(x) - 3)]
     assert average_jerk(x, dt) == pytest.approx(np.mean([np.linalg.norm(v) for v in j]))
 
 

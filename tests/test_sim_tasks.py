@@ -1,4 +1,5 @@
 """The four UR5 tasks: API, determinism, the robot loop, and the scripted experts' success rate."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -130,6 +131,7 @@ def test_episode_tick_api_matches_run_episode():
         ep.tick(np.zeros(3))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("task", TASKS)
 def test_expert_succeeds_in_at_least_90_percent_of_20_seeded_episodes(task):
     env = sim_robot.make(task)

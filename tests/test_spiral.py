@@ -100,8 +100,21 @@ def test_vjp_latent_update_and_kl_trainable():
 def test_tiny_end_to_end_run(tmp_path, capsys):
     threads = torch.get_num_threads()
     try:
-        results = spiral.main(["--n-spirals", "20", "--n-points", "12", "--seeds", "2", "--epochs", "2",
-                               "--out", str(tmp_path), "--no-progress"])
+        results = spiral.main(
+            [
+                "--n-spirals",
+                "20",
+                "--n-points",
+                "12",
+                "--seeds",
+                "2",
+                "--epochs",
+                "2",
+                "--out",
+                str(tmp_path),
+                "--no-progress",
+            ]
+        )
     finally:
         torch.set_num_threads(threads)  # main() sets 1 thread; leave the rest of the suite as it was
     out = capsys.readouterr().out

@@ -1,4 +1,5 @@
 """Training core: the DP-AG maths against closed forms and autograd, the samplers, checkpoints, resume and DDP."""
+
 from __future__ import annotations
 
 import json
@@ -12,15 +13,17 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
-
 from conftest import REPO, TINY_TRAIN_ARGS, run_module
+
 from training import data as data_lib
 from training import diffusion, losses
 from training.config import PolicyConfig
 from training.model import DiffusionPolicy, limits_stats
 
-LOWDIM_SPEC = {"agent_pos": {"shape": [2], "dtype": "float32", "image": False},
-               "goal": {"shape": [2], "dtype": "float32", "image": False}}
+LOWDIM_SPEC = {
+    "agent_pos": {"shape": [2], "dtype": "float32", "image": False},
+    "goal": {"shape": [2], "dtype": "float32", "image": False},
+}
 
 
 def tiny_cfg(**kw) -> PolicyConfig:
@@ -29,8 +32,10 @@ def tiny_cfg(**kw) -> PolicyConfig:
 
 def random_batch(b: int = 6, seed: int = 0) -> dict:
     g = torch.Generator().manual_seed(seed)
-    return {"obs": {k: torch.randn(b, 2, 2, generator=g) for k in LOWDIM_SPEC},
-            "action": torch.randn(b, 16, 2, generator=g)}
+    return {
+        "obs": {k: torch.randn(b, 2, 2, generator=g) for k in LOWDIM_SPEC},
+        "action": torch.randn(b, 16, 2, generator=g),
+    }
 
 
 # ---------------------------------------------------------------------------------------------- maths
@@ -52,7 +57,10 @@ def test_vjp_through_the_unet_matches_jacobian():
     policy = DiffusionPolicy(tiny_cfg())
     h = torch.randn(1, 2, policy.obs_encoder.feature_dim, requires_grad=True)
     x, t = torch.randn(1, 16, 2), torch.tensor([7])
-    eps_of = lambda hh: policy.unet(x, t, hh.reshape(1, -1)).reshape(-1)
+
+    def eps_of(hh):
+        return policy.unet(x, t, hh.reshape(1, -1)).reshape(-1)
+
     got = losses.vjp(policy.unet(x, t, h.flatten(1)), h, create_graph=False).reshape(-1)
     jac = torch.autograd.functional.jacobian(eps_of, h.detach())  # (32, 1, 2, F)
     want = jac.reshape(32, -1).T @ eps_of(h.detach())
@@ -78,7 +86,10 @@ def test_kl_both_priors_hand_computed_and_monte_carlo():
     logvar = torch.tensor([[0.0, math.log(4.0)], [math.log(0.25), -1.0]])
     h = torch.tensor([[0.0, 1.0], [1.5, 0.5]])
     var = logvar.exp()
-    per = lambda m, v, lv: 0.5 * (v + m ** 2 - 1 - lv)
+
+    def per(m, v, lv):
+        return 0.5 * (v + m**2 - 1 - lv)
+
     want_paper = float((per(mu - h, var, logvar)).sum(1).mean())
     want_ref = float(per(mu, var, logvar).mean())
     assert float(losses.kl_to_prior(mu, logvar, h, "sum")) == pytest.approx(want_paper, abs=1e-6)
@@ -95,7 +106,10 @@ def test_kl_both_priors_hand_computed_and_monte_carlo():
 def test_noise_schedule_closed_form():
     k = 100
     ac = diffusion.alphas_cumprod(k)
-    f = lambda t: math.cos((t + 0.008) / 1.008 * math.pi / 2) ** 2
+
+    def f(t):
+        return math.cos((t + 0.008) / 1.008 * math.pi / 2) ** 2
+
     betas = diffusion.squaredcos_cap_v2(k)
     assert betas.max() <= 0.999 and betas[-1] == pytest.approx(0.999)
     # uncapped steps: alphas_cumprod telescopes to alpha_bar((t+1)/K) / alpha_bar(0)
@@ -131,8 +145,14 @@ def test_torch_sampler_matches_numpy_sampler():
 
     for steps in (100, 10):
         noise = np.stack([np_sampler.draw_noise(s, 16, 2, steps, 100) for s in range(3)])
-        got = np_sampler.sample(lambda x, t: (torch.from_numpy(x) @ w + 0.01 * torch.from_numpy(t).float().view(-1, 1, 1)).numpy(),
-                                noise, steps, ac, True, 1.0)
+        got = np_sampler.sample(
+            lambda x, t: (torch.from_numpy(x) @ w + 0.01 * torch.from_numpy(t).float().view(-1, 1, 1)).numpy(),
+            noise,
+            steps,
+            ac,
+            True,
+            1.0,
+        )
         want = diffusion.sample(eps_t, torch.from_numpy(noise), steps, ac).numpy()
         np.testing.assert_allclose(got, want, atol=1e-5)
 
@@ -153,8 +173,9 @@ def test_dpag_with_gamma_zero_and_extra_losses_off_is_dp_exactly():
     torch.manual_seed(3)
     dp = DiffusionPolicy(tiny_cfg(algo="dp"))
     torch.manual_seed(3)
-    ag = DiffusionPolicy(tiny_cfg(algo="dpag", gamma=0.0, lambda_cont=0.0, lambda_kl=0.0, lambda_lh=0.0,
-                                  dp_reduction="mean"))
+    ag = DiffusionPolicy(
+        tiny_cfg(algo="dpag", gamma=0.0, lambda_cont=0.0, lambda_kl=0.0, lambda_lh=0.0, dp_reduction="mean")
+    )
     batch = random_batch()
     torch.manual_seed(11)
     loss_dp, _ = dp(batch)
@@ -173,7 +194,9 @@ def test_dpag_loss_composition_and_presets():
     paper = DiffusionPolicy(tiny_cfg(lambda_cont=1.0, lambda_kl=1.0, lambda_lh=0.5))
     torch.manual_seed(5)
     loss, t = paper(batch)
-    assert loss.item() == pytest.approx((t["loss_dp"] + t["loss_cont"] + t["loss_kl"] + 0.5 * t["loss_lh"]).item(), rel=1e-6)
+    assert loss.item() == pytest.approx(
+        (t["loss_dp"] + t["loss_cont"] + t["loss_kl"] + 0.5 * t["loss_lh"]).item(), rel=1e-6
+    )
     assert paper.mu_head is not None and paper.logvar_head is not None
     ref = DiffusionPolicy(tiny_cfg(preset="reference"))
     assert ref.mu_head is None  # mu = h in the released code
@@ -189,12 +212,19 @@ def test_dpag_loss_composition_and_presets():
 
 
 def test_image_policy_trains_and_samples():
-    spec = {"agent_pos": {"shape": [2], "dtype": "float32", "image": False},
-            "camera": {"shape": [32, 32, 3], "dtype": "uint8", "image": True}}
+    spec = {
+        "agent_pos": {"shape": [2], "dtype": "float32", "image": False},
+        "camera": {"shape": [32, 32, 3], "dtype": "uint8", "image": True},
+    }
     cfg = PolicyConfig(obs_spec=spec, action_dim=2, down_dims=(16, 32, 64), crop_shape=(28, 28))
     policy = DiffusionPolicy(cfg)
-    batch = {"obs": {"agent_pos": torch.randn(3, 2, 2), "camera": torch.randint(0, 256, (3, 2, 32, 32, 3), dtype=torch.uint8)},
-             "action": torch.randn(3, 16, 2)}
+    batch = {
+        "obs": {
+            "agent_pos": torch.randn(3, 2, 2),
+            "camera": torch.randint(0, 256, (3, 2, 32, 32, 3), dtype=torch.uint8),
+        },
+        "action": torch.randn(3, 16, 2),
+    }
     loss, _ = policy(batch)
     loss.backward()
     assert all(p.grad is not None for p in policy.obs_encoder.cnns["camera"].parameters())
@@ -251,9 +281,21 @@ def test_training_run_writes_metrics_plot_and_weights_only_checkpoint(tiny_run):
     policy.load_state_dict(state["ema"]["model"])  # round trip: config.json + state dict rebuild the model
 
 
+@pytest.mark.slow
 def test_resume_reproduces_an_uninterrupted_run(tmp_path, reaching_zarr):
-    common = ("--data", str(reaching_zarr), "--algo", "dpag", "--epochs", "4", "--checkpoint-every", "2",
-              "--val-every", "2", *TINY_TRAIN_ARGS[:-4])
+    common = (
+        "--data",
+        str(reaching_zarr),
+        "--algo",
+        "dpag",
+        "--epochs",
+        "4",
+        "--checkpoint-every",
+        "2",
+        "--val-every",
+        "2",
+        *TINY_TRAIN_ARGS[:-4],
+    )
     full, part = tmp_path / "full", tmp_path / "part"
     run_module("training.train", "--out", str(full), *common)
     part.mkdir()
@@ -270,12 +312,29 @@ def test_resume_reproduces_an_uninterrupted_run(tmp_path, reaching_zarr):
         torch.testing.assert_close(a["ema"]["model"][k], b["ema"]["model"][k], atol=0, rtol=0, msg=k)
 
 
+@pytest.mark.slow
 def test_ddp_two_processes_finish_with_identical_weights(tmp_path, reaching_zarr):
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29517",
-           "-m", "training.train", "--data", str(reaching_zarr), "--out", str(tmp_path / "ddp"),
-           "--epochs", "2", *TINY_TRAIN_ARGS]
-    proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=300,
-                          env={**os.environ, "OMP_NUM_THREADS": "1"})
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--nproc_per_node",
+        "2",
+        "--master_port",
+        "29517",
+        "-m",
+        "training.train",
+        "--data",
+        str(reaching_zarr),
+        "--out",
+        str(tmp_path / "ddp"),
+        "--epochs",
+        "2",
+        *TINY_TRAIN_ARGS,
+    ]
+    proc = subprocess.run(
+        cmd, cwd=REPO, capture_output=True, text=True, timeout=300, env={**os.environ, "OMP_NUM_THREADS": "1"}
+    )
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-3000:]
     digests = dict(line.split(" weights sha256 ") for line in proc.stdout.splitlines() if " weights sha256 " in line)
     assert set(digests) == {"rank 0", "rank 1"}, proc.stdout
@@ -285,18 +344,51 @@ def test_ddp_two_processes_finish_with_identical_weights(tmp_path, reaching_zarr
 
 # DP-AG's learning on a tiny set is tested in test_dpag_fidelity.py (loss falls, the observation still matters),
 # at a fifth of the cost of this 1,000-step run with the double backward.
+@pytest.mark.slow
 @pytest.mark.parametrize("algo_args", [("--algo", "dp")], ids=["dp"])
 def test_policy_overfits_a_tiny_dataset(tmp_path, algo_args):
     from conftest import write_reaching_zarr
-    from training.train import main as train_main, validation_mse
+
+    from training.train import main as train_main
+    from training.train import validation_mse
 
     data = write_reaching_zarr(tmp_path / "eight.zarr", n_episodes=8)
     out = tmp_path / "run"
     # ~1,000 steps: the high-noise steps must be learnt precisely before sampled chunks land near the data
-    train_main(["--data", str(data), "--out", str(out), *algo_args, "--epochs", "120", "--val-ratio", "0",
-                "--val-every", "120", "--val-batches", "1", "--batch-size", "32", "--lr", "3e-3",
-                "--betas", "0.9", "0.999", "--warmup-steps", "10", "--down-dims", "16", "32", "64",
-                "--lowdim-hidden", "64", "--checkpoint-every", "120"])
+    train_main(
+        [
+            "--data",
+            str(data),
+            "--out",
+            str(out),
+            *algo_args,
+            "--epochs",
+            "120",
+            "--val-ratio",
+            "0",
+            "--val-every",
+            "120",
+            "--val-batches",
+            "1",
+            "--batch-size",
+            "32",
+            "--lr",
+            "3e-3",
+            "--betas",
+            "0.9",
+            "0.999",
+            "--warmup-steps",
+            "10",
+            "--down-dims",
+            "16",
+            "32",
+            "64",
+            "--lowdim-hidden",
+            "64",
+            "--checkpoint-every",
+            "120",
+        ]
+    )
     final = float((out / "metrics.csv").read_text().splitlines()[-1].split(",")[8])
     # the same model at initialisation (train.py seeds before building it), scored the same way
     saved = json.loads((out / "config.json").read_text())

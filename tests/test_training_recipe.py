@@ -1,5 +1,6 @@
 """The recipe knobs: identity low-dim conditioning, the widened normaliser, the sampler's eps scale (in torch and
 baked into the exported graph), recipe files as CLI defaults, and the device choice."""
+
 from __future__ import annotations
 
 import json
@@ -14,8 +15,10 @@ from training.config import PolicyConfig
 from training.export import export, load_policy
 from training.model import DiffusionPolicy, limits_stats
 
-SPEC = {"agent_pos": {"shape": [2], "dtype": "float32", "image": False},
-        "goal": {"shape": [2], "dtype": "float32", "image": False}}
+SPEC = {
+    "agent_pos": {"shape": [2], "dtype": "float32", "image": False},
+    "goal": {"shape": [2], "dtype": "float32", "image": False},
+}
 
 
 def test_identity_lowdim_encoder_conditions_on_the_normalised_values():
@@ -24,10 +27,10 @@ def test_identity_lowdim_encoder_conditions_on_the_normalised_values():
     pol.set_normalizer({k: {"scale": [2.0, 2.0], "offset": [0.0, 1.0]} for k in ("action", *SPEC)})
     obs = {"agent_pos": torch.tensor([[[1.0, 2.0], [3.0, 4.0]]]), "goal": torch.tensor([[[0.0, 0.5], [0.5, 0.0]]])}
     cond = pol.global_cond(obs)
-    np.testing.assert_allclose(cond.numpy(), [[2, 5, 0, 2, 6, 9, 1, 1]])   # per step: agent_pos then goal, scaled
+    np.testing.assert_allclose(cond.numpy(), [[2, 5, 0, 2, 6, 9, 1, 1]])  # per step: agent_pos then goal, scaled
     assert pol.obs_encoder.feature_dim == 4 and not list(pol.obs_encoder.mlp.parameters())
     batch = {"obs": {k: v.repeat(2, 1, 1) for k, v in obs.items()}, "action": torch.zeros(2, 16, 2)}
-    loss, terms = pol(batch)                       # DP-AG: the VJP w.r.t. features that have no weights upstream
+    loss, terms = pol(batch)  # DP-AG: the VJP w.r.t. features that have no weights upstream
     assert torch.isfinite(loss) and "loss_cont" in terms
     with pytest.raises(ValueError, match="lowdim_encoder"):
         PolicyConfig(obs_spec=SPEC, action_dim=2, lowdim_encoder="cnn")
@@ -36,10 +39,13 @@ def test_identity_lowdim_encoder_conditions_on_the_normalised_values():
 def test_min_range_widens_only_narrow_dimensions_about_their_centre():
     x = np.stack([np.linspace(0.0, 0.004, 50), np.linspace(-0.1, 0.1, 50)], axis=1)
     plain, wide = limits_stats(x), limits_stats(x, min_range=0.05)
-    norm = lambda st: x * np.asarray(st["scale"]) + np.asarray(st["offset"])
-    assert np.allclose(norm(plain)[:, 0].min(), -1) and np.allclose(norm(plain)[:, 0].max(), 1)   # 4 mm -> [-1, 1]
+
+    def norm(st):
+        return x * np.asarray(st["scale"]) + np.asarray(st["offset"])
+
+    assert np.allclose(norm(plain)[:, 0].min(), -1) and np.allclose(norm(plain)[:, 0].max(), 1)  # 4 mm -> [-1, 1]
     np.testing.assert_allclose([norm(wide)[:, 0].min(), norm(wide)[:, 0].max()], [-0.08, 0.08], atol=1e-6)
-    np.testing.assert_allclose(norm(wide)[:, 1], norm(plain)[:, 1])                  # 20 cm range untouched
+    np.testing.assert_allclose(norm(wide)[:, 1], norm(plain)[:, 1])  # 20 cm range untouched
 
 
 def test_sample_eps_scale_multiplies_the_predicted_noise():
@@ -62,7 +68,7 @@ def test_sample_eps_scale_multiplies_the_predicted_noise():
 
 def test_export_bakes_the_eps_scale_into_the_graph_and_passes_parity(tiny_run, tmp_path):
     rows = export(tiny_run, tmp_path / "tiny" / "1", sample_eps_scale=2.5)
-    assert max(r["max_abs_diff"] for r in rows) < 1e-4                        # torch (scaled) == ORT (baked in)
+    assert max(r["max_abs_diff"] for r in rows) < 1e-4  # torch (scaled) == ORT (baked in)
     plain = export(tiny_run, tmp_path / "tiny" / "2")
     assert max(r["max_abs_diff"] for r in plain) < 1e-4
     assert load_policy(tiny_run, sample_eps_scale=2.5)[0].cfg.sample_eps_scale == 2.5
@@ -71,13 +77,14 @@ def test_export_bakes_the_eps_scale_into_the_graph_and_passes_parity(tiny_run, t
 
 def test_recipe_flags_are_defaults_that_explicit_flags_override(tmp_path):
     recipe = tmp_path / "r.json"
-    recipe.write_text(json.dumps({"flags": {"down-dims": [8, 16, 32], "lr": 3e-4, "epochs": 7,
-                                            "lowdim-encoder": "identity"}}))
+    recipe.write_text(
+        json.dumps({"flags": {"down-dims": [8, 16, 32], "lr": 3e-4, "epochs": 7, "lowdim-encoder": "identity"}})
+    )
     a = train_cli.parse_args(["--data", "x.zarr", "--out", "o", "--recipe", str(recipe), "--epochs", "9"])
     assert a.down_dims == [8, 16, 32] and a.lr == 3e-4 and a.epochs == 9 and a.lowdim_encoder == "identity"
     with pytest.raises(SystemExit, match="no recipe 'nope'"):
         train_cli.parse_args(["--data", "x.zarr", "--out", "o", "--recipe", "nope"])
-    for shipped in sorted(train_cli.RECIPES.glob("*.json")):          # every shipped recipe parses and builds
+    for shipped in sorted(train_cli.RECIPES.glob("*.json")):  # every shipped recipe parses and builds
         a = train_cli.parse_args(["--data", "x.zarr", "--out", "o", "--recipe", shipped.stem])
         train_cli.build_configs(a, SPEC, 2)
 

@@ -1,4 +1,5 @@
 """client/wire.py: round trips, every refusal, and byte compatibility with openpi-client's msgpack_numpy."""
+
 import msgpack
 import numpy as np
 import pytest

@@ -4,6 +4,7 @@
 enough to rebuild the model. The `preset` chooses between the paper's equations and the authors' released
 code where the two differ (see the README's preset table); every other field applies to both presets.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -125,7 +126,7 @@ class PolicyConfig:
         return json.dumps(dataclasses.asdict(self), indent=2)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "PolicyConfig":
+    def from_dict(cls, d: dict) -> PolicyConfig:
         return cls(**d)
 
 

@@ -5,6 +5,7 @@ episode. A sample is `n_obs_steps` observations and `horizon` actions starting a
 repeating the first/last step at episode edges (pad_before = n_obs_steps - 1, pad_after = n_action_steps - 1),
 exactly as Diffusion Policy's SequenceSampler does.
 """
+
 from __future__ import annotations
 
 import numpy as np
@@ -26,10 +27,13 @@ def read_replay_buffer(path: str, keys: list[str] | None = None) -> tuple[dict[s
         raise ValueError(f"{path}: data/ has no {missing}; it has {sorted(root['data'].keys())}")
     for k in names:
         arr = root["data"][k]
-        if arr.dtype.kind not in "biuf" or any(type(f).__name__ in ("Pickle", "JSON", "MsgPack")
-                                                for f in (arr.filters or [])):
-            raise ValueError(f"{path}: data/{k} has dtype {arr.dtype} (filters {arr.filters}); only numeric "
-                             "arrays are read (object arrays would be decoded by pickle or similar)")
+        if arr.dtype.kind not in "biuf" or any(
+            type(f).__name__ in ("Pickle", "JSON", "MsgPack") for f in (arr.filters or [])
+        ):
+            raise ValueError(
+                f"{path}: data/{k} has dtype {arr.dtype} (filters {arr.filters}); only numeric "
+                "arrays are read (object arrays would be decoded by pickle or similar)"
+            )
     data = {k: np.asarray(root["data"][k][:]) for k in names}
     total = int(ends[-1]) if len(ends) else 0
     for k, v in data.items():
@@ -59,8 +63,16 @@ def split_episodes(n_episodes: int, val_ratio: float, seed: int) -> tuple[np.nda
 
 
 class SequenceDataset(torch.utils.data.Dataset):
-    def __init__(self, data: dict[str, np.ndarray], episode_ends: np.ndarray, episodes: np.ndarray,
-                 obs_keys: list[str], horizon: int, n_obs_steps: int, n_action_steps: int):
+    def __init__(
+        self,
+        data: dict[str, np.ndarray],
+        episode_ends: np.ndarray,
+        episodes: np.ndarray,
+        obs_keys: list[str],
+        horizon: int,
+        n_obs_steps: int,
+        n_action_steps: int,
+    ):
         self.data, self.obs_keys = data, obs_keys
         self.horizon, self.n_obs_steps = horizon, n_obs_steps
         starts = np.concatenate([[0], episode_ends[:-1]])

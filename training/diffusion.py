@@ -5,10 +5,11 @@ two agree. Conventions (diffusers' DDPMScheduler with fixed_small variance, DDIM
 set_alpha_to_one and "leading" spacing, epsilon prediction, x0 clipped to [-clip, clip]) are written out in
 `server/sampler.py`'s docstring.
 """
+
 from __future__ import annotations
 
 import math
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 import torch
@@ -21,9 +22,7 @@ def squaredcos_cap_v2(num_train_timesteps: int, max_beta: float = 0.999) -> np.n
         return math.cos((t + 0.008) / 1.008 * math.pi / 2) ** 2
 
     k = num_train_timesteps
-    return np.array(
-        [min(1 - alpha_bar((i + 1) / k) / alpha_bar(i / k), max_beta) for i in range(k)], dtype=np.float64
-    )
+    return np.array([min(1 - alpha_bar((i + 1) / k) / alpha_bar(i / k), max_beta) for i in range(k)], dtype=np.float64)
 
 
 def alphas_cumprod(num_train_timesteps: int, beta_schedule: str = "squaredcos_cap_v2") -> np.ndarray:

@@ -28,13 +28,13 @@ Resuming: everything found finished in OUT is reused (demos, runs, bundles, eval
 training continues with ``--resume``. Settings are recorded in OUT/plan.json; a second call with different
 training settings refuses to mix them in one OUT.
 """
+
 from __future__ import annotations
 
 import argparse
 import concurrent.futures as cf
 import csv
 import json
-import math
 import os
 import shlex
 import signal
@@ -62,26 +62,59 @@ ABLATIONS = {
     "gamma": {f"dpag-gamma{g:g}": ["--gamma", str(g)] for g in (0.0, 0.5, 2.0, 5.0)},
     "tau": {f"dpag-tau{t:g}": ["--tau", str(t)] for t in (0.2, 1.5)},
     "kl": {f"dpag-kl{k:g}": ["--lambda-kl", str(k)] for k in (0.0, 10.0)},
-    "loss": {"dpag-lh": ["--lambda-cont", "0", "--lambda-lh", "1"],
-             "dpag-contlh": ["--lambda-cont", "1", "--lambda-lh", "1"]},
+    "loss": {
+        "dpag-lh": ["--lambda-cont", "0", "--lambda-lh", "1"],
+        "dpag-contlh": ["--lambda-cont", "1", "--lambda-lh", "1"],
+    },
     "preset": {"dpag-reference": ["--preset", "reference"]},
 }
 # what each ablation variant is, for the table (the dpag row is the reference point of every group)
-ABLATION_LABELS = {"dp": "DP", "dpag": "DP-AG (gamma 1, tau 0.8, lambda_KL 1, contrastive, paper)",
-                   **{f"dpag-gamma{g:g}": f"gamma = {g:g}" for g in (0.0, 0.5, 2.0, 5.0)},
-                   **{f"dpag-tau{t:g}": f"tau = {t:g}" for t in (0.2, 1.5)},
-                   **{f"dpag-kl{k:g}": f"lambda_KL = {k:g}" for k in (0.0, 10.0)},
-                   "dpag-lh": "likelihood instead of contrastive (lambda_cont 0, lambda_LH 1)",
-                   "dpag-contlh": "contrastive + likelihood (lambda_cont 1, lambda_LH 1)",
-                   "dpag-reference": "reference preset (released code)"}
+ABLATION_LABELS = {
+    "dp": "DP",
+    "dpag": "DP-AG (gamma 1, tau 0.8, lambda_KL 1, contrastive, paper)",
+    **{f"dpag-gamma{g:g}": f"gamma = {g:g}" for g in (0.0, 0.5, 2.0, 5.0)},
+    **{f"dpag-tau{t:g}": f"tau = {t:g}" for t in (0.2, 1.5)},
+    **{f"dpag-kl{k:g}": f"lambda_KL = {k:g}" for k in (0.0, 10.0)},
+    "dpag-lh": "likelihood instead of contrastive (lambda_cont 0, lambda_LH 1)",
+    "dpag-contlh": "contrastive + likelihood (lambda_cont 1, lambda_LH 1)",
+    "dpag-reference": "reference preset (released code)",
+}
 
-FULL = dict(tasks=",".join(TASKS), seeds=3, episodes=50, demos=100, epochs=100, batch_size=256, ablations="all",
-            val_every=1, val_batches=2)
-QUICK = dict(tasks=",".join(TASKS), seeds=1, episodes=5, demos=20, epochs=6, batch_size=64, ablations="none",
-             val_every=1, val_batches=1)
+FULL = dict(
+    tasks=",".join(TASKS),
+    seeds=3,
+    episodes=50,
+    demos=100,
+    epochs=100,
+    batch_size=256,
+    ablations="all",
+    val_every=1,
+    val_batches=2,
+)
+QUICK = dict(
+    tasks=",".join(TASKS),
+    seeds=1,
+    episodes=5,
+    demos=20,
+    epochs=6,
+    batch_size=64,
+    ablations="none",
+    val_every=1,
+    val_batches=1,
+)
 # settings that change what a run learns: an OUT holds runs of one setting only
-PLAN_KEYS = ("demos", "epochs", "batch_size", "lr", "warmup_steps", "num_inference_steps", "val_every",
-             "val_batches", "demo_seed", "down_dims")
+PLAN_KEYS = (
+    "demos",
+    "epochs",
+    "batch_size",
+    "lr",
+    "warmup_steps",
+    "num_inference_steps",
+    "val_every",
+    "val_batches",
+    "demo_seed",
+    "down_dims",
+)
 
 
 # ---------------------------------------------------------------------------------------------- aggregation
@@ -131,6 +164,7 @@ def read_val_curve(metrics_csv: Path) -> list[tuple[int, float]]:
 @dataclass
 class RunResult:
     """One (task, variant, training seed): its closed-loop evaluation and its validation curve."""
+
     task: str
     variant: str
     seed: int
@@ -149,11 +183,21 @@ class RunResult:
 def load_run(task: str, variant: str, seed: int, eval_json: Path, metrics_csv: Path) -> RunResult:
     doc = json.loads(eval_json.read_text())
     eps = doc["episodes"]
-    f = lambda k: [float(e[k]) if e.get(k) is not None else float("nan") for e in eps]
-    return RunResult(task, variant, seed, success=100.0 * float(np.mean([bool(e["success"]) for e in eps])),
-                     avg_jerk=mean_std(f("avg_jerk"))[0], iou=mean_std(f("iou"))[0],
-                     time_to_complete=mean_std(f("time_to_complete"))[0], val_curve=read_val_curve(metrics_csv),
-                     paths=[(e.get("ee_xy") or [], bool(e["success"])) for e in eps])
+
+    def f(k):
+        return [float(e[k]) if e.get(k) is not None else float("nan") for e in eps]
+
+    return RunResult(
+        task,
+        variant,
+        seed,
+        success=100.0 * float(np.mean([bool(e["success"]) for e in eps])),
+        avg_jerk=mean_std(f("avg_jerk"))[0],
+        iou=mean_std(f("iou"))[0],
+        time_to_complete=mean_std(f("time_to_complete"))[0],
+        val_curve=read_val_curve(metrics_csv),
+        paths=[(e.get("ee_xy") or [], bool(e["success"])) for e in eps],
+    )
 
 
 def thresholds(results: list[RunResult], factor: float, fixed: float | None) -> dict[str, float]:
@@ -191,13 +235,19 @@ def _cell(row: dict, key: str, digits: int) -> str:
     return "-" if n == 0 else f"{m:.{digits}f} ± {s:.{digits}f}"
 
 
-TABLE_COLS = [("success", "success %", 1), ("avg_jerk", "avg jerk (m/s³)", 1), ("iou", "IoU %", 1),
-              ("time_to_complete", "time to complete (s)", 2), ("final_val", "final val action MSE", 4)]
+TABLE_COLS = [
+    ("success", "success %", 1),
+    ("avg_jerk", "avg jerk (m/s³)", 1),
+    ("iou", "IoU %", 1),
+    ("time_to_complete", "time to complete (s)", 2),
+    ("final_val", "final val action MSE", 4),
+]
 
 
 def markdown_table(rows: list[dict], first: tuple[str, str] = ("task", "method"), label=None) -> str:
-    head = [first[0], first[1], "seeds"] + [h for _, h, _ in TABLE_COLS] + ["epochs to val MSE <= threshold",
-                                                                          "threshold"]
+    head = (
+        [first[0], first[1], "seeds"] + [h for _, h, _ in TABLE_COLS] + ["epochs to val MSE <= threshold", "threshold"]
+    )
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         name = label(r["variant"]) if label else {"dp": "DP", "dpag": "DP-AG"}.get(r["variant"], r["variant"])
@@ -211,8 +261,13 @@ def write_csv(rows: list[dict], path: Path) -> None:
     fields = ["task", "variant", "seeds"]
     for k, _, _ in TABLE_COLS:
         fields += [f"{k}_mean", f"{k}_std", f"{k}_n"]
-    fields += ["threshold", "epochs_to_threshold_mean", "epochs_to_threshold_std", "seeds_reaching_threshold",
-               "epochs_to_threshold_per_seed"]
+    fields += [
+        "threshold",
+        "epochs_to_threshold_mean",
+        "epochs_to_threshold_std",
+        "seeds_reaching_threshold",
+        "epochs_to_threshold_per_seed",
+    ]
     with open(path, "w", newline="") as f:
         w = csv.DictWriter(f, fields)
         w.writeheader()
@@ -221,21 +276,46 @@ def write_csv(rows: list[dict], path: Path) -> None:
             for k, _, _ in TABLE_COLS:
                 d[f"{k}_mean"], d[f"{k}_std"], d[f"{k}_n"] = r[k]
             m, s, n = mean_std([e for e in r["epochs_to_threshold"] if e is not None])
-            d.update(epochs_to_threshold_mean=m, epochs_to_threshold_std=s, seeds_reaching_threshold=n,
-                     epochs_to_threshold_per_seed=" ".join("-" if e is None else str(e)
-                                                           for e in r["epochs_to_threshold"]))
+            d.update(
+                epochs_to_threshold_mean=m,
+                epochs_to_threshold_std=s,
+                seeds_reaching_threshold=n,
+                epochs_to_threshold_per_seed=" ".join("-" if e is None else str(e) for e in r["epochs_to_threshold"]),
+            )
             w.writerow(d)
 
 
 def write_runs_csv(results: list[RunResult], thr: dict[str, float], path: Path) -> None:
     with open(path, "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["task", "variant", "seed", "success_%", "avg_jerk", "iou", "time_to_complete",
-                    "final_val_action_mse", "epochs_to_threshold"])
+        w.writerow(
+            [
+                "task",
+                "variant",
+                "seed",
+                "success_%",
+                "avg_jerk",
+                "iou",
+                "time_to_complete",
+                "final_val_action_mse",
+                "epochs_to_threshold",
+            ]
+        )
         for r in results:
             e = epochs_to_threshold(r.val_curve, thr[r.task]) if np.isfinite(thr.get(r.task, np.nan)) else None
-            w.writerow([r.task, r.variant, r.seed, r.success, r.avg_jerk, r.iou, r.time_to_complete, r.final_val,
-                        "" if e is None else e])
+            w.writerow(
+                [
+                    r.task,
+                    r.variant,
+                    r.seed,
+                    r.success,
+                    r.avg_jerk,
+                    r.iou,
+                    r.time_to_complete,
+                    r.final_val,
+                    "" if e is None else e,
+                ]
+            )
 
 
 def verdicts(rows: list[dict]) -> list[str]:
@@ -257,12 +337,16 @@ def verdicts(rows: list[dict]) -> list[str]:
             word = "DP-AG does not beat DP on success"
         e_dp = [e for e in dp["epochs_to_threshold"] if e is not None]
         e_ag = [e for e in ag["epochs_to_threshold"] if e is not None]
-        conv = (f"epochs to val MSE <= {dp['threshold']:.4f}: DP {fmt_epochs(dp['epochs_to_threshold'])}, "
-                f"DP-AG {fmt_epochs(ag['epochs_to_threshold'])}")
+        conv = (
+            f"epochs to val MSE <= {dp['threshold']:.4f}: DP {fmt_epochs(dp['epochs_to_threshold'])}, "
+            f"DP-AG {fmt_epochs(ag['epochs_to_threshold'])}"
+        )
         if e_dp and e_ag:
             conv += f" (DP-AG/DP = {np.mean(e_ag) / np.mean(e_dp):.2f})"
-        out.append(f"{task}: {word} ({sa:.1f} ± {ssa:.1f} % vs {sd:.1f} ± {ssd:.1f} %); "
-                   f"final val MSE DP-AG {ag['final_val'][0]:.4f} vs DP {dp['final_val'][0]:.4f}; {conv}.")
+        out.append(
+            f"{task}: {word} ({sa:.1f} ± {ssa:.1f} % vs {sd:.1f} ± {ssd:.1f} %); "
+            f"final val MSE DP-AG {ag['final_val'][0]:.4f} vs DP {dp['final_val'][0]:.4f}; {conv}."
+        )
     return out
 
 
@@ -288,8 +372,15 @@ def plot_success_jerk(rows: list[dict], path: Path) -> None:
     for ax, key, ylabel in ((axes[0], "success", "success rate (%)"), (axes[1], "avg_jerk", "average jerk (m/s³)")):
         for i, method in enumerate(METHODS):
             vals = [by[(t, method)][key] if (t, method) in by else (np.nan, np.nan, 0) for t in tasks]
-            ax.bar(x + (i - 0.5) * 0.38, [v[0] for v in vals], 0.38, yerr=[v[1] for v in vals], capsize=3,
-                   label={"dp": "DP", "dpag": "DP-AG"}[method], color=COLORS[method])
+            ax.bar(
+                x + (i - 0.5) * 0.38,
+                [v[0] for v in vals],
+                0.38,
+                yerr=[v[1] for v in vals],
+                capsize=3,
+                label={"dp": "DP", "dpag": "DP-AG"}[method],
+                color=COLORS[method],
+            )
         ax.set_xticks(x, tasks, rotation=15), ax.set_ylabel(ylabel), ax.grid(alpha=0.3, axis="y")
     axes[0].set_ylim(0, 100)
     axes[0].legend()
@@ -299,9 +390,14 @@ def plot_success_jerk(rows: list[dict], path: Path) -> None:
     plt.close(fig)
 
 
-def plot_val_mse(results: list[RunResult], thr: dict[str, float], path: Path,
-                 variants: tuple[str, ...] = METHODS, title: str = "validation action MSE vs epoch",
-                 tasks: list[str] | None = None) -> None:
+def plot_val_mse(
+    results: list[RunResult],
+    thr: dict[str, float],
+    path: Path,
+    variants: tuple[str, ...] = METHODS,
+    title: str = "validation action MSE vs epoch",
+    tasks: list[str] | None = None,
+) -> None:
     plt = _plt()
     tasks = tasks or list(dict.fromkeys(r.task for r in results if r.variant in variants))
     fig, axes = plt.subplots(1, max(1, len(tasks)), figsize=(max(6.0, 4.2 * len(tasks)), 3.6), squeeze=False)
@@ -341,8 +437,13 @@ def plot_trajectories(results: list[RunResult], path: Path, n_episodes: int = 3)
             for k, (xy, ok) in enumerate(rs[0].paths[:n_episodes]):
                 if len(xy) and len(xy[0]):
                     a = np.asarray(xy)
-                    line, = ax.plot(a[:, 0], a[:, 1], ls="-" if ok else "--", lw=1.2,
-                                    label=f"episode {k} ({'success' if ok else 'fail'})")
+                    (line,) = ax.plot(
+                        a[:, 0],
+                        a[:, 1],
+                        ls="-" if ok else "--",
+                        lw=1.2,
+                        label=f"episode {k} ({'success' if ok else 'fail'})",
+                    )
                     ax.plot(a[0, 0], a[0, 1], "o", color=line.get_color(), ms=4)
             ax.set_title(f"{task}: {'DP' if method == 'dp' else 'DP-AG'} (seed {rs[0].seed})", fontsize=9)
             ax.set_aspect("equal", "datalim"), ax.grid(alpha=0.3), ax.legend(fontsize=6)
@@ -359,8 +460,13 @@ def plot_ablation(rows: list[dict], path: Path) -> None:
     names = [r["variant"] for r in rows]
     x = np.arange(len(rows))
     for ax, key, ylabel in ((axes[0], "success", "success rate (%)"), (axes[1], "final_val", "final val MSE")):
-        ax.bar(x, [r[key][0] for r in rows], yerr=[r[key][1] for r in rows], capsize=3,
-               color=[COLORS.get(n, "tab:gray") for n in names])
+        ax.bar(
+            x,
+            [r[key][0] for r in rows],
+            yerr=[r[key][1] for r in rows],
+            capsize=3,
+            color=[COLORS.get(n, "tab:gray") for n in names],
+        )
         ax.set_xticks(x, names, rotation=40, ha="right", fontsize=8), ax.set_ylabel(ylabel)
         ax.grid(alpha=0.3, axis="y")
     fig.suptitle(f"DP-AG ablations on {rows[0]['task']}" if rows else "ablations")
@@ -371,8 +477,13 @@ def plot_ablation(rows: list[dict], path: Path) -> None:
 
 # ---------------------------------------------------------------------------------------------- orchestration
 def child_env() -> dict:
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1",
-           "PYTHONUNBUFFERED": "1"}
+    env = {
+        **os.environ,
+        "OMP_NUM_THREADS": "1",
+        "MKL_NUM_THREADS": "1",
+        "OPENBLAS_NUM_THREADS": "1",
+        "PYTHONUNBUFFERED": "1",
+    }
     env.setdefault("MUJOCO_GL", "egl")
     env["PYTHONPATH"] = str(REPO) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     return env
@@ -407,14 +518,34 @@ class Server:
         self.models_dir, self.log = models_dir, log
         self.proc: subprocess.Popen | None = None
 
-    def __enter__(self) -> "Server":
-        env = {**child_env(), "DPAG_MODELS_DIR": str(self.models_dir), "DPAG_ORT_INTRA_THREADS": "1",
-               "DPAG_ZENOH": "0", "DPAG_LOG_LEVEL": "warning"}
+    def __enter__(self) -> Server:
+        env = {
+            **child_env(),
+            "DPAG_MODELS_DIR": str(self.models_dir),
+            "DPAG_ORT_INTRA_THREADS": "1",
+            "DPAG_ZENOH": "0",
+            "DPAG_LOG_LEVEL": "warning",
+        }
         self.log.parent.mkdir(parents=True, exist_ok=True)
         with open(self.log, "ab") as f:
-            self.proc = subprocess.Popen([sys.executable, "-m", "uvicorn", "server.app:app", "--host", "127.0.0.1",
-                                          "--port", str(self.port), "--log-level", "warning"],
-                                         cwd=REPO, env=env, stdout=f, stderr=subprocess.STDOUT)
+            self.proc = subprocess.Popen(
+                [
+                    sys.executable,
+                    "-m",
+                    "uvicorn",
+                    "server.app:app",
+                    "--host",
+                    "127.0.0.1",
+                    "--port",
+                    str(self.port),
+                    "--log-level",
+                    "warning",
+                ],
+                cwd=REPO,
+                env=env,
+                stdout=f,
+                stderr=subprocess.STDOUT,
+            )
         try:
             self.wait_ready()
         except BaseException:
@@ -426,8 +557,9 @@ class Server:
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
-                raise RuntimeError(f"server exited with {self.proc.returncode}: "
-                                   f"{self.log.read_text(errors='replace')[-2000:]}")
+                raise RuntimeError(
+                    f"server exited with {self.proc.returncode}: {self.log.read_text(errors='replace')[-2000:]}"
+                )
             try:
                 with urllib.request.urlopen(self.url + "/readyz", timeout=2) as r:
                     if r.status == 200:
@@ -490,20 +622,60 @@ class Workspace:
         want = {"task": task, "episodes": self.a.demos, "seed": self.a.demo_seed}
         if done.exists() and json.loads(done.read_text()) == want:
             return False
-        run_logged([self.py, "-m", "sim_robot.collect", "--task", task, "--episodes", str(self.a.demos),
-                    "--out", str(self.data(task)), "--seed", str(self.a.demo_seed)], self.log(f"collect_{task}"))
+        run_logged(
+            [
+                self.py,
+                "-m",
+                "sim_robot.collect",
+                "--task",
+                task,
+                "--episodes",
+                str(self.a.demos),
+                "--out",
+                str(self.data(task)),
+                "--seed",
+                str(self.a.demo_seed),
+            ],
+            self.log(f"collect_{task}"),
+        )
         done.write_text(json.dumps(want))
         return True
 
     def train_cmd(self, u: Unit) -> list[str]:
         a = self.a
         variant_flags = BASE_VARIANTS.get(u.variant) or BASE_VARIANTS["dpag"] + ABLATION_FLAGS[u.variant]
-        cmd = [self.py, "-m", "training.train", "--data", str(self.data(u.task)), "--out", str(self.run_dir(u)),
-               *variant_flags, "--seed", str(u.seed), "--epochs", str(a.epochs), "--batch-size", str(a.batch_size),
-               "--lr", str(a.lr), "--warmup-steps", str(a.warmup_steps),
-               "--num-inference-steps", str(a.num_inference_steps), "--val-steps", str(a.num_inference_steps),
-               "--val-every", str(a.val_every), "--val-batches", str(a.val_batches),
-               "--checkpoint-every", str(max(1, min(10, a.epochs))), "--task", u.task]
+        cmd = [
+            self.py,
+            "-m",
+            "training.train",
+            "--data",
+            str(self.data(u.task)),
+            "--out",
+            str(self.run_dir(u)),
+            *variant_flags,
+            "--seed",
+            str(u.seed),
+            "--epochs",
+            str(a.epochs),
+            "--batch-size",
+            str(a.batch_size),
+            "--lr",
+            str(a.lr),
+            "--warmup-steps",
+            str(a.warmup_steps),
+            "--num-inference-steps",
+            str(a.num_inference_steps),
+            "--val-steps",
+            str(a.num_inference_steps),
+            "--val-every",
+            str(a.val_every),
+            "--val-batches",
+            str(a.val_batches),
+            "--checkpoint-every",
+            str(max(1, min(10, a.epochs))),
+            "--task",
+            u.task,
+        ]
         if a.down_dims:
             cmd += ["--down-dims", *map(str, a.down_dims)]
         return cmd
@@ -530,8 +702,19 @@ class Workspace:
     def export(self, u: Unit) -> bool:
         if (self.bundle(u) / "model.json").exists():
             return False
-        run_logged([self.py, "-m", "training.export", str(self.run_dir(u)), "--out", str(self.bundle(u)),
-                    "--default-steps", str(self.a.num_inference_steps)], self.log(f"export_{u.name}"))
+        run_logged(
+            [
+                self.py,
+                "-m",
+                "training.export",
+                str(self.run_dir(u)),
+                "--out",
+                str(self.bundle(u)),
+                "--default-steps",
+                str(self.a.num_inference_steps),
+            ],
+            self.log(f"export_{u.name}"),
+        )
         return True
 
     def evaluate(self, u: Unit) -> bool:
@@ -544,9 +727,27 @@ class Workspace:
             serve.mkdir()
             (serve / u.name).symlink_to(self.bundle(u).parent.resolve(), target_is_directory=True)
             with Server(serve, self.log(f"server_{u.name}")) as server:
-                cmd = [self.py, "-m", "sim_robot.run", "--server", server.url, "--model", u.name, "--task", u.task,
-                       "--episodes", str(self.a.episodes), "--seed", str(self.a.eval_seed), "--pace", "sync",
-                       "--num-inference-steps", str(self.a.num_inference_steps), "--json", str(ej) + ".part"]
+                cmd = [
+                    self.py,
+                    "-m",
+                    "sim_robot.run",
+                    "--server",
+                    server.url,
+                    "--model",
+                    u.name,
+                    "--task",
+                    u.task,
+                    "--episodes",
+                    str(self.a.episodes),
+                    "--seed",
+                    str(self.a.eval_seed),
+                    "--pace",
+                    "sync",
+                    "--num-inference-steps",
+                    str(self.a.num_inference_steps),
+                    "--json",
+                    str(ej) + ".part",
+                ]
                 if self.a.time_limit is not None:
                     cmd += ["--time-limit", str(self.a.time_limit)]
                 run_logged(cmd, self.log(f"eval_{u.name}"))
@@ -588,32 +789,51 @@ def plan_units(tasks: list[str], seeds: int, ablation_task: str | None, ablation
 
 
 def parse_args(argv=None):
-    p = argparse.ArgumentParser(prog="python -m training.evaluate", description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="python -m training.evaluate",
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("--out", required=True, type=Path, help="workspace: data/, runs/, models/, evals/, logs/, results")
-    p.add_argument("--quick", action="store_true",
-                   help=f"reduced protocol (< 20 min on 2 cores): {QUICK}; explicit flags still override")
+    p.add_argument(
+        "--quick",
+        action="store_true",
+        help=f"reduced protocol (< 20 min on 2 cores): {QUICK}; explicit flags still override",
+    )
     p.add_argument("--tasks", default=None, help=f"comma-separated (default: all four: {','.join(TASKS)})")
     p.add_argument("--seeds", type=int, default=None, help="training seeds 0..N-1 (full 3, quick 1)")
     p.add_argument("--episodes", type=int, default=None, help="closed-loop episodes per checkpoint (full 50, quick 5)")
     p.add_argument("--demos", type=int, default=None, help="expert demonstrations per task (full 100, quick 20)")
     p.add_argument("--epochs", type=int, default=None, help="training epochs, both methods (full 100, quick 6)")
     p.add_argument("--batch-size", type=int, default=None, help="full 256, quick 64")
-    p.add_argument("--lr", type=float, default=1e-3, help="AdamW lr, both methods (DP's 1e-4 underfits in a CPU budget)")
+    p.add_argument(
+        "--lr", type=float, default=1e-3, help="AdamW lr, both methods (DP's 1e-4 underfits in a CPU budget)"
+    )
     p.add_argument("--warmup-steps", type=int, default=100)
     p.add_argument("--num-inference-steps", type=int, default=16, help="DDIM steps for validation and serving")
     p.add_argument("--val-every", type=int, default=None)
     p.add_argument("--val-batches", type=int, default=None)
-    p.add_argument("--down-dims", type=int, nargs="+", default=None, help="U-Net widths (default the small (64,128,256))")
-    p.add_argument("--ablations", default=None,
-                   help=f"'all', 'none' or groups from {list(ABLATIONS)} (full: all, quick: none)")
+    p.add_argument(
+        "--down-dims", type=int, nargs="+", default=None, help="U-Net widths (default the small (64,128,256))"
+    )
+    p.add_argument(
+        "--ablations", default=None, help=f"'all', 'none' or groups from {list(ABLATIONS)} (full: all, quick: none)"
+    )
     p.add_argument("--ablation-task", default="candy_push")
-    p.add_argument("--mse-threshold", type=float, default=None,
-                   help="fixed validation MSE threshold (default: --threshold-factor x DP's final val MSE, per task)")
+    p.add_argument(
+        "--mse-threshold",
+        type=float,
+        default=None,
+        help="fixed validation MSE threshold (default: --threshold-factor x DP's final val MSE, per task)",
+    )
     p.add_argument("--threshold-factor", type=float, default=2.0)
-    p.add_argument("--time-limit", type=float, default=None, help="episode time limit (s) for evaluation; default task's")
+    p.add_argument(
+        "--time-limit", type=float, default=None, help="episode time limit (s) for evaluation; default task's"
+    )
     p.add_argument("--demo-seed", type=int, default=0, help="first demonstration seed")
-    p.add_argument("--eval-seed", type=int, default=100_000, help="first evaluation episode seed (same for every model)")
+    p.add_argument(
+        "--eval-seed", type=int, default=100_000, help="first evaluation episode seed (same for every model)"
+    )
     p.add_argument("--jobs", type=int, default=2, help="children run at once (each single-threaded)")
     p.add_argument("--keep-checkpoints", action="store_true", help="keep checkpoints/epoch_NNNN.pt (80 MB each)")
     a = p.parse_args(argv)
@@ -642,8 +862,10 @@ def check_plan(a, out: Path) -> None:
         old = json.loads(path.read_text())
         diff = {k: (old.get(k), plan[k]) for k in PLAN_KEYS if old.get(k) != plan[k]}
         if diff:
-            raise SystemExit(f"{out} holds runs made with other settings {{setting: (there, now)}} = {diff}; "
-                             "use another --out or the same settings")
+            raise SystemExit(
+                f"{out} holds runs made with other settings {{setting: (there, now)}} = {diff}; "
+                "use another --out or the same settings"
+            )
     out.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(plan, indent=2))
 
@@ -716,16 +938,30 @@ def report(ws: Workspace, units: list[Unit], a, wall_txt: str) -> str:
     pngs = ["success_jerk.png", "val_mse.png", "trajectories.png"]
     if abl:
         plot_ablation(abl, ws.out / "ablation.png")
-        plot_val_mse(results, thr, ws.out / "ablation_val_mse.png", tuple(r["variant"] for r in abl),
-                     f"ablations on {a.ablation_task}: validation action MSE vs epoch", [a.ablation_task])
+        plot_val_mse(
+            results,
+            thr,
+            ws.out / "ablation_val_mse.png",
+            tuple(r["variant"] for r in abl),
+            f"ablations on {a.ablation_task}: validation action MSE vs epoch",
+            [a.ablation_task],
+        )
         pngs += ["ablation.png", "ablation_val_mse.png"]
-    thr_txt = (f"fixed {a.mse_threshold:g}" if a.mse_threshold is not None else
-               f"{a.threshold_factor:g} x DP's final validation action MSE (mean over seeds) per task")
-    cmd = "python -m training.evaluate " + shlex.join(sys.argv[1:]) if a.argv is None else \
-        "python -m training.evaluate " + shlex.join(a.argv)
+    thr_txt = (
+        f"fixed {a.mse_threshold:g}"
+        if a.mse_threshold is not None
+        else f"{a.threshold_factor:g} x DP's final validation action MSE (mean over seeds) per task"
+    )
+    cmd = (
+        "python -m training.evaluate " + shlex.join(sys.argv[1:])
+        if a.argv is None
+        else "python -m training.evaluate " + shlex.join(a.argv)
+    )
     text = [
-        "# DP vs DP-AG on the simulated UR5", "",
-        f"Command: `{cmd}`  ", f"Wall time: {wall_txt}.  ",
+        "# DP vs DP-AG on the simulated UR5",
+        "",
+        f"Command: `{cmd}`  ",
+        f"Wall time: {wall_txt}.  ",
         f"Protocol: {a.demos} expert demos per task, {a.seeds} training seed(s), {a.epochs} epochs, batch "
         f"{a.batch_size}, AdamW lr {a.lr:g} with {a.warmup_steps} warm-up steps and cosine decay, EMA, "
         f"U-Net down_dims {tuple(a.down_dims) if a.down_dims else '(64, 128, 256)'}, low-dim observations; "
@@ -734,11 +970,22 @@ def report(ws: Workspace, units: list[Unit], a, wall_txt: str) -> str:
         f"checkpoint (seeds {a.eval_seed}..{a.eval_seed + a.episodes - 1}, the same for every checkpoint), "
         f"`sim_robot.run --pace sync` through the served ONNX bundle, DDIM-{a.num_inference_steps}.  ",
         f"Threshold for 'epochs to val MSE': {thr_txt}. Cells: mean ± sample std over training seeds "
-        "(± 0 with one seed); time to complete averages successful episodes only; jerk in m/s³.", "",
-        "## DP vs DP-AG", "", markdown_table(main_rows), "", *[f"- {v}" for v in verdicts(main_rows)], ""]
+        "(± 0 with one seed); time to complete averages successful episodes only; jerk in m/s³.",
+        "",
+        "## DP vs DP-AG",
+        "",
+        markdown_table(main_rows),
+        "",
+        *[f"- {v}" for v in verdicts(main_rows)],
+        "",
+    ]
     if abl:
-        text += [f"## Ablations on {a.ablation_task} (DP-AG, one setting changed)", "",
-                 markdown_table(abl, ("task", "variant"), lambda v: ABLATION_LABELS.get(v, v)), ""]
+        text += [
+            f"## Ablations on {a.ablation_task} (DP-AG, one setting changed)",
+            "",
+            markdown_table(abl, ("task", "variant"), lambda v: ABLATION_LABELS.get(v, v)),
+            "",
+        ]
     text += ["Plots: " + ", ".join(pngs), ""]
     md = "\n".join(text)
     (ws.out / "results.md").write_text(md)
@@ -758,13 +1005,21 @@ def main(argv=None) -> int:
     if abl and a.ablation_task not in a.task_list:  # the ablations' reference points
         units = [Unit(a.ablation_task, m, s) for s in range(a.seeds) for m in METHODS] + units
     ws = Workspace(a)
-    print(f"plan: {len(tasks)} task(s) x {a.demos} demos; {len(units)} trainings ({a.epochs} epochs each), "
-          f"exports and {a.episodes}-episode evaluations; {a.jobs} at once; logs in {out / 'logs'}", flush=True)
+    print(
+        f"plan: {len(tasks)} task(s) x {a.demos} demos; {len(units)} trainings ({a.epochs} epochs each), "
+        f"exports and {a.episodes}-episode evaluations; {a.jobs} at once; logs in {out / 'logs'}",
+        flush=True,
+    )
     t0 = time.time()
     failures, ran, total = execute(ws, units, tasks, a.jobs)
     wall, calls = record_wall(out, time.time() - t0, ran)
-    md = report(ws, units, a, f"{wall / 60:.1f} min with {a.jobs} jobs over {calls} call(s) that ran steps "
-                              f"(this call: {(time.time() - t0) / 60:.1f} min, {total - ran} of {total} steps reused)")
+    md = report(
+        ws,
+        units,
+        a,
+        f"{wall / 60:.1f} min with {a.jobs} jobs over {calls} call(s) that ran steps "
+        f"(this call: {(time.time() - t0) / 60:.1f} min, {total - ran} of {total} steps reused)",
+    )
     print("\n" + md)
     print(f"wrote {out / 'results.md'}, {out / 'results.csv'}, {out / 'runs.csv'} and the PNGs in {out}")
     if failures:

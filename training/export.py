@@ -16,6 +16,7 @@ Before anything is written to OUT, the chunk sampled by onnxruntime (server.bund
 from the same observations and the same noise must agree within --tolerance (max abs, normalised units) for
 batch 1 and 4, DDPM and DDIM; otherwise export fails and says by how much.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -194,8 +195,9 @@ class _NoisePred(torch.nn.Module):
         return eps if self.eps_scale == 1.0 else eps * self.eps_scale
 
 
-def load_policy(run_dir: Path, checkpoint: Path | None = None,
-                sample_eps_scale: float | None = None) -> tuple[DiffusionPolicy, dict]:
+def load_policy(
+    run_dir: Path, checkpoint: Path | None = None, sample_eps_scale: float | None = None
+) -> tuple[DiffusionPolicy, dict]:
     """The EMA policy of a run (eval mode) and the run's config.json; ``sample_eps_scale`` overrides the
     run's (an inference-time setting: the weights do not depend on it)."""
     config = json.loads((run_dir / "config.json").read_text())
@@ -233,13 +235,26 @@ def export_onnx(policy: DiffusionPolicy, out: Path) -> None:
     batch = {0: "batch"}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        torch.onnx.export(_Encoder(policy, keys), tuple(obs[k] for k in keys), str(out / bundle_lib.OBS_ENCODER),
-                          input_names=keys, output_names=["global_cond"], opset_version=OPSET, dynamo=False,
-                          dynamic_axes={**{k: batch for k in keys}, "global_cond": batch})
-        torch.onnx.export(_NoisePred(policy), (sample, timestep, cond), str(out / bundle_lib.NOISE_PRED),
-                          input_names=["sample", "timestep", "global_cond"], output_names=["eps"],
-                          opset_version=OPSET, dynamo=False,
-                          dynamic_axes={"sample": batch, "timestep": batch, "global_cond": batch, "eps": batch})
+        torch.onnx.export(
+            _Encoder(policy, keys),
+            tuple(obs[k] for k in keys),
+            str(out / bundle_lib.OBS_ENCODER),
+            input_names=keys,
+            output_names=["global_cond"],
+            opset_version=OPSET,
+            dynamo=False,
+            dynamic_axes={**{k: batch for k in keys}, "global_cond": batch},
+        )
+        torch.onnx.export(
+            _NoisePred(policy),
+            (sample, timestep, cond),
+            str(out / bundle_lib.NOISE_PRED),
+            input_names=["sample", "timestep", "global_cond"],
+            output_names=["eps"],
+            opset_version=OPSET,
+            dynamo=False,
+            dynamic_axes={"sample": batch, "timestep": batch, "global_cond": batch, "eps": batch},
+        )
 
 
 def parity(policy: DiffusionPolicy, ort_policy: bundle_lib.OrtPolicy, steps: list[int]) -> list[dict]:
@@ -251,18 +266,30 @@ def parity(policy: DiffusionPolicy, ort_policy: bundle_lib.OrtPolicy, steps: lis
     for batch in (1, 4):
         obs = example_obs(policy, batch, seed=batch)
         for n in steps:
-            noise = np.stack([draw_noise(s, cfg.horizon, cfg.action_dim, n, cfg.num_train_timesteps)
-                              for s in range(batch)])
-            ref = policy.predict_action({k: torch.from_numpy(v) for k, v in obs.items()},
-                                        noise=torch.from_numpy(noise), num_steps=n, normalized=True).numpy()
+            noise = np.stack(
+                [draw_noise(s, cfg.horizon, cfg.action_dim, n, cfg.num_train_timesteps) for s in range(batch)]
+            )
+            ref = policy.predict_action(
+                {k: torch.from_numpy(v) for k, v in obs.items()},
+                noise=torch.from_numpy(noise),
+                num_steps=n,
+                normalized=True,
+            ).numpy()
             got = ort_policy.predict(obs, noise, n) * scale + offset
-            rows.append({"batch": batch, "steps": n, "sampler": "DDPM" if n == cfg.num_train_timesteps else "DDIM",
-                         "max_abs_diff": float(np.abs(got - ref).max())})
+            rows.append(
+                {
+                    "batch": batch,
+                    "steps": n,
+                    "sampler": "DDPM" if n == cfg.num_train_timesteps else "DDIM",
+                    "max_abs_diff": float(np.abs(got - ref).max()),
+                }
+            )
     return rows
 
 
-def bundle_meta(policy: DiffusionPolicy, config: dict, run_dir: Path, name: str, version: str,
-                default_steps: int) -> dict:
+def bundle_meta(
+    policy: DiffusionPolicy, config: dict, run_dir: Path, name: str, version: str, default_steps: int
+) -> dict:
     cfg = policy.cfg
     final = {}
     metrics = run_dir / "metrics.csv"
@@ -272,22 +299,44 @@ def bundle_meta(policy: DiffusionPolicy, config: dict, run_dir: Path, name: str,
             final = {k: float(v) for k, v in rows[-1].items() if k.startswith(("loss", "val")) and v not in ("", "nan")}
     epochs = int(rows[-1]["epoch"]) + 1 if metrics.exists() and rows else 0
     return {
-        "format_version": bundle_lib.FORMAT_VERSION, "name": name, "version": version, "algo": cfg.algo,
-        "obs_spec": cfg.obs_spec, "action_dim": cfg.action_dim, "horizon": cfg.horizon,
-        "n_obs_steps": cfg.n_obs_steps, "n_action_steps": cfg.n_action_steps,
-        "scheduler": {"type": "ddpm", "num_train_timesteps": cfg.num_train_timesteps,
-                      "beta_schedule": cfg.beta_schedule, "prediction_type": "epsilon", "clip_sample": True,
-                      "clip_sample_range": cfg.clip_sample_range},
+        "format_version": bundle_lib.FORMAT_VERSION,
+        "name": name,
+        "version": version,
+        "algo": cfg.algo,
+        "obs_spec": cfg.obs_spec,
+        "action_dim": cfg.action_dim,
+        "horizon": cfg.horizon,
+        "n_obs_steps": cfg.n_obs_steps,
+        "n_action_steps": cfg.n_action_steps,
+        "scheduler": {
+            "type": "ddpm",
+            "num_train_timesteps": cfg.num_train_timesteps,
+            "beta_schedule": cfg.beta_schedule,
+            "prediction_type": "epsilon",
+            "clip_sample": True,
+            "clip_sample_range": cfg.clip_sample_range,
+        },
         "inference": {"default_steps": default_steps, "max_steps": cfg.num_train_timesteps},
         "normalizer": policy.normalizer_stats(),
-        "training": {"task": config["train"].get("extra", {}).get("task", ""), "preset": cfg.preset,
-                     "episodes": config["data"]["episodes"], "epochs": epochs, "final_losses": final,
-                     "parameters": sum(p.numel() for p in policy.parameters())},
+        "training": {
+            "task": config["train"].get("extra", {}).get("task", ""),
+            "preset": cfg.preset,
+            "episodes": config["data"]["episodes"],
+            "epochs": epochs,
+            "final_losses": final,
+            "parameters": sum(p.numel() for p in policy.parameters()),
+        },
     }
 
 
-def export(run_dir: Path, out: Path, checkpoint: Path | None = None, default_steps: int | None = None,
-           tolerance: float = 1e-4, sample_eps_scale: float | None = None) -> list[dict]:
+def export(
+    run_dir: Path,
+    out: Path,
+    checkpoint: Path | None = None,
+    default_steps: int | None = None,
+    tolerance: float = 1e-4,
+    sample_eps_scale: float | None = None,
+) -> list[dict]:
     policy, config = load_policy(run_dir, checkpoint, sample_eps_scale)
     cfg = policy.cfg
     default_steps = default_steps or cfg.num_inference_steps
@@ -298,13 +347,14 @@ def export(run_dir: Path, out: Path, checkpoint: Path | None = None, default_ste
         files = {f.name: f for f in staging.iterdir()}
         meta = bundle_meta(policy, config, run_dir, out.parent.name or "model", out.name, default_steps)
         bundle_lib.write_bundle(staging, meta, files)
-        rows = parity(policy, bundle_lib.OrtPolicy(staging, intra_op_threads=1),
-                      [cfg.num_train_timesteps, ddim])
+        rows = parity(policy, bundle_lib.OrtPolicy(staging, intra_op_threads=1), [cfg.num_train_timesteps, ddim])
         worst = max(r["max_abs_diff"] for r in rows)
         if worst > tolerance:
             detail = ", ".join(f"batch {r['batch']} {r['sampler']}-{r['steps']}: {r['max_abs_diff']:.2e}" for r in rows)
-            raise SystemExit(f"export parity failed: onnxruntime and PyTorch chunks differ by up to {worst:.3e} "
-                             f"> {tolerance:g} (normalised units): {detail}. Nothing written to {out}.")
+            raise SystemExit(
+                f"export parity failed: onnxruntime and PyTorch chunks differ by up to {worst:.3e} "
+                f"> {tolerance:g} (normalised units): {detail}. Nothing written to {out}."
+            )
         if out.exists():
             shutil.rmtree(out)
         out.parent.mkdir(parents=True, exist_ok=True)
@@ -321,11 +371,19 @@ def main(argv=None) -> int:
     p.add_argument("run_dir", type=Path)
     p.add_argument("--out", type=Path, required=True, help="MODELS_DIR/NAME/VERSION")
     p.add_argument("--checkpoint", type=Path, default=None, help="default: RUN_DIR/checkpoints/latest.pt")
-    p.add_argument("--default-steps", type=int, default=None,
-                   help="denoising steps when a request names none (default: the run's num_inference_steps)")
+    p.add_argument(
+        "--default-steps",
+        type=int,
+        default=None,
+        help="denoising steps when a request names none (default: the run's num_inference_steps)",
+    )
     p.add_argument("--tolerance", type=float, default=1e-4)
-    p.add_argument("--sample-eps-scale", type=float, default=None,
-                   help="sampler's eps multiplier baked into noise_pred.onnx (default: the run's, normally 1)")
+    p.add_argument(
+        "--sample-eps-scale",
+        type=float,
+        default=None,
+        help="sampler's eps multiplier baked into noise_pred.onnx (default: the run's, normally 1)",
+    )
     a = p.parse_args(argv)
     rows = export(a.run_dir, a.out, a.checkpoint, a.default_steps, a.tolerance, a.sample_eps_scale)
     print(f"{'batch':>5} {'sampler':>8} {'steps':>5} {'max |ort - torch|':>18}")

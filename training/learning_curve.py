@@ -15,6 +15,7 @@ numeric episode metric: candies in goal, IoU and coverage, insertion depth); ``O
 Rows already in the CSV are kept, so re-running (or ``--watch``, which polls while the run trains in the
 background) only evaluates new checkpoints.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -35,8 +36,18 @@ from training.evaluate import Server, child_env, run_logged
 from training.export import export
 
 STANDARD_METRICS = ("success", "avg_jerk", "time_to_complete", "episode_time", "steps")
-BASE_FIELDS = ["epoch", "step", "train_minutes", "val_action_mse", "episodes", "success_rate_%", "success_ci95_lo",
-               "success_ci95_hi", "avg_jerk", "time_to_complete"]
+BASE_FIELDS = [
+    "epoch",
+    "step",
+    "train_minutes",
+    "val_action_mse",
+    "episodes",
+    "success_rate_%",
+    "success_ci95_lo",
+    "success_ci95_hi",
+    "avg_jerk",
+    "time_to_complete",
+]
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -73,37 +84,84 @@ def check_held_out(run_dir: Path, seed: int, episodes: int) -> None:
     config = json.loads((run_dir / "config.json").read_text())
     tried = zarr.open_group(config["data"]["path"], mode="r").attrs.get("seeds_tried")
     if tried is None:
-        raise SystemExit(f"{config['data']['path']} does not record its seeds_tried; cannot prove the evaluation "
-                         "seeds are held out (re-collect it with python -m sim_robot.collect)")
+        raise SystemExit(
+            f"{config['data']['path']} does not record its seeds_tried; cannot prove the evaluation "
+            "seeds are held out (re-collect it with python -m sim_robot.collect)"
+        )
     lo, hi = tried
     if seed < hi and seed + episodes > lo:
-        raise SystemExit(f"evaluation seeds {seed}..{seed + episodes - 1} overlap the demonstrations' seeds "
-                         f"{lo}..{hi - 1}: pick --seed >= {hi}")
+        raise SystemExit(
+            f"evaluation seeds {seed}..{seed + episodes - 1} overlap the demonstrations' seeds "
+            f"{lo}..{hi - 1}: pick --seed >= {hi}"
+        )
 
 
-def evaluate_checkpoint(run_dir: Path, ckpt: Path, task: str, episodes: int, seed: int, steps: int | None,
-                        eps_scale: float | None, work: Path) -> dict:
+def evaluate_checkpoint(
+    run_dir: Path,
+    ckpt: Path,
+    task: str,
+    episodes: int,
+    seed: int,
+    steps: int | None,
+    eps_scale: float | None,
+    work: Path,
+) -> dict:
     """Export, serve and run ``episodes`` sync-paced episodes; returns the per-checkpoint row (metrics part)."""
     models = work / ckpt.stem / "models"
     export(run_dir, models / task / "1", ckpt, default_steps=steps, sample_eps_scale=eps_scale)
     eval_json = work / ckpt.stem / "eval.json"
     with Server(models, work / ckpt.stem / "server.log") as srv:
-        run_logged([sys.executable, "-m", "sim_robot.run", "--server", srv.url, "--task", task, "--pace", "sync",
-                    "--episodes", str(episodes), "--seed", str(seed), "--json", str(eval_json)],
-                   work / ckpt.stem / "run.log", child_env())
+        run_logged(
+            [
+                sys.executable,
+                "-m",
+                "sim_robot.run",
+                "--server",
+                srv.url,
+                "--task",
+                task,
+                "--pace",
+                "sync",
+                "--episodes",
+                str(episodes),
+                "--seed",
+                str(seed),
+                "--json",
+                str(eval_json),
+            ],
+            work / ckpt.stem / "run.log",
+            child_env(),
+        )
     eps = json.loads(eval_json.read_text())["episodes"]
     wins = sum(bool(e["metrics"]["success"]) for e in eps)
     lo, hi = wilson_interval(wins, len(eps))
 
     def mean(key: str) -> float:
-        v = [e["metrics"][key] for e in eps if isinstance(e["metrics"].get(key), (int, float))
-             and not isinstance(e["metrics"][key], bool) and math.isfinite(e["metrics"][key])]
+        v = [
+            e["metrics"][key]
+            for e in eps
+            if isinstance(e["metrics"].get(key), (int, float))
+            and not isinstance(e["metrics"][key], bool)
+            and math.isfinite(e["metrics"][key])
+        ]
         return float(np.mean(v)) if v else float("nan")
 
-    row = {"episodes": len(eps), "success_rate_%": 100.0 * wins / len(eps), "success_ci95_lo": lo,
-           "success_ci95_hi": hi, "avg_jerk": mean("avg_jerk"), "time_to_complete": mean("time_to_complete")}
-    extra = sorted({k for e in eps for k, v in e["metrics"].items()
-                    if k not in STANDARD_METRICS and isinstance(v, (int, float)) and not isinstance(v, bool)})
+    row = {
+        "episodes": len(eps),
+        "success_rate_%": 100.0 * wins / len(eps),
+        "success_ci95_lo": lo,
+        "success_ci95_hi": hi,
+        "avg_jerk": mean("avg_jerk"),
+        "time_to_complete": mean("time_to_complete"),
+    }
+    extra = sorted(
+        {
+            k
+            for e in eps
+            for k, v in e["metrics"].items()
+            if k not in STANDARD_METRICS and isinstance(v, (int, float)) and not isinstance(v, bool)
+        }
+    )
     row.update({k: mean(k) for k in extra})
     return row
 
@@ -160,8 +218,12 @@ def parse_args(argv=None):
     p.add_argument("--sample-eps-scale", type=float, default=None, help="sampler eps multiplier (default: the run's)")
     p.add_argument("--name", default=None, help="CSV/PNG stem (default: the task)")
     p.add_argument("--out", type=Path, default=Path("results/learning_curves"))
-    p.add_argument("--every", type=int, default=1, help="evaluate checkpoints whose epoch is a multiple of this "
-                   "(and the last epoch)")
+    p.add_argument(
+        "--every",
+        type=int,
+        default=1,
+        help="evaluate checkpoints whose epoch is a multiple of this (and the last epoch)",
+    )
     p.add_argument("--watch", action="store_true", help="keep evaluating new checkpoints until the run's last epoch")
     p.add_argument("--poll-s", type=float, default=30.0)
     return p.parse_args(argv)
@@ -179,18 +241,32 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory(prefix="curve-") as tmp:
         while True:
             done = {r["epoch"] for r in rows}
-            todo = [(e, p) for e, p in checkpoints(a.run_dir)
-                    if e not in done and (e % a.every == 0 or e == last_epoch)]
+            todo = [
+                (e, p) for e, p in checkpoints(a.run_dir) if e not in done and (e % a.every == 0 or e == last_epoch)
+            ]
             for epoch, ckpt in tqdm(todo, desc=f"{a.task} checkpoints", unit="ckpt", disable=not todo):
                 prog = training_progress(a.run_dir)[epoch]
-                row = {"epoch": epoch, **prog,
-                       **evaluate_checkpoint(a.run_dir, ckpt, a.task, a.episodes, a.seed, a.num_inference_steps,
-                                             a.sample_eps_scale, Path(tmp))}
+                row = {
+                    "epoch": epoch,
+                    **prog,
+                    **evaluate_checkpoint(
+                        a.run_dir,
+                        ckpt,
+                        a.task,
+                        a.episodes,
+                        a.seed,
+                        a.num_inference_steps,
+                        a.sample_eps_scale,
+                        Path(tmp),
+                    ),
+                }
                 rows.append(row)
                 write_rows(rows, csv_path)
                 plot(rows, png_path, title)
-                tqdm.write(f"epoch {epoch:4d}  step {row['step']:6.0f}  {row['train_minutes']:6.1f} min  "
-                           f"val {row['val_action_mse']:.4f}  success {row['success_rate_%']:5.1f}%")
+                tqdm.write(
+                    f"epoch {epoch:4d}  step {row['step']:6.0f}  {row['train_minutes']:6.1f} min  "
+                    f"val {row['val_action_mse']:.4f}  success {row['success_rate_%']:5.1f}%"
+                )
             if not a.watch or any(r["epoch"] >= last_epoch for r in rows):
                 break
             time.sleep(a.poll_s)
@@ -199,8 +275,10 @@ def main(argv=None) -> int:
         return 1
     print(f"\n{'epoch':>5} {'step':>7} {'minutes':>8} {'val MSE':>8} {'success %':>10}  95% CI")
     for r in sorted(rows, key=lambda r: r["epoch"]):
-        print(f"{r['epoch']:>5} {r['step']:>7.0f} {r['train_minutes']:>8.1f} {r['val_action_mse']:>8.4f} "
-              f"{r['success_rate_%']:>10.1f}  [{r['success_ci95_lo']:.0f}, {r['success_ci95_hi']:.0f}]")
+        print(
+            f"{r['epoch']:>5} {r['step']:>7.0f} {r['train_minutes']:>8.1f} {r['val_action_mse']:>8.4f} "
+            f"{r['success_rate_%']:>10.1f}  [{r['success_ci95_lo']:.0f}, {r['success_ci95_hi']:.0f}]"
+        )
     print(f"wrote {csv_path} and {png_path}")
     return 0
 

@@ -1,4 +1,5 @@
 """DP-AG's extra terms: the action-guided VJP, the cycle-consistent InfoNCE and the KL regulariser."""
+
 from __future__ import annotations
 
 import torch

@@ -5,6 +5,7 @@ action-guided VJP latent, the cycle-consistent InfoNCE, the KL and optionally th
 `DiffusionPolicy.predict_action(obs)` samples an unnormalised action chunk. At inference the VJP is not used:
 the noise predictor is conditioned on the static feature, so DP-AG costs what DP costs to serve.
 """
+
 from __future__ import annotations
 
 import copy
@@ -17,7 +18,6 @@ import torch.nn.functional as F
 
 from training import diffusion, losses
 from training.config import PolicyConfig
-
 
 # ----------------------------------------------------------------------------------------------------------
 # normalisation (Diffusion Policy's limits normaliser: each dimension to [-1, 1]; images [0, 255] -> [-1, 1])
@@ -140,7 +140,12 @@ def crop(x: torch.Tensor, size: tuple[int, int], random: bool) -> torch.Tensor:
     left = torch.randint(0, w - cw + 1, (n,), device=x.device)
     rows = (top[:, None] + torch.arange(ch, device=x.device))[:, None, :, None]
     cols = (left[:, None] + torch.arange(cw, device=x.device))[:, None, None, :]
-    return x[torch.arange(n, device=x.device)[:, None, None, None], torch.arange(c, device=x.device)[None, :, None, None], rows, cols]
+    return x[
+        torch.arange(n, device=x.device)[:, None, None, None],
+        torch.arange(c, device=x.device)[None, :, None, None],
+        rows,
+        cols,
+    ]
 
 
 class ObsEncoder(nn.Module):
@@ -361,8 +366,13 @@ class DiffusionPolicy(nn.Module):
 
     @torch.no_grad()
     def predict_action(
-        self, obs: dict[str, torch.Tensor], noise: torch.Tensor | None = None, num_steps: int | None = None,
-        normalized: bool = False, known: torch.Tensor | None = None, mask: torch.Tensor | None = None,
+        self,
+        obs: dict[str, torch.Tensor],
+        noise: torch.Tensor | None = None,
+        num_steps: int | None = None,
+        normalized: bool = False,
+        known: torch.Tensor | None = None,
+        mask: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Sample an action chunk (B, horizon, A); `noise` (B, n_noise, H, A) fixes every random draw; `known`
         (normalised, B x H x A) and `mask` (B x H x 1) inpaint rows as the server does (`diffusion.sample`)."""

@@ -74,7 +74,9 @@ def make_spirals(n_spirals: int = 1000, n_points: int = 100, seed: int = 0) -> d
     and int64 ``direction`` (N,) with +1 counter-clockwise and -1 clockwise.
     """
     if n_spirals < 2 or n_spirals % 2:
-        raise ValueError(f"n_spirals must be an even number >= 2 (half clockwise, half counter-clockwise), got {n_spirals}")
+        raise ValueError(
+            f"n_spirals must be an even number >= 2 (half clockwise, half counter-clockwise), got {n_spirals}"
+        )
     if n_points < 3:
         raise ValueError(f"n_points must be >= 3, got {n_points}")
     rng = np.random.default_rng(seed)
@@ -149,7 +151,9 @@ def vjp_term(head: nn.Module, z: torch.Tensor, create_graph: bool) -> torch.Tens
 class VJPFlow(BaseFlow):
     """Base Flow plus the action(output)-guided latent z~ = mu(z) + gamma sigma(z) * J^T y."""
 
-    def __init__(self, in_dim: int = 4, hidden: int = HIDDEN, out_dim: int = 2, gamma: float = 1.0, kl_weight: float = 1.0):
+    def __init__(
+        self, in_dim: int = 4, hidden: int = HIDDEN, out_dim: int = 2, gamma: float = 1.0, kl_weight: float = 1.0
+    ):
         super().__init__(in_dim, hidden, out_dim)
         self.mu = nn.Linear(hidden, hidden)
         self.logvar = nn.Linear(hidden, hidden)
@@ -183,8 +187,16 @@ def predict(model: BaseFlow, inputs: torch.Tensor, batch: int = 256) -> tuple[to
     return torch.cat(preds), torch.cat(latents)
 
 
-def train_model(model: BaseFlow, inputs: torch.Tensor, targets: torch.Tensor, epochs: int, seed: int,
-                lr: float = 1e-3, batch_size: int = 32, bar=None) -> list[float]:
+def train_model(
+    model: BaseFlow,
+    inputs: torch.Tensor,
+    targets: torch.Tensor,
+    epochs: int,
+    seed: int,
+    lr: float = 1e-3,
+    batch_size: int = 32,
+    bar=None,
+) -> list[float]:
     """Adam on MSE(prediction, target) + the model's extra loss; returns the mean loss of each epoch."""
     opt = torch.optim.Adam(model.parameters(), lr=lr)
     gen = torch.Generator().manual_seed(seed)
@@ -215,7 +227,9 @@ def pca2(latents: np.ndarray) -> np.ndarray:
     return (centred @ vt[:2].T).reshape(*latents.shape[:-1], 2)
 
 
-def save_figure(path: str, data: dict[str, np.ndarray], panels: list[tuple[str, np.ndarray, np.ndarray, float]]) -> None:
+def save_figure(
+    path: str, data: dict[str, np.ndarray], panels: list[tuple[str, np.ndarray, np.ndarray, float]]
+) -> None:
     """panels: (title, predictions (S, P-1, 2), latents (S, P-1, D), held-out MSE) for the plotted spirals."""
     import matplotlib
 
@@ -256,7 +270,8 @@ def format_table(results: dict) -> str:
     cfg = results["config"]
     lines = [
         f"Irregular spirals: held-out one-step-ahead MSE vs the clean trajectory "
-        f"({cfg['n_test']} held-out spirals, {cfg['seeds']} seed(s), {cfg['epochs']} epochs; std = sample std over seeds)",
+        f"({cfg['n_test']} held-out spirals, {cfg['seeds']} seed(s), {cfg['epochs']} epochs; "
+        "std = sample std over seeds)",
         f"{'model':<17}{'MSE mean':>12}{'MSE std':>12}   per seed",
     ]
     for key, name in (("base", "Base Flow"), ("vjp", "VJP-Guided Flow")):
@@ -266,14 +281,26 @@ def format_table(results: dict) -> str:
     vjp_m, _ = mean_std(results["vjp"])
     paired = [100.0 * (1 - v / b) for b, v in zip(results["base"], results["vjp"])]
     pm, ps = mean_std(paired)
-    lines.append(f"Relative improvement 1 - VJP/Base: {100.0 * (1 - vjp_m / base_m):.1f}% (of the means); "
-                 f"per seed {pm:.1f} +/- {ps:.1f}%   [paper: 0.0095 vs 0.0052, 45.3%]")
+    lines.append(
+        f"Relative improvement 1 - VJP/Base: {100.0 * (1 - vjp_m / base_m):.1f}% (of the means); "
+        f"per seed {pm:.1f} +/- {ps:.1f}%   [paper: 0.0095 vs 0.0052, 45.3%]"
+    )
     return "\n".join(lines)
 
 
-def run(seeds: int = 3, epochs: int = 100, out: str = "outputs/spiral", n_spirals: int = 1000, n_points: int = 100,
-        data_seed: int = 0, gamma: float = 1.0, kl_weight: float = 1.0, lr: float = 1e-3, batch_size: int = 32,
-        progress: bool = True) -> dict:
+def run(
+    seeds: int = 3,
+    epochs: int = 100,
+    out: str = "outputs/spiral",
+    n_spirals: int = 1000,
+    n_points: int = 100,
+    data_seed: int = 0,
+    gamma: float = 1.0,
+    kl_weight: float = 1.0,
+    lr: float = 1e-3,
+    batch_size: int = 32,
+    progress: bool = True,
+) -> dict:
     from tqdm import tqdm
 
     if seeds < 1 or epochs < 1:
@@ -288,11 +315,28 @@ def run(seeds: int = 3, epochs: int = 100, out: str = "outputs/spiral", n_spiral
     x_test, y_test = tensors["inputs"][test_idx], tensors["target_clean"][test_idx]
     plot_data = {k: data[k][perm[n_train:][:PLOT_SPIRALS]] for k in ("clean", "obs")}
 
-    results = {"config": {"seeds": seeds, "epochs": epochs, "n_spirals": n_spirals, "n_points": n_points,
-                          "n_train": n_train, "n_test": n_spirals - n_train, "data_seed": data_seed, "gamma": gamma,
-                          "kl_weight": kl_weight, "lr": lr, "batch_size": batch_size, "hidden": HIDDEN,
-                          "lstm_layers": LAYERS, "torch_threads": torch.get_num_threads()},
-               "base": [], "vjp": [], "final_train_loss": {"base": [], "vjp": []}, "seconds": {"base": [], "vjp": []}}
+    results = {
+        "config": {
+            "seeds": seeds,
+            "epochs": epochs,
+            "n_spirals": n_spirals,
+            "n_points": n_points,
+            "n_train": n_train,
+            "n_test": n_spirals - n_train,
+            "data_seed": data_seed,
+            "gamma": gamma,
+            "kl_weight": kl_weight,
+            "lr": lr,
+            "batch_size": batch_size,
+            "hidden": HIDDEN,
+            "lstm_layers": LAYERS,
+            "torch_threads": torch.get_num_threads(),
+        },
+        "base": [],
+        "vjp": [],
+        "final_train_loss": {"base": [], "vjp": []},
+        "seconds": {"base": [], "vjp": []},
+    }
     panels = []
     bar = tqdm(total=2 * seeds * epochs, desc="spiral", unit="epoch", disable=not progress)
     for seed in range(seeds):
@@ -335,8 +379,19 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--no-progress", action="store_true", help="hide the tqdm bar")
     a = p.parse_args(argv)
     torch.set_num_threads(a.threads)
-    results = run(a.seeds, a.epochs, a.out, a.n_spirals, a.n_points, a.data_seed, a.gamma, a.kl_weight, a.lr,
-                  a.batch_size, progress=not a.no_progress)
+    results = run(
+        a.seeds,
+        a.epochs,
+        a.out,
+        a.n_spirals,
+        a.n_points,
+        a.data_seed,
+        a.gamma,
+        a.kl_weight,
+        a.lr,
+        a.batch_size,
+        progress=not a.no_progress,
+    )
     print(results["table"])
     print(f"figure: {results['png']}")
     return results

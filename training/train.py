@@ -8,6 +8,7 @@ loss_curve.png and checkpoints/{latest,epoch_NNNN}.pt (state dicts only: torch.l
 Re-running the same command with --resume continues from checkpoints/latest.pt and reproduces an uninterrupted
 run exactly: each epoch's shuffling and noise come from a generator seeded by (seed, epoch, rank).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -21,7 +22,6 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 import torch.distributed as dist
 from tqdm import tqdm
@@ -30,7 +30,18 @@ from training import data as data_lib
 from training.config import ALGOS, LOWDIM_ENCODERS, PRESETS, REDUCTIONS, PolicyConfig, TrainConfig
 from training.model import EMA, DiffusionPolicy
 
-METRIC_FIELDS = ["epoch", "step", "lr", "loss", "loss_dp", "loss_cont", "loss_kl", "loss_lh", "val_action_mse", "seconds"]
+METRIC_FIELDS = [
+    "epoch",
+    "step",
+    "lr",
+    "loss",
+    "loss_dp",
+    "loss_cont",
+    "loss_kl",
+    "loss_lh",
+    "val_action_mse",
+    "seconds",
+]
 
 
 def cosine_with_warmup(warmup: int, total: int):
@@ -117,27 +128,54 @@ def parse_args(argv=None):
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     for f in dataclasses.fields(TrainConfig):
         if f.name != "extra":
-            p.add_argument("--" + f.name.replace("_", "-"), type=type(f.default) if f.name != "betas" else float,
-                           nargs=2 if f.name == "betas" else None, default=None)
+            p.add_argument(
+                "--" + f.name.replace("_", "-"),
+                type=type(f.default) if f.name != "betas" else float,
+                nargs=2 if f.name == "betas" else None,
+                default=None,
+            )
     for name in ("horizon", "n_obs_steps", "n_action_steps", "num_inference_steps", "lowdim_hidden"):
         p.add_argument("--" + name.replace("_", "-"), type=int, default=None)
-    for name in ("gamma", "tau", "lambda_cont", "lambda_kl", "lambda_lh", "obs_min_range", "target_scale",
-                 "sample_eps_scale"):
+    for name in (
+        "gamma",
+        "tau",
+        "lambda_cont",
+        "lambda_kl",
+        "lambda_lh",
+        "obs_min_range",
+        "target_scale",
+        "sample_eps_scale",
+    ):
         p.add_argument("--" + name.replace("_", "-"), type=float, default=None)
     for name in ("dp_reduction", "kl_reduction"):
-        p.add_argument("--" + name.replace("_", "-"), choices=REDUCTIONS, default=None,
-                       help="default: the preset's reading (README, preset table)")
-    p.add_argument("--kl-stop-prior-grad", action="store_true", default=None,
-                   help="ablation: the paper preset's KL prior mean as a stop-gradient")
+        p.add_argument(
+            "--" + name.replace("_", "-"),
+            choices=REDUCTIONS,
+            default=None,
+            help="default: the preset's reading (README, preset table)",
+        )
+    p.add_argument(
+        "--kl-stop-prior-grad",
+        action="store_true",
+        default=None,
+        help="ablation: the paper preset's KL prior mean as a stop-gradient",
+    )
     p.add_argument("--down-dims", type=int, nargs="+", default=None)
-    p.add_argument("--lowdim-encoder", choices=LOWDIM_ENCODERS, default=None,
-                   help="low-dim keys through an MLP (default) or as they are (identity)")
+    p.add_argument(
+        "--lowdim-encoder",
+        choices=LOWDIM_ENCODERS,
+        default=None,
+        help="low-dim keys through an MLP (default) or as they are (identity)",
+    )
     p.add_argument("--crop", type=int, nargs=2, default=None, help="image crop H W (default 84 84)")
     p.add_argument("--val-steps", type=int, default=10, help="denoising steps for validation sampling (DDIM)")
     p.add_argument("--task", default=None, help="task name recorded in the bundle's training summary")
-    p.add_argument("--recipe", default=None,
-                   help="a task's recipe (name in training/recipes/ or a JSON path): its flags are the defaults, "
-                        "flags given here override them")
+    p.add_argument(
+        "--recipe",
+        default=None,
+        help="a task's recipe (name in training/recipes/ or a JSON path): its flags are the defaults, "
+        "flags given here override them",
+    )
     args = p.parse_args(argv)
     if args.recipe is not None:
         p.set_defaults(**recipe_flags(args.recipe))
@@ -158,19 +196,41 @@ def recipe_flags(name_or_path: str) -> dict:
 
 
 def build_configs(args, obs_spec: dict, action_dim: int) -> tuple[PolicyConfig, TrainConfig]:
-    overrides = {k: getattr(args, k) for k in ("horizon", "n_obs_steps", "n_action_steps", "num_inference_steps",
-                                               "lowdim_hidden", "gamma", "tau", "lambda_cont", "lambda_kl",
-                                               "lambda_lh", "down_dims", "lowdim_encoder", "obs_min_range", "target_scale",
-                                               "sample_eps_scale", "dp_reduction", "kl_reduction",
-                                               "kl_stop_prior_grad") if getattr(args, k) is not None}
+    overrides = {
+        k: getattr(args, k)
+        for k in (
+            "horizon",
+            "n_obs_steps",
+            "n_action_steps",
+            "num_inference_steps",
+            "lowdim_hidden",
+            "gamma",
+            "tau",
+            "lambda_cont",
+            "lambda_kl",
+            "lambda_lh",
+            "down_dims",
+            "lowdim_encoder",
+            "obs_min_range",
+            "target_scale",
+            "sample_eps_scale",
+            "dp_reduction",
+            "kl_reduction",
+            "kl_stop_prior_grad",
+        )
+        if getattr(args, k) is not None
+    }
     if args.crop is not None:
         overrides["crop_shape"] = tuple(args.crop)
     pcfg = PolicyConfig(obs_spec=obs_spec, action_dim=action_dim, algo=args.algo, preset=args.preset, **overrides)
     tdefaults = {}
     if any(s["image"] for s in obs_spec.values()):
         tdefaults["batch_size"] = 64
-    tkw = {f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)
-           if f.name != "extra" and getattr(args, f.name) is not None}
+    tkw = {
+        f.name: getattr(args, f.name)
+        for f in dataclasses.fields(TrainConfig)
+        if f.name != "extra" and getattr(args, f.name) is not None
+    }
     tcfg = TrainConfig(**{**tdefaults, **tkw}, extra={"task": args.task or Path(args.data).stem})
     if isinstance(tcfg.betas, list):
         tcfg.betas = tuple(tcfg.betas)
@@ -200,8 +260,12 @@ def main(argv=None) -> int:
     else:
         pcfg, tcfg = build_configs(args, data_lib.infer_obs_spec(data), int(data["action"].shape[-1]))
     train_eps, val_eps = data_lib.split_episodes(len(ends), tcfg.val_ratio, tcfg.seed)
-    mk = lambda eps: data_lib.SequenceDataset(data, ends, eps, list(pcfg.obs_spec), pcfg.horizon,
-                                              pcfg.n_obs_steps, pcfg.n_action_steps)
+
+    def mk(eps):
+        return data_lib.SequenceDataset(
+            data, ends, eps, list(pcfg.obs_spec), pcfg.horizon, pcfg.n_obs_steps, pcfg.n_action_steps
+        )
+
     train_set, val_set = mk(train_eps), mk(val_eps)
     if len(train_set) == 0:
         raise SystemExit(f"{args.data}: no training windows (episodes shorter than the horizon?)")
@@ -211,12 +275,12 @@ def main(argv=None) -> int:
     policy.set_normalizer(data_lib.normalizer_stats(data, pcfg.obs_spec, pcfg.obs_min_range))
     ema = EMA(policy, tcfg.ema_power, tcfg.ema_max_decay)
     model = torch.nn.parallel.DistributedDataParallel(policy) if world > 1 else policy
-    opt = torch.optim.AdamW(policy.parameters(), lr=tcfg.lr, betas=tcfg.betas, weight_decay=tcfg.weight_decay,
-                            fused=True)
+    opt = torch.optim.AdamW(
+        policy.parameters(), lr=tcfg.lr, betas=tcfg.betas, weight_decay=tcfg.weight_decay, fused=True
+    )
     per_rank = len(train_set) // world
     steps_per_epoch = max(1, math.ceil(per_rank / tcfg.batch_size))
-    sched = torch.optim.lr_scheduler.LambdaLR(
-        opt, cosine_with_warmup(tcfg.warmup_steps, steps_per_epoch * tcfg.epochs))
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, cosine_with_warmup(tcfg.warmup_steps, steps_per_epoch * tcfg.epochs))
 
     start_epoch, step = 0, 0
     if args.resume:
@@ -231,26 +295,47 @@ def main(argv=None) -> int:
     metrics_path = out / "metrics.csv"
     if main_proc:
         ckpt_dir.mkdir(parents=True, exist_ok=True)
-        (out / "config.json").write_text(json.dumps({
-            "policy": dataclasses.asdict(pcfg), "train": dataclasses.asdict(tcfg),
-            "data": {"path": str(args.data), "episodes": len(ends), "train_episodes": len(train_eps),
-                     "val_episodes": len(val_eps)}, "world_size": world}, indent=2))
+        (out / "config.json").write_text(
+            json.dumps(
+                {
+                    "policy": dataclasses.asdict(pcfg),
+                    "train": dataclasses.asdict(tcfg),
+                    "data": {
+                        "path": str(args.data),
+                        "episodes": len(ends),
+                        "train_episodes": len(train_eps),
+                        "val_episodes": len(val_eps),
+                    },
+                    "world_size": world,
+                },
+                indent=2,
+            )
+        )
         if not args.resume:
             with open(metrics_path, "w", newline="") as f:
                 csv.writer(f).writerow(METRIC_FIELDS)
         n_params = sum(p.numel() for p in policy.parameters())
-        print(f"{pcfg.algo}/{pcfg.preset}: {n_params / 1e6:.2f} M parameters, {len(train_eps)} train / "
-              f"{len(val_eps)} val episodes, {len(train_set)} windows, {steps_per_epoch} steps/epoch x {world} "
-              f"process(es) on {device}", flush=True)
+        print(
+            f"{pcfg.algo}/{pcfg.preset}: {n_params / 1e6:.2f} M parameters, {len(train_eps)} train / "
+            f"{len(val_eps)} val episodes, {len(train_set)} windows, {steps_per_epoch} steps/epoch x {world} "
+            f"process(es) on {device}",
+            flush=True,
+        )
 
-    bar = tqdm(range(start_epoch, tcfg.epochs), disable=not main_proc, desc="train", unit="epoch",
-               initial=start_epoch, total=tcfg.epochs)
+    bar = tqdm(
+        range(start_epoch, tcfg.epochs),
+        disable=not main_proc,
+        desc="train",
+        unit="epoch",
+        initial=start_epoch,
+        total=tcfg.epochs,
+    )
     row = {}
     for epoch in bar:
         t0 = time.time()
         torch.manual_seed(epoch_seed(tcfg.seed, epoch, rank))
         perm = torch.randperm(len(train_set), generator=torch.Generator().manual_seed(epoch_seed(tcfg.seed, epoch, -1)))
-        mine = perm[rank * per_rank:(rank + 1) * per_rank]
+        mine = perm[rank * per_rank : (rank + 1) * per_rank]
         model.train()
         sums, count = {}, 0
         for idx in mine.split(tcfg.batch_size):
@@ -266,20 +351,37 @@ def main(argv=None) -> int:
             count += 1
             for k, v in {"loss": loss, **terms}.items():
                 sums[k] = sums.get(k, 0.0) + float(v.detach())
-        row = {"epoch": epoch, "step": step, "lr": sched.get_last_lr()[0],
-               **{k: v / max(count, 1) for k, v in sums.items()}}
+        row = {
+            "epoch": epoch,
+            "step": step,
+            "lr": sched.get_last_lr()[0],
+            **{k: v / max(count, 1) for k, v in sums.items()},
+        }
         if main_proc and ((epoch + 1) % tcfg.val_every == 0 or epoch + 1 == tcfg.epochs):
-            row["val_action_mse"] = validation_mse(ema.model, val_set if len(val_set) else train_set,
-                                                   tcfg.batch_size, tcfg.val_batches, args.val_steps, device)
+            row["val_action_mse"] = validation_mse(
+                ema.model,
+                val_set if len(val_set) else train_set,
+                tcfg.batch_size,
+                tcfg.val_batches,
+                args.val_steps,
+                device,
+            )
         row["seconds"] = time.time() - t0
         if main_proc:
             with open(metrics_path, "a", newline="") as f:
                 csv.DictWriter(f, METRIC_FIELDS).writerow(row)
-            bar.set_postfix(loss=f"{row.get('loss', float('nan')):.4f}",
-                            val=f"{row.get('val_action_mse', float('nan')):.4f}")
+            bar.set_postfix(
+                loss=f"{row.get('loss', float('nan')):.4f}", val=f"{row.get('val_action_mse', float('nan')):.4f}"
+            )
             if (epoch + 1) % tcfg.checkpoint_every == 0 or epoch + 1 == tcfg.epochs:
-                state = {"model": policy.state_dict(), "ema": ema.state_dict(), "optimizer": opt.state_dict(),
-                         "lr_scheduler": sched.state_dict(), "epoch": epoch, "step": step}
+                state = {
+                    "model": policy.state_dict(),
+                    "ema": ema.state_dict(),
+                    "optimizer": opt.state_dict(),
+                    "lr_scheduler": sched.state_dict(),
+                    "epoch": epoch,
+                    "step": step,
+                }
                 torch.save(state, ckpt_dir / f"epoch_{epoch + 1:04d}.pt")
                 torch.save(state, latest)
     bar.close()
