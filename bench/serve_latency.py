@@ -1,11 +1,13 @@
-"""Per-chunk latency and throughput of the policy server (prints, no asserts).
+"""Per-chunk latency and throughput of the policy server, beside an openpi-style reference (prints, no asserts).
 
-    python bench/serve_latency.py [BUNDLE_DIR] [--n 200] [--seconds 2] [--steps N]
+    python bench/serve_latency.py [BUNDLE_DIR | --tiny] [--n 200] [--seconds 2] [--steps N]
 
-BUNDLE_DIR defaults to the embedded default bundle (server/default_models/<name>/<version>).  In one run:
+BUNDLE_DIR defaults to the embedded default bundle (server/default_models/<name>/<version>); ``--tiny`` serves the
+hand-built bundle of tests/server_tiny_bundle.py, whose inference is nearly free.  In one run:
 * latency p50/p99 at batch 1: bare onnxruntime in-process (OrtPolicy.predict with per-seed noise), over HTTP
-  (msgpack, kept-alive connection) and over Zenoh (a querier on tcp/127.0.0.1) against a real
-  `uvicorn server.app:app` subprocess, and the overhead each transport adds over bare onnxruntime;
+  (msgpack, kept-alive connection), over Zenoh (a querier on tcp/127.0.0.1) and over our WebSocket against a real
+  `uvicorn server.app:app` subprocess, and over an openpi-style WebSocket server (bench/openpi_style_server.py,
+  its own process, same OrtPolicy), with the overhead each adds over bare onnxruntime;
 * throughput (chunks/s) with 1, 4 and 16 concurrent HTTP clients, dynamic batching on and off.
 Every loop is bounded by --n requests or --seconds.
 """
@@ -179,6 +181,58 @@ def latency_zenoh(zport, bundle, steps, n, seconds):
     return lat
 
 
+def latency_ws(uri, bundle, steps, n, seconds, full_request: bool):
+    """Round trips over a WebSocket: our server takes a full request (seed, steps); the openpi-style reference
+    takes the bare observation dict, as openpi-client sends it."""
+    from websockets.sync.client import connect
+
+    obs = make_obs(bundle)
+    lat, t_end = [], time.monotonic() + seconds
+    with connect(uri, compression=None, max_size=None) as ws:
+        wire.unpackb(ws.recv())  # the model info sent on connect
+        for i in range(n + 5):
+            msg = {"obs": obs, "seed": i, "num_inference_steps": steps} if full_request else obs
+            body = wire.packb(msg)
+            t0 = time.perf_counter()
+            ws.send(body)
+            reply = ws.recv()
+            if isinstance(reply, str):
+                raise RuntimeError(f"websocket predict failed: {reply[:200]}")
+            wire.unpackb(reply)
+            if i >= 5:
+                lat.append(time.perf_counter() - t0)
+            if time.monotonic() > t_end:
+                break
+    return lat
+
+
+def openpi_style_latency(bundle, steps, n, seconds, threads):
+    port = free_port()
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            str(REPO / "bench" / "openpi_style_server.py"),
+            str(bundle.path),
+            str(port),
+            "--threads",
+            str(threads),
+        ],
+        cwd=REPO,
+    )
+    try:
+        deadline = time.monotonic() + 60
+        while True:
+            try:
+                return latency_ws(f"ws://127.0.0.1:{port}", bundle, steps, n, seconds, full_request=False)
+            except OSError:
+                if time.monotonic() > deadline or proc.poll() is not None:
+                    raise SystemExit("the openpi-style reference server did not start") from None
+                time.sleep(0.2)
+    finally:
+        proc.terminate()
+        proc.wait(10)
+
+
 def throughput(port, path, bundle, steps, clients, seconds):
     obs = make_obs(bundle)
     counts = [0] * clients
@@ -217,11 +271,22 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     embedded = sorted(p.parent for p in (REPO / "server" / "default_models").glob("*/*/model.json"))
     ap.add_argument("bundle", nargs="?", default=str(embedded[0]) if embedded else None)
+    ap.add_argument(
+        "--tiny",
+        action="store_true",
+        help="serve the hand-built tiny bundle of tests/ instead: "
+        "inference costs almost nothing, so what is left is transport, codec and framework",
+    )
     ap.add_argument("--n", type=int, default=200, help="latency samples per path (bounded also by --seconds)")
     ap.add_argument("--seconds", type=float, default=2.0, help="time bound of each latency path / throughput cell")
     ap.add_argument("--steps", type=int, default=None, help="num_inference_steps (default: the bundle's default)")
     ap.add_argument("--threads", type=int, default=None, help="ORT intra-op threads (default: server default)")
     args = ap.parse_args()
+    if args.tiny:
+        sys.path.insert(0, str(REPO / "tests"))
+        from server_tiny_bundle import make_tiny_bundle
+
+        args.bundle = make_tiny_bundle(Path(tempfile.mkdtemp(prefix="tiny-bundle-")))
     try:
         bundle = read_bundle(args.bundle)
     except Exception as e:  # noqa: BLE001
@@ -246,6 +311,7 @@ def main():
         if time.monotonic() > t_end:
             break
     del pol
+    lat_ref = openpi_style_latency(bundle, steps, args.n, args.seconds, threads)
 
     path = f"/v1/models/{bundle.name}/predict"
     with tempfile.TemporaryDirectory() as tmp:
@@ -255,6 +321,14 @@ def main():
         try:
             lat_http = latency_http(srv.port, path, bundle, steps, args.n, args.seconds)
             lat_zenoh = latency_zenoh(zport, bundle, steps, args.n, args.seconds)
+            lat_ws = latency_ws(
+                f"ws://127.0.0.1:{srv.port}/v1/models/{bundle.name}/ws",
+                bundle,
+                steps,
+                args.n,
+                args.seconds,
+                full_request=True,
+            )
             tp_on = {c: throughput(srv.port, path, bundle, steps, c, args.seconds) for c in (1, 4, 16)}
         finally:
             srv.close()
@@ -267,7 +341,12 @@ def main():
     b50, b99 = pct(bare)
     print("\nlatency per chunk at batch 1 (ms)      p50      p99     n   overhead p50 vs bare")
     print(f"  bare onnxruntime in-process     {b50:8.2f} {b99:8.2f} {len(bare):5d}")
-    for name, lat in (("HTTP (msgpack, keep-alive)", lat_http), ("Zenoh (query, tcp loopback)", lat_zenoh)):
+    for name, lat in (
+        ("HTTP (msgpack, keep-alive)", lat_http),
+        ("Zenoh (query, tcp loopback)", lat_zenoh),
+        ("our WebSocket (openpi protocol)", lat_ws),
+        ("openpi-style reference server", lat_ref),
+    ):
         p50, p99 = pct(lat)
         print(f"  {name:31s} {p50:8.2f} {p99:8.2f} {len(lat):5d}   {p50 - b50:+8.2f}")
     print("\nthroughput over HTTP (chunks/s)   batching on   batching off")

@@ -2,7 +2,8 @@
 
     python bench/train_step.py [--steps 20] [--threads N] [--only NAME] [--data X.zarr]
 
-1. DP-AG over DP (below).
+1. DP-AG over DP (below), for each preset: ``paper`` (double backward through the U-Net: its VJP keeps a
+   second-order graph) and ``reference`` (the released code's detached VJP, no second-order graph).
 2. ``--data X.zarr``: a whole DP step on real windows of a dataset (sample the batch, forward, backward, optimiser,
    EMA), before and after the throughput work: per-sample collation + a per-parameter EMA loop + foreach AdamW
    (before) against batched window indexing + a foreach EMA + fused AdamW (after), and the recipes' batch sizes
@@ -25,7 +26,21 @@ import torch
 from training.config import PolicyConfig
 from training.model import EMA, DiffusionPolicy
 
+VARIANTS = {
+    "dp": {"algo": "dp"},
+    "dpag paper": {"algo": "dpag"},
+    "dpag reference": {"algo": "dpag", "preset": "reference"},
+}
+# the recipes' low-dim model (training/recipes/*.json); the other configurations use PolicyConfig's defaults
+CONFIG_MODEL = {"low-dim recipe (batch 64)": {"down_dims": (32, 64, 128)}}
 CONFIGS = {
+    "low-dim recipe (batch 64)": (
+        {
+            "agent_pos": {"shape": [3], "dtype": "float32", "image": False},
+            "candies": {"shape": [6], "dtype": "float32", "image": False},
+        },
+        64,
+    ),
     "low-dim (batch 256)": (
         {
             "agent_pos": {"shape": [3], "dtype": "float32", "image": False},
@@ -132,28 +147,29 @@ def main() -> None:
         if a.only and name != a.only:
             continue
         models, opts = {}, {}
-        for algo in ("dp", "dpag"):
+        for variant, kw in VARIANTS.items():
             torch.manual_seed(0)
-            cfg = PolicyConfig(obs_spec=spec, action_dim=2, algo=algo)
-            models[algo] = DiffusionPolicy(cfg).train()
-            opts[algo] = torch.optim.AdamW(models[algo].parameters(), lr=1e-4)
+            cfg = PolicyConfig(obs_spec=spec, action_dim=2, **CONFIG_MODEL.get(name, {}), **kw)
+            models[variant] = DiffusionPolicy(cfg).train()
+            opts[variant] = torch.optim.AdamW(models[variant].parameters(), lr=1e-4)
         data = make_batch(spec, batch, models["dp"].cfg)
-        times = {"dp": [], "dpag": []}
+        times = {v: [] for v in VARIANTS}
         for i in range(a.warmup + a.steps):
-            for algo in ("dp", "dpag"):
+            for variant in VARIANTS:
                 t0 = time.perf_counter()
-                loss, _ = models[algo](data)
-                opts[algo].zero_grad(set_to_none=True)
+                loss, _ = models[variant](data)
+                opts[variant].zero_grad(set_to_none=True)
                 loss.backward()
-                opts[algo].step()
+                opts[variant].step()
                 if i >= a.warmup:
-                    times[algo].append(time.perf_counter() - t0)
-        dp, ag = statistics.median(times["dp"]), statistics.median(times["dpag"])
-        rows.append((name, dp * 1e3, ag * 1e3, ag / dp))
+                    times[variant].append(time.perf_counter() - t0)
+        rows.append((name, {v: statistics.median(t) * 1e3 for v, t in times.items()}))
     if rows:
-        print(f"\n{'configuration':<24} {'DP ms/step':>11} {'DP-AG ms/step':>14} {'DP-AG / DP':>11}")
-        for name, dp, ag, r in rows:
-            print(f"{name:<24} {dp:>11.1f} {ag:>14.1f} {r:>10.2f}x")
+        heads = "".join(f" {v + ' ms':>20}" for v in VARIANTS)
+        print(f"\n{'configuration':<34}{heads} {'paper / DP':>11} {'reference / DP':>15}")
+        for name, ms in rows:
+            cells = "".join(f" {ms[v]:>20.1f}" for v in VARIANTS)
+            print(f"{name:<34}{cells} {ms['dpag paper'] / ms['dp']:>10.2f}x {ms['dpag reference'] / ms['dp']:>14.2f}x")
     if a.data:
         dataset_steps(a.data, a.steps, a.warmup)
 

@@ -8,6 +8,7 @@ work and finish what they hold, so in-flight requests complete on the old model.
 
 from __future__ import annotations
 
+import ctypes
 import logging
 import threading
 from collections.abc import Callable
@@ -24,6 +25,23 @@ log = logging.getLogger("dpag.server")
 
 #: how long an unloaded model's batcher keeps computing what it already holds
 RETIRE_DRAIN_S = 30.0
+
+
+def _malloc_trim() -> None:
+    """Hand the heap's free pages back to the OS (glibc; elsewhere nothing to do). A retired model's onnxruntime
+    sessions are freed, but glibc keeps their pages: without this, RSS kept about 0.5 MB per reload."""
+    try:
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
+
+
+def _release(retired: list[ModelEntry]) -> None:
+    """Once the retired models' batchers have finished what they held, drop them and return their memory."""
+    for e in retired:
+        e.batcher.join(RETIRE_DRAIN_S + 1.0)
+    retired.clear()
+    _malloc_trim()
 
 
 @dataclass(frozen=True)
@@ -171,12 +189,15 @@ class Registry:
                     )
             self._entries, self._names_found, self.errors = entries, names, errors
             self.loaded = True
-            for name, e in old.items():
-                if entries.get(name) is not e:
-                    e.batcher.close(RETIRE_DRAIN_S)
+            retired = [e for name, e in old.items() if entries.get(name) is not e]
+            for e in retired:
+                e.batcher.close(RETIRE_DRAIN_S)
+            del old
         self.metrics.models_loaded.set(len(entries))
         for fn in self.listeners:
             fn(entries)
+        if retired:
+            threading.Thread(target=_release, args=(retired,), name="dpag-release", daemon=True).start()
         return self.summary()
 
     def close(self, drain_s: float) -> None:

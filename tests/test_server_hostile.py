@@ -9,6 +9,7 @@ import urllib.parse
 import httpx
 import numpy as np
 import pytest
+from conftest import REPO
 from server_harness import ServerThread, obs_for
 
 from client import PolicyClient, PolicyServerError, wire
@@ -239,3 +240,55 @@ def test_a_map_with_a_million_keys_is_refused_at_decode_with_a_small_error(srv, 
         many = {f"k{i}": 0 for i in range(500)}  # under the map limit: a 422, capped
         r = c.post("/v1/predict", content=msgpack.packb({"obs": many}), headers=MP)
         assert r.status_code == 422 and len(r.content) < 4096 and "more" in wire.unpackb(r.content)["error"]["message"]
+
+
+@pytest.mark.slow
+def test_rss_stays_flat_over_reloads_under_zenoh_load(tmp_path):
+    """Finding 5: reloads under Zenoh load kept every retired model (240-280 MB per 20 reloads). After the first
+    reloads (two models coexist during a swap), 30 more reloads under load add < 10% RSS."""
+    import gc
+    import threading
+    import time
+
+    from server_harness import copy_bundle, free_port, zenoh_config
+
+    from client import ZenohPolicyClient
+    from server.bundle import OrtPolicy
+
+    def rss_mb() -> float:
+        return int(next(ln for ln in open("/proc/self/status") if ln.startswith("VmRSS")).split()[1]) / 1024
+
+    src = next((REPO / "server" / "default_models").glob("*/*"))
+    bundle = read_bundle(src)
+    copy_bundle(src, tmp_path / "models")
+    port = free_port()
+    cfg = zenoh_config(tmp_path / "server.json5", listen=[f"tcp/127.0.0.1:{port}"])
+    s = settings(tmp_path / "models", zenoh=True, zenoh_config=cfg, zenoh_prefix="rss")
+    with ServerThread(s) as srv, httpx.Client(base_url=srv.url, timeout=60) as admin:
+        stop = threading.Event()
+
+        def load():
+            c = ZenohPolicyClient(bundle.name, prefix="rss", connect=[f"tcp/127.0.0.1:{port}"], timeout_s=30)
+            obs = obs_for(bundle)
+            while not stop.is_set():
+                c.predict(obs)
+            c.close()
+
+        clients = [threading.Thread(target=load) for _ in range(2)]
+        [t.start() for t in clients]
+        try:
+            for _ in range(5):
+                assert admin.post("/v1/admin/reload").status_code == 200
+            time.sleep(1.0)
+            start = rss_mb()
+            for _ in range(30):
+                assert admin.post("/v1/admin/reload").status_code == 200
+            time.sleep(1.0)
+            end = rss_mb()
+        finally:
+            stop.set()
+            [t.join(30) for t in clients]
+        gc.collect()
+        live = sum(isinstance(o, OrtPolicy) for o in gc.get_objects())
+    assert live <= 2, f"{live} onnxruntime policies still alive"
+    assert end < 1.10 * start, f"RSS {start:.0f} MB -> {end:.0f} MB over 30 reloads"
