@@ -88,6 +88,20 @@ def test_reference_likelihood_term_reaches_the_network():
     assert all(g is not None for g in grads) and sum(g.abs().sum() for g in grads) > 0
 
 
+def test_reference_target_without_a_graph_gives_the_same_gradient():
+    """The reference preset computes its stop-gradient eps~ under no_grad when the likelihood term is off; the
+    gradient must equal the straightforward version's (eps~ computed with a graph, then detached)."""
+    b = batch()
+    grads = []
+    for lh in (0.0, 1e-30):  # 1e-30: the graph path, a likelihood weight too small to change a float32 gradient
+        p, loss, _ = terms_of(cfg(preset="reference", lambda_lh=lh), b)
+        loss.backward()
+        grads.append([q.grad.clone() for q in p.parameters() if q.grad is not None])
+    assert len(grads[0]) == len(grads[1])
+    for g0, g1 in zip(*grads):
+        torch.testing.assert_close(g0, g1, rtol=1e-5, atol=1e-7)
+
+
 def test_stop_gradient_on_the_prior_mean_changes_only_the_encoder_gradient_of_the_kl():
     b = batch()
     grads = {}

@@ -102,6 +102,8 @@ def test_tiny_end_to_end_run(tmp_path, capsys):
     try:
         results = spiral.main(
             [
+                "--protocol",
+                "next-step",
                 "--n-spirals",
                 "20",
                 "--n-points",
@@ -127,3 +129,33 @@ def test_tiny_end_to_end_run(tmp_path, capsys):
         row = re.search(rf"^{name}\s+(\S+)\s+(\S+)", out, re.M)
         assert row and all(math.isfinite(float(x)) for x in row.groups())
     assert re.search(r"Relative improvement 1 - VJP/Base: -?\d+\.\d%", out)
+
+
+def test_paper_protocol_data_and_a_tiny_run(tmp_path):
+    from training import spiral_paper as sp
+
+    d = sp.chen_spirals(20, seed=1)
+    assert d["t"].shape == (20, sp.N_POINTS) and d["obs"].shape == (20, sp.N_POINTS, 2)
+    assert (np.diff(d["t"], axis=1) > 0).all() and (d["t"][:, 0] == 0).all()  # sorted irregular times from 0
+    assert d["cw"].sum() == 10  # half clockwise
+    assert np.all((d["sigma"] >= 0.02) & (d["sigma"] <= 0.1))
+    ccw = d["clean"][~d["cw"]]  # counter-clockwise spirals are centred at (+5, 0) with r = 0.3 theta <= 0.3 * 6 pi
+    assert np.all(np.linalg.norm(ccw - [5.0, 0.0], axis=-1) <= 0.3 * 6 * np.pi + 1e-4)
+    res = sp.run(seeds=1, epochs=2, out=str(tmp_path), n_spirals=40, progress=False)
+    for key in ("base", "vjp"):
+        r = res[key][0]
+        assert all(np.isfinite(v) for v in r.values()) and r["all_clean"] < 5.0
+    assert (tmp_path / "results_paper.json").exists()
+
+
+def test_vjp_flow_noise_only_in_training():
+    from training import spiral_paper as sp
+
+    torch.manual_seed(0)
+    m = sp.Flow(vjp=True)
+    x, dt_obs, dt_q = torch.randn(3, 50, 2), torch.rand(3, 50), torch.rand(3, 99)
+    m.eval()
+    with torch.no_grad():
+        assert torch.equal(m(x, dt_obs, dt_q), m(x, dt_obs, dt_q))  # xi = 0 at evaluation: deterministic
+    m.train()
+    assert not torch.equal(m(x, dt_obs, dt_q), m(x, dt_obs, dt_q))  # xi ~ N(0, I) in training

@@ -348,7 +348,11 @@ class DiffusionPolicy(nn.Module):
         if ref:
             g = F.normalize(g.detach(), dim=-1)
         z_tilde = mu + cfg.gamma * torch.exp(0.5 * logvar) * g
-        eps_tilde = self.unet(a_k, t, z_tilde.flatten(1))
+        if ref and not cfg.lambda_lh:
+            with torch.no_grad():  # a stop-gradient target: no graph to record (the gradient is the same)
+                eps_tilde = self.unet(a_k, t, z_tilde.flatten(1))
+        else:
+            eps_tilde = self.unet(a_k, t, z_tilde.flatten(1))
         terms["loss_lh"] = chunk_mse(eps_tilde, target, cfg.dp_reduction)  # before the reference's stop-gradient
         if ref:
             eps_tilde = eps_tilde.detach()

@@ -1,6 +1,7 @@
 """Irregular-spiral regression: Base Flow vs VJP-Guided Flow (DP-AG paper, Section 6.1).
 
-Run:  python -m training.spiral [--seeds 3] [--epochs 100] [--out DIR]
+Run:  python -m training.spiral --protocol next-step [--seeds 3] [--epochs 100] [--out DIR]
+(the default ``--protocol paper`` is training.spiral_paper: the paper's protocol)
 
 Dataset (after the neural-ODE spirals of Chen et al. 2018).  ``n_spirals`` (1,000) 2-D Archimedean
 spirals, exactly half counter-clockwise (direction +1) and half clockwise (-1) in shuffled order.
@@ -365,6 +366,13 @@ def run(
 
 def main(argv: list[str] | None = None) -> dict:
     p = argparse.ArgumentParser(prog="python -m training.spiral", description=__doc__.splitlines()[0])
+    p.add_argument(
+        "--protocol",
+        choices=("paper", "next-step"),
+        default="paper",
+        help="paper: Chen et al.'s spirals, reconstruct + extrapolate, latent SDE (training.spiral_paper); "
+        "next-step: this module's earlier one-step-ahead protocol",
+    )
     p.add_argument("--seeds", type=int, default=3, help="number of training seeds (0..seeds-1)")
     p.add_argument("--epochs", type=int, default=100)
     p.add_argument("--out", default="outputs/spiral", help="directory for spiral.png and results.json")
@@ -379,6 +387,13 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--no-progress", action="store_true", help="hide the tqdm bar")
     a = p.parse_args(argv)
     torch.set_num_threads(a.threads)
+    if a.protocol == "paper":
+        from training import spiral_paper
+
+        out = a.out if a.out != "outputs/spiral" else "results/spiral"
+        return spiral_paper.run(
+            a.seeds, a.epochs, out, a.n_spirals, a.data_seed, a.gamma, a.lr, a.batch_size, progress=not a.no_progress
+        )
     results = run(
         a.seeds,
         a.epochs,
