@@ -34,11 +34,25 @@ __all__ = [
     "executed_rows",
     "max_prefix_len",
     "prefix_rows",
+    "zenoh_info_key",
+    "zenoh_predict_key",
 ]
 
 #: Zenoh key-expression prefix of every key (DESIGN.md §6) and the server's built-in loopback endpoint
 DEFAULT_ZENOH_PREFIX = "dpag"
 DEFAULT_ZENOH_ENDPOINT = "tcp/127.0.0.1:7447"
+
+
+def zenoh_predict_key(prefix: str, model: str) -> str:
+    """The queryable that answers predict requests for ``model`` (DESIGN.md §6)."""
+    return f"{prefix}/models/{model}/predict"
+
+
+def zenoh_info_key(prefix: str, model: str) -> str:
+    """The queryable that answers with ``model``'s info map, the same as ``GET /v1/models/{name}``."""
+    return f"{prefix}/models/{model}/info"
+
+
 #: HTTP: the codec's content type, and the header carrying the time a client will still wait (DESIGN.md §5)
 MSGPACK = "application/msgpack"
 TIMEOUT_HEADER = "X-DPAG-Timeout-Ms"

@@ -29,7 +29,7 @@ import numpy as np
 
 from . import wire
 from .errors import PolicyServerError, PolicyTimeout, PolicyUnavailable, error_from_body
-from .protocol import DEFAULT_ZENOH_PREFIX, accept_response, build_request
+from .protocol import DEFAULT_ZENOH_PREFIX, accept_response, build_request, zenoh_info_key, zenoh_predict_key
 from .stats import LatencyStats, Timing
 
 _POLL_S = 0.01
@@ -117,7 +117,7 @@ class ZenohPolicyClient:
         self._cv = threading.Condition()
         try:
             if robot_id is None:
-                self.key = f"{self.prefix}/models/{model}/predict"
+                self.key = zenoh_predict_key(self.prefix, model)
                 self._querier = self._session.declare_querier(self.key, timeout=self.timeout_s)
             else:
                 self.key = f"{self.prefix}/robots/{robot_id}/obs"
@@ -172,15 +172,22 @@ class ZenohPolicyClient:
         return accept_response(self, reply, req, rtt)
 
     def info(self) -> dict:
-        """What Zenoh knows: the key used, whether a server matches it, live server replicas, last reply's model."""
-        last = self.last_response or {}
-        return {
-            "transport": "zenoh",
-            "key": self.key,
-            "model": last.get("model", self.model),
-            "version": last.get("version"),
-            "servers": self._servers(),
-        }
+        """The model's info map from ``<prefix>/models/<model>/info``: the same map as ``GET /v1/models/{name}``
+        over HTTP (the model name is needed: in streaming mode, give ``model=``)."""
+        if not self.model:
+            raise ValueError("info() needs the model's name: create the client with model=...")
+        key = zenoh_info_key(self.prefix, self.model)
+        with self._lock:
+            if self._session is None:
+                raise PolicyUnavailable("the Zenoh client is closed", code="closed")
+            replies = list(self._session.get(key, timeout=self.timeout_s))
+        if not replies:
+            raise PolicyUnavailable(f"no server answered {key} within {self.timeout_s:.3g} s", code="no_server")
+        r = replies[0]
+        body = wire.unpackb((r.ok or r.err).payload.to_bytes())
+        if r.ok is None or not isinstance(body, dict):
+            raise error_from_body(None, body)
+        return body
 
     def health(self) -> dict:
         """``{"live": any server replica alive, "ready": a server matches our key, "servers": [...]}``."""

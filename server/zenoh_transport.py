@@ -23,7 +23,7 @@ import time
 from concurrent.futures import Future
 
 from client import wire
-from client.protocol import DEFAULT_ZENOH_ENDPOINT
+from client.protocol import DEFAULT_ZENOH_ENDPOINT, zenoh_info_key, zenoh_predict_key
 from server import service
 from server.config import Settings
 from server.errors import ApiError
@@ -96,19 +96,26 @@ class ZenohTransport:
                 return
             for name in list(self._queryables):
                 if name not in entries:
-                    self._queryables.pop(name).undeclare()
+                    for q in self._queryables.pop(name):
+                        q.undeclare()
             for name in entries:
                 if name not in self._queryables:
-                    self._queryables[name] = self.session.declare_queryable(
-                        f"{self.prefix}/models/{name}/predict", lambda q, n=name: self._on_query(n, q), complete=True
+                    self._queryables[name] = (
+                        self.session.declare_queryable(
+                            zenoh_predict_key(self.prefix, name), lambda q, n=name: self._on_query(n, q), complete=True
+                        ),
+                        self.session.declare_queryable(
+                            zenoh_info_key(self.prefix, name), lambda q, n=name: self._on_info(n, q), complete=True
+                        ),
                     )
 
     def stop_intake(self) -> None:
         """Stop taking queries and observations (first step of shutdown); the session stays open to answer."""
         with self._lock:
             self._closing = True
-            for q in self._queryables.values():
-                q.undeclare()
+            for pair in self._queryables.values():
+                for q in pair:
+                    q.undeclare()
             self._queryables.clear()
             if self._subscriber is not None:
                 self._subscriber.undeclare()
@@ -134,9 +141,19 @@ class ZenohTransport:
     def _deadline(self) -> float:
         return time.monotonic() + self.settings.request_timeout_ms / 1000.0
 
+    def _on_info(self, name: str, query) -> None:
+        """The model's info map (as ``GET /v1/models/{name}``), so a Zenoh-only robot needs no HTTP."""
+        key = zenoh_info_key(self.prefix, name)
+        try:
+            query.reply(key, wire.packb(self.registry.get(name).bundle.public_info()))
+        except ApiError as e:
+            query.reply_err(wire.packb(e.body()))
+        except Exception:  # noqa: BLE001 - the session may be closing
+            log.exception("zenoh info query on %s failed", key)
+
     def _on_query(self, name: str, query) -> None:
         t0 = time.perf_counter()
-        key = f"{self.prefix}/models/{name}/predict"
+        key = zenoh_predict_key(self.prefix, name)
         rid = None
         try:
             obj = self._decode(query.payload)

@@ -273,7 +273,12 @@ def build_parser() -> argparse.ArgumentParser:
         description=__doc__.split("\n\n")[0],
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--server", required=True, help="the server's HTTP URL, e.g. http://127.0.0.1:8000")
+    p.add_argument(
+        "--server",
+        default=None,
+        help="the server's HTTP URL, e.g. http://127.0.0.1:8000 (not needed "
+        "with --transport zenoh --model NAME: the model info comes over Zenoh)",
+    )
     p.add_argument("--transport", choices=("http", "zenoh"), default="http")
     p.add_argument("--model", default=None, help="model name (default: the server's default model)")
     p.add_argument("--api-key", default=None)
@@ -366,21 +371,34 @@ def main(argv: list[str] | None = None) -> int:
     if args.episodes < 1:
         print("--episodes must be >= 1", file=sys.stderr)
         return 2
-    http = PolicyClient(args.server, model=args.model, api_key=args.api_key, timeout_s=args.timeout_s)
+    zenoh_only = args.transport == "zenoh" and args.model is not None and args.server is None
+    if args.server is None and not zenoh_only:
+        print("--server is needed (or --transport zenoh with --model NAME)", file=sys.stderr)
+        return 2
+    http = None
     try:
-        meta = model_meta(http.info(), args.model)
+        if zenoh_only:  # the model info comes from <prefix>/models/<name>/info: no HTTP at all
+            policy = ZenohPolicyClient(
+                args.model,
+                prefix=args.zenoh_prefix,
+                timeout_s=args.timeout_s,
+                connect=args.zenoh_connect or [DEFAULT_ZENOH_ENDPOINT],
+            )
+            meta = model_meta(policy.info(), args.model)
+        else:
+            http = PolicyClient(args.server, model=args.model, api_key=args.api_key, timeout_s=args.timeout_s)
+            meta = model_meta(http.info(), args.model)
+            policy = http
+            if args.transport == "zenoh":
+                policy = ZenohPolicyClient(
+                    meta.name,
+                    prefix=args.zenoh_prefix,
+                    timeout_s=args.timeout_s,
+                    connect=args.zenoh_connect or [DEFAULT_ZENOH_ENDPOINT],
+                )
     except (PolicyError, ValueError) as e:
-        print(f"cannot get the model's metadata from {args.server}: {e}", file=sys.stderr)
+        print(f"cannot get the model's metadata from {args.server or 'Zenoh'}: {e}", file=sys.stderr)
         return 1
-    if args.transport == "zenoh":
-        policy = ZenohPolicyClient(
-            meta.name,
-            prefix=args.zenoh_prefix,
-            timeout_s=args.timeout_s,
-            connect=args.zenoh_connect or [DEFAULT_ZENOH_ENDPOINT],
-        )
-    else:
-        policy = http
     images = [k for k, s in meta.obs_spec.items() if s.get("image")]
     env_kw = {}
     if args.control_hz is not None:
@@ -453,9 +471,9 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     finally:
         chunker.close()
-        if policy is not http:
-            policy.close()
-        http.close()
+        policy.close()
+        if http is not None and http is not policy:
+            http.close()
         env.close()
     print()
     s = summary_row(rows, latency)

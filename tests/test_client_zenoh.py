@@ -54,6 +54,9 @@ class FakeServer:
 
     def serve_queries(self):
         self.queryable = self.session.declare_queryable("dpag/models/m/predict", self._on_query)
+        self.info_queryable = self.session.declare_queryable(
+            "dpag/models/m/info", lambda q: q.reply("dpag/models/m/info", wire.packb({"name": "m", "horizon": 8}))
+        )
 
     def _on_query(self, q):
         req = wire.unpackb(q.payload.to_bytes())
@@ -135,7 +138,7 @@ def test_query_mode_predict_and_timings(fake):
         assert fake.arrivals[0]["seed"] == 3 and np.array_equal(fake.arrivals[0]["obs"]["agent_pos"], OBS["agent_pos"])
         assert c.last_timing.server_ms == 2.5 and c.last_timing.round_trip_ms > 0
         assert c.stats.summary()["round_trip_ms"]["n"] == 1
-        assert c.info()["key"] == "dpag/models/m/predict"
+        assert c.info() == {"name": "m", "horizon": 8}  # the info key's map, as GET /v1/models/{name}
 
 
 @pytest.mark.parametrize(

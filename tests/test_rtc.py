@@ -198,6 +198,8 @@ def test_prefix_over_both_clients_and_zenoh_streaming(models_dir, bundle, tmp_pa
         for kw in ({"model": bundle.name}, {"robot_id": "r1"}):
             z = ZenohPolicyClient(prefix="rtctest", connect=[f"tcp/127.0.0.1:{port}"], timeout_s=30, **kw)
             try:
+                if "model" in kw:  # the info key: the same map as over HTTP, no HTTP needed
+                    assert z.info() == httpx.get(f"{srv.url}/v1/models/{bundle.name}").json()
                 got = z.predict(obs, seed=1, prefix_actions=prefix)
                 assert np.array_equal(got[rows], prefix) and z.last_response["prefix_len"] == 2
             finally:
