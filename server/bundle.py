@@ -369,6 +369,10 @@ class OrtPolicy:
         except Exception as e:  # onnxruntime raises its own exception types for bad graphs
             raise BundleError(f"{b.path}: onnxruntime cannot load the graphs: {e}") from None
         self._check_io()
+        self._init_sampling()
+
+    def _init_sampling(self) -> None:
+        b = self.bundle
         sch = b.meta["scheduler"]
         self.ac = sampler.alphas_cumprod(sch["num_train_timesteps"])
         self.clip_sample = sch["clip_sample"]
@@ -405,7 +409,13 @@ class OrtPolicy:
         if missing:
             raise ValueError(f"observation keys missing: {sorted(missing)}")
         feeds = {k: np.ascontiguousarray(obs[k], dtype=dt) for k, dt in self._dtypes.items()}
+        return self._run_encoder(feeds)
+
+    def _run_encoder(self, feeds: dict[str, np.ndarray]) -> np.ndarray:
         return self._enc.run(["global_cond"], feeds)[0]
+
+    def _run_eps(self, x: np.ndarray, t: np.ndarray, cond: np.ndarray) -> np.ndarray:
+        return self._eps.run(["eps"], {"sample": x, "timestep": t, "global_cond": cond})[0]
 
     def inpainting(self, prefixes: list[np.ndarray | None]) -> tuple[np.ndarray, np.ndarray]:
         """(known, mask) for :func:`server.sampler.sample` from per-row prefixes (d, action_dim) in env units
@@ -438,7 +448,7 @@ class OrtPolicy:
             )
 
         def eps_fn(x: np.ndarray, t: np.ndarray) -> np.ndarray:
-            return self._eps.run(["eps"], {"sample": x, "timestep": t, "global_cond": cond})[0]
+            return self._run_eps(x, t, cond)
 
         known, mask = self.inpainting(prefixes) if prefixes is not None else (None, None)
         x = sampler.sample(eps_fn, noise, num_steps, self.ac, self.clip_sample, self.clip_range, known, mask)
@@ -447,3 +457,63 @@ class OrtPolicy:
             if p is not None and len(p):  # exactly the robot's values, not their normalised round trip
                 actions[i, prefix_rows(self.bundle.n_obs_steps, len(p))] = p
         return actions
+
+
+RUNTIMES = ("onnxruntime", "openvino")
+
+
+class OpenVinoPolicy(OrtPolicy):
+    """The same policy on OpenVINO's CPU plugin (``pip install 'dpag[openvino]'``, ``DPAG_RUNTIME=openvino``).
+
+    ``inference_precision``: None keeps fp32; "bf16" asks the CPU plugin for bfloat16 where the CPU has it
+    (AMX / AVX512-BF16), an opt-in with its own tolerance. One batcher thread per model calls it, so one
+    infer request per graph is enough."""
+
+    def __init__(
+        self,
+        bundle: Bundle | os.PathLike | str,
+        *,
+        intra_op_threads: int | None = None,
+        inference_precision: str | None = None,
+    ):
+        try:
+            import openvino as ov
+        except ImportError as e:
+            raise BundleError("DPAG_RUNTIME=openvino needs OpenVINO: pip install 'dpag[openvino]'") from e
+        self.bundle = bundle if isinstance(bundle, Bundle) else read_bundle(bundle)
+        b = self.bundle
+        config = {
+            "INFERENCE_NUM_THREADS": int(intra_op_threads or default_intra_op_threads()),
+            "PERFORMANCE_HINT": "LATENCY",
+        }
+        if inference_precision is not None:
+            config["INFERENCE_PRECISION_HINT"] = inference_precision
+        try:
+            core = ov.Core()
+            self._enc = core.compile_model(str(b.path / OBS_ENCODER), "CPU", config).create_infer_request()
+            self._eps = core.compile_model(str(b.path / NOISE_PRED), "CPU", config).create_infer_request()
+        except Exception as e:  # OpenVINO raises its own exception types for bad graphs
+            raise BundleError(f"{b.path}: OpenVINO cannot load the graphs: {e}") from None
+        self._init_sampling()
+
+    def _run_encoder(self, feeds: dict[str, np.ndarray]) -> np.ndarray:
+        return np.array(self._enc.infer(feeds)["global_cond"], dtype=np.float32)
+
+    def _run_eps(self, x: np.ndarray, t: np.ndarray, cond: np.ndarray) -> np.ndarray:
+        return np.array(self._eps.infer({"sample": x, "timestep": t, "global_cond": cond})["eps"], dtype=np.float32)
+
+
+def make_policy(
+    bundle: Bundle,
+    runtime: str = "onnxruntime",
+    *,
+    intra_op_threads: int | None = None,
+    inter_op_threads: int = 1,
+    inference_precision: str | None = None,
+) -> OrtPolicy:
+    """The runnable policy of a bundle on the chosen runtime (``DPAG_RUNTIME``)."""
+    if runtime == "openvino":
+        return OpenVinoPolicy(bundle, intra_op_threads=intra_op_threads, inference_precision=inference_precision)
+    if runtime != "onnxruntime":
+        raise ValueError(f"runtime must be one of {RUNTIMES}, got {runtime!r}")
+    return OrtPolicy(bundle, intra_op_threads=intra_op_threads, inter_op_threads=inter_op_threads)

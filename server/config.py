@@ -36,6 +36,8 @@ class Settings:
     drain_timeout_s: float = 2.0
     ort_intra_threads: int | None = None  # None: half the cores, 1..4
     ort_inter_threads: int = 1
+    runtime: str = "onnxruntime"  # or "openvino" (pip install 'dpag[openvino]')
+    inference_precision: str | None = None  # OpenVINO only: "bf16" on CPUs with AMX / AVX512-BF16 (opt-in)
     zenoh: bool = False
     zenoh_config: Path | None = None
     zenoh_prefix: str = DEFAULT_ZENOH_PREFIX
@@ -83,6 +85,14 @@ class Settings:
         num("DRAIN_TIMEOUT_S", float, 0.0, "drain_timeout_s")
         num("ORT_INTRA_THREADS", int, 1, "ort_intra_threads")
         num("ORT_INTER_THREADS", int, 1, "ort_inter_threads")
+        if (v := get("RUNTIME")) is not None:
+            if v not in ("onnxruntime", "openvino"):
+                raise ValueError(f"DPAG_RUNTIME={v!r} must be onnxruntime or openvino")
+            kw["runtime"] = v
+        if (v := get("INFERENCE_PRECISION")) is not None:
+            if v not in ("bf16", "f32"):
+                raise ValueError(f"DPAG_INFERENCE_PRECISION={v!r} must be bf16 or f32 (OpenVINO's hint)")
+            kw["inference_precision"] = v
         if (v := get("ZENOH")) is not None:
             if v.lower() not in ("0", "1", "true", "false", "yes", "no", "on", "off"):
                 raise ValueError(f"DPAG_ZENOH={v!r} must be 0/1/true/false/yes/no/on/off")

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from server.batcher import Batcher, Job
-from server.bundle import MODEL_JSON, Bundle, BundleError, OrtPolicy, read_bundle
+from server.bundle import MODEL_JSON, Bundle, BundleError, OrtPolicy, make_policy, read_bundle
 from server.config import Settings
 from server.errors import ApiError
 from server.metrics import Metrics
@@ -147,8 +147,12 @@ class Registry:
                             f"{vdir}: directory says {name_dir.name}/{vdir.name}, model.json says "
                             f"{bundle.name}/{bundle.version}"
                         )
-                    policy = OrtPolicy(
-                        bundle, intra_op_threads=s.ort_intra_threads, inter_op_threads=s.ort_inter_threads
+                    policy = make_policy(
+                        bundle,
+                        s.runtime,
+                        intra_op_threads=s.ort_intra_threads,
+                        inter_op_threads=s.ort_inter_threads,
+                        inference_precision=s.inference_precision,
                     )
                 except BundleError as e:
                     errors.append(str(e))

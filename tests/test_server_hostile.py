@@ -245,15 +245,16 @@ def test_a_map_with_a_million_keys_is_refused_at_decode_with_a_small_error(srv, 
 @pytest.mark.slow
 def test_rss_stays_flat_over_reloads_under_zenoh_load(tmp_path):
     """Finding 5: reloads under Zenoh load kept every retired model (240-280 MB per 20 reloads). After the first
-    reloads (two models coexist during a swap), 30 more reloads under load add < 10% RSS."""
+    reloads (two models coexist during a swap), 30 more reloads under load add < 10% RSS, and the retired models
+    are freed."""
     import gc
     import threading
     import time
+    import weakref
 
     from server_harness import copy_bundle, free_port, zenoh_config
 
     from client import ZenohPolicyClient
-    from server.bundle import OrtPolicy
 
     def rss_mb() -> float:
         return int(next(ln for ln in open("/proc/self/status") if ln.startswith("VmRSS")).split()[1]) / 1024
@@ -281,14 +282,17 @@ def test_rss_stays_flat_over_reloads_under_zenoh_load(tmp_path):
                 assert admin.post("/v1/admin/reload").status_code == 200
             time.sleep(1.0)
             start = rss_mb()
+            retired = []
             for _ in range(30):
+                retired.append(weakref.ref(srv.registry.entries[bundle.name].policy))
                 assert admin.post("/v1/admin/reload").status_code == 200
             time.sleep(1.0)
             end = rss_mb()
         finally:
             stop.set()
             [t.join(30) for t in clients]
+        time.sleep(1.0)  # the last retired batcher finishes what it held
         gc.collect()
-        live = sum(isinstance(o, OrtPolicy) for o in gc.get_objects())
-    assert live <= 2, f"{live} onnxruntime policies still alive"
+        live = sum(r() is not None for r in retired)
+    assert live <= 1, f"{live} of 30 retired models still alive"
     assert end < 1.10 * start, f"RSS {start:.0f} MB -> {end:.0f} MB over 30 reloads"
