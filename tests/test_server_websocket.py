@@ -15,6 +15,7 @@ from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect
 
 from client import wire
+from client.protocol import prefix_rows
 from server.bundle import read_bundle
 from server.config import Settings
 
@@ -89,10 +90,14 @@ def test_openpi_style_client_gets_metadata_and_the_http_chunk(models_dir, bundle
                 full = c.infer({"obs": obs, "seed": 5})  # or a full predict request
                 np.testing.assert_array_equal(full["actions"], http["actions"])
                 assert full["model"] == bundle.name and full["n_action_steps"] == bundle.n_action_steps
+                prefix = np.full((2, bundle.action_dim), 0.25, np.float32)  # real-time chunking works here too
+                inpainted = c.infer({"obs": obs, "seed": 5, "prefix_actions": prefix})
+                assert inpainted["prefix_len"] == 2
+                np.testing.assert_array_equal(inpainted["actions"][prefix_rows(bundle.n_obs_steps, 2)], prefix)
             finally:
                 c.close()
         text = httpx.get(srv.url + "/metrics").text
-    assert metric(text, "dpag_requests_total", transport="websocket", status="200") == 4
+    assert metric(text, "dpag_requests_total", transport="websocket", status="200") == 6
 
 
 def test_bad_messages_get_the_error_map_and_the_connection_stays_usable(models_dir, bundle):
