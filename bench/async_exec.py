@@ -36,6 +36,8 @@ from tqdm import tqdm
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from common import default_bundle_dir  # noqa: E402
+
 import sim_robot  # noqa: E402
 from client import ActionChunker, PolicyClient  # noqa: E402
 from server.bundle import read_bundle  # noqa: E402
@@ -142,10 +144,7 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=1000, help="first held-out episode seed")
     p.add_argument("--out", type=Path, default=REPO / "results" / "async_exec")
     a = p.parse_args(argv)
-    bundle_dir = (
-        a.bundle
-        or next(q for q in sorted((REPO / "server" / "default_models").glob("*/*")) if (q / "model.json").exists())
-    ).resolve()
+    bundle_dir = (a.bundle or default_bundle_dir()).resolve()
     b = read_bundle(bundle_dir)
     task = a.task or b.name
     env = sim_robot.make(task)

@@ -26,6 +26,8 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from common import default_bundle_dir  # noqa: E402
+
 from client import ActionChunker, PolicyClient, ZenohPolicyClient  # noqa: E402
 from server.bundle import read_bundle  # noqa: E402
 from sim_robot.demo import ServerProcess  # noqa: E402
@@ -108,10 +110,7 @@ def main(argv=None) -> int:
     p.add_argument("--control-hz", type=float, default=10.0)
     p.add_argument("--transports", nargs="+", default=["http", "zenoh"], choices=["http", "zenoh"])
     a = p.parse_args(argv)
-    bundle_dir = (
-        a.bundle
-        or next(q for q in sorted((REPO / "server" / "default_models").glob("*/*")) if (q / "model.json").exists())
-    ).resolve()
+    bundle_dir = (a.bundle or default_bundle_dir()).resolve()
     bundle = read_bundle(bundle_dir)
     need = a.control_hz / bundle.n_action_steps  # chunks per second one robot needs
     rows = []

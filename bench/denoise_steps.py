@@ -24,13 +24,11 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from common import default_bundle_dir  # noqa: E402
+
 from server.bundle import read_bundle  # noqa: E402
 from training.evaluate import Server, child_env, run_logged  # noqa: E402
 from training.learning_curve import wilson_interval  # noqa: E402
-
-
-def default_bundle() -> Path:
-    return next(p for p in sorted((REPO / "server" / "default_models").glob("*/*")) if (p / "model.json").exists())
 
 
 def main(argv=None) -> int:
@@ -42,7 +40,7 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=1000)
     p.add_argument("--out", type=Path, default=REPO / "results" / "denoise_steps")
     a = p.parse_args(argv)
-    bundle_dir = (a.bundle or default_bundle()).resolve()
+    bundle_dir = (a.bundle or default_bundle_dir()).resolve()
     b = read_bundle(bundle_dir)
     task = a.task or b.name
     rows = []

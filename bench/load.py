@@ -28,6 +28,8 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from common import default_bundle_dir, request_obs  # noqa: E402
+
 from client import PolicyClient, PolicyError, ZenohPolicyClient  # noqa: E402
 from server.bundle import read_bundle  # noqa: E402
 from sim_robot.demo import ServerProcess  # noqa: E402
@@ -40,19 +42,6 @@ def rss_mb(pid: int) -> float:
     return float("nan")
 
 
-def valid_obs(bundle, seed: int) -> dict:
-    rng = np.random.default_rng(seed)
-    out = {}
-    for k, s in bundle.obs_spec.items():
-        shape = (bundle.n_obs_steps, *s["shape"])
-        out[k] = (
-            rng.integers(0, 256, shape, dtype=np.uint8)
-            if s["dtype"] == "uint8"
-            else rng.uniform(-0.1, 0.1, shape).astype(np.float32)
-        )
-    return out
-
-
 def phase(transport: str, srv: ServerProcess, bundle, clients: int, seconds: float, reloads: int) -> dict:
     def make_client():
         if transport == "http":
@@ -61,7 +50,7 @@ def phase(transport: str, srv: ServerProcess, bundle, clients: int, seconds: flo
 
     pool = [make_client() for _ in range(clients)]
     for c in pool:  # warm-up: every client's connection open and one chunk computed
-        c.predict(valid_obs(bundle, 0))
+        c.predict(request_obs(bundle, 0, 0.1))
     rss_start = rss_mb(srv.proc.pid)
     rtts: list[list[float]] = [[] for _ in pool]
     failures: Counter = Counter()
@@ -69,7 +58,7 @@ def phase(transport: str, srv: ServerProcess, bundle, clients: int, seconds: flo
     t_end = time.monotonic() + seconds
 
     def run(i: int) -> None:
-        obs = valid_obs(bundle, i)
+        obs = request_obs(bundle, i, 0.1)
         while time.monotonic() < t_end:
             t0 = time.perf_counter()
             try:
@@ -120,10 +109,7 @@ def main(argv=None) -> int:
     p.add_argument("--reloads", type=int, default=50, help="admin reloads during the Zenoh phase")
     p.add_argument("--transports", nargs="+", default=["http", "zenoh"], choices=["http", "zenoh"])
     a = p.parse_args(argv)
-    bundle_dir = (
-        a.bundle
-        or next(q for q in sorted((REPO / "server" / "default_models").glob("*/*")) if (q / "model.json").exists())
-    ).resolve()
+    bundle_dir = (a.bundle or default_bundle_dir()).resolve()
     bundle = read_bundle(bundle_dir)
     rows = []
     with tempfile.TemporaryDirectory(prefix="load-") as tmp:

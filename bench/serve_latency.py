@@ -31,6 +31,8 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from common import request_obs  # noqa: E402
+
 from client import wire  # noqa: E402
 from server.bundle import OrtPolicy, read_bundle  # noqa: E402
 
@@ -41,19 +43,6 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-def make_obs(bundle, seed=0):
-    rng = np.random.default_rng(seed)
-    out = {}
-    for k, s in bundle.obs_spec.items():
-        shape = (bundle.n_obs_steps, *s["shape"])
-        out[k] = (
-            rng.integers(0, 256, shape, dtype=np.uint8)
-            if s["dtype"] == "uint8"
-            else rng.uniform(-1, 1, shape).astype(np.float32)
-        )
-    return out
 
 
 def pct(xs):
@@ -137,7 +126,7 @@ def http_predict(conn, path, body):
 
 def latency_http(port, path, bundle, steps, n, seconds):
     conn = http.client.HTTPConnection("127.0.0.1", port, timeout=30)
-    obs = make_obs(bundle)
+    obs = request_obs(bundle)
     lat, t_end = [], time.monotonic() + seconds
     for i in range(n + 5):
         body = wire.packb({"obs": obs, "seed": i, "num_inference_steps": steps})
@@ -158,7 +147,7 @@ def latency_zenoh(zport, bundle, steps, n, seconds):
     cfg.insert_json5("mode", '"peer"')
     cfg.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{zport}"]))
     cfg.insert_json5("scouting/multicast/enabled", "false")
-    obs = make_obs(bundle)
+    obs = request_obs(bundle)
     lat = []
     with zenoh.open(cfg) as z:
         q = z.declare_querier(f"dpag/models/{bundle.name}/predict", timeout=30)
@@ -186,7 +175,7 @@ def latency_ws(uri, bundle, steps, n, seconds, full_request: bool):
     takes the bare observation dict, as openpi-client sends it."""
     from websockets.sync.client import connect
 
-    obs = make_obs(bundle)
+    obs = request_obs(bundle)
     lat, t_end = [], time.monotonic() + seconds
     with connect(uri, compression=None, max_size=None) as ws:
         wire.unpackb(ws.recv())  # the model info sent on connect
@@ -234,7 +223,7 @@ def openpi_style_latency(bundle, steps, n, seconds, threads):
 
 
 def throughput(port, path, bundle, steps, clients, seconds):
-    obs = make_obs(bundle)
+    obs = request_obs(bundle)
     counts = [0] * clients
     errors = []
     start = threading.Barrier(clients + 1)
@@ -301,7 +290,7 @@ def main():
     )
 
     pol = OrtPolicy(bundle, intra_op_threads=threads)
-    obs1 = {k: v[None] for k, v in make_obs(bundle).items()}
+    obs1 = {k: v[None] for k, v in request_obs(bundle).items()}
     bare, t_end = [], time.monotonic() + args.seconds
     for i in range(args.n + 5):
         t0 = time.perf_counter()
