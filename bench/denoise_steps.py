@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import json
 import shutil
 import sys
 import tempfile
@@ -27,8 +26,8 @@ sys.path.insert(0, str(REPO))
 from common import default_bundle_dir  # noqa: E402
 
 from server.bundle import read_bundle  # noqa: E402
-from training.evaluate import Server, child_env, run_logged  # noqa: E402
-from training.learning_curve import wilson_interval  # noqa: E402
+from training.evaluate import Server  # noqa: E402
+from training.learning_curve import sync_episodes, wilson_interval  # noqa: E402
 
 
 def main(argv=None) -> int:
@@ -49,31 +48,7 @@ def main(argv=None) -> int:
         shutil.copytree(bundle_dir, models / b.name / b.version)
         with Server(models, Path(tmp) / "server.log") as srv:
             for steps in a.steps:
-                out = Path(tmp) / f"steps_{steps}.json"
-                run_logged(
-                    [
-                        sys.executable,
-                        "-m",
-                        "sim_robot.run",
-                        "--server",
-                        srv.url,
-                        "--task",
-                        task,
-                        "--pace",
-                        "sync",
-                        "--episodes",
-                        str(a.episodes),
-                        "--seed",
-                        str(a.seed),
-                        "--num-inference-steps",
-                        str(steps),
-                        "--json",
-                        str(out),
-                    ],
-                    Path(tmp) / "run.log",
-                    child_env(),
-                )
-                res = json.loads(out.read_text())
+                res = sync_episodes(srv.url, task, a.episodes, a.seed, Path(tmp), ("--num-inference-steps", str(steps)))
                 eps, s = res["episodes"], res["summary"]
                 wins = sum(bool(e["metrics"]["success"]) for e in eps)
                 lo, hi = wilson_interval(wins, len(eps))

@@ -96,6 +96,32 @@ def check_held_out(run_dir: Path, seed: int, episodes: int) -> None:
         )
 
 
+def sync_episodes(url: str, task: str, episodes: int, seed: int, work: Path, extra: tuple[str, ...] = ()) -> dict:
+    """``sim_robot.run --pace sync --json`` on seeds ``seed .. seed + episodes - 1`` against the server at ``url``;
+    returns its JSON (per-episode records, summary, latency; ``work`` gets the file and the log)."""
+    out = work / f"eval{'_'.join(('',) + extra)}.json"
+    cmd = [
+        sys.executable,
+        "-m",
+        "sim_robot.run",
+        "--server",
+        url,
+        "--task",
+        task,
+        "--pace",
+        "sync",
+        "--episodes",
+        str(episodes),
+        "--seed",
+        str(seed),
+        *extra,
+        "--json",
+        str(out),
+    ]
+    run_logged(cmd, work / "run.log", child_env())
+    return json.loads(out.read_text())
+
+
 def evaluate_checkpoint(
     run_dir: Path,
     ckpt: Path,
@@ -109,30 +135,8 @@ def evaluate_checkpoint(
     """Export, serve and run ``episodes`` sync-paced episodes; returns the per-checkpoint row (metrics part)."""
     models = work / ckpt.stem / "models"
     export(run_dir, models / task / "1", ckpt, default_steps=steps, sample_eps_scale=eps_scale)
-    eval_json = work / ckpt.stem / "eval.json"
     with Server(models, work / ckpt.stem / "server.log") as srv:
-        run_logged(
-            [
-                sys.executable,
-                "-m",
-                "sim_robot.run",
-                "--server",
-                srv.url,
-                "--task",
-                task,
-                "--pace",
-                "sync",
-                "--episodes",
-                str(episodes),
-                "--seed",
-                str(seed),
-                "--json",
-                str(eval_json),
-            ],
-            work / ckpt.stem / "run.log",
-            child_env(),
-        )
-    eps = json.loads(eval_json.read_text())["episodes"]
+        eps = sync_episodes(srv.url, task, episodes, seed, work / ckpt.stem)["episodes"]
     wins = sum(bool(e["metrics"]["success"]) for e in eps)
     lo, hi = wilson_interval(wins, len(eps))
 
