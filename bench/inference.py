@@ -11,7 +11,7 @@ observations ({"agent_pos": [3], "candies": [6]}, horizon 16, n_obs_steps 2, act
 * one action chunk per request (observation encoder + the whole denoising loop, DDPM-100 and DDIM-10/16)
   at batch 1 and 8 is timed on three paths with the same intra-op thread count:
     torch       PyTorch eager, DiffusionPolicy.predict_action (how Diffusion Policy and LeRobot run it);
-    ort         our bundle, server.bundle.OrtPolicy.predict (channel-last MatMul noise_pred.onnx);
+    ort         our bundle, server.runtime.OrtPolicy.predict (channel-last MatMul noise_pred.onnx);
     ort-conv1d  the same OrtPolicy over the plain TorchScript export of ConditionalUnet1D (Conv1d, opset 17),
                 i.e. the graph the exporter wrote before, kept here to show what the channel-last graph buys;
 * the compute floor: FLOPs per chunk (torch.utils.flop_counter on the encoder and one U-Net call, times the
@@ -48,6 +48,7 @@ sys.path.insert(0, str(REPO))
 import onnxruntime as ort  # noqa: E402
 
 from server import bundle as bundle_lib  # noqa: E402
+from server.runtime import OrtPolicy  # noqa: E402
 from server.sampler import draw_noise  # noqa: E402
 from training import export as export_lib  # noqa: E402
 from training.config import PolicyConfig  # noqa: E402
@@ -215,9 +216,9 @@ def main(argv=None) -> int:
             bundle = bundle_lib.read_bundle(tmp / "models" / m / "1")
             runners = {}
             if "ort" in paths:
-                runners["ort"] = bundle_lib.OrtPolicy(bundle, intra_op_threads=threads)
+                runners["ort"] = OrtPolicy(bundle, intra_op_threads=threads)
             if "ort-conv1d" in paths:
-                runners["ort-conv1d"] = bundle_lib.OrtPolicy(
+                runners["ort-conv1d"] = OrtPolicy(
                     conv1d_bundle(policy, bundle, tmp / "conv1d" / m), intra_op_threads=threads
                 )
             unet_params = sum(x.numel() for x in policy.unet.parameters())

@@ -21,7 +21,8 @@ sys.path.insert(0, str(REPO))
 from websockets.asyncio.server import serve  # noqa: E402
 
 from client import wire  # noqa: E402
-from server.bundle import OrtPolicy, read_bundle  # noqa: E402
+from server.bundle import read_bundle  # noqa: E402
+from server.runtime import OrtPolicy  # noqa: E402
 
 
 def main() -> None:

@@ -34,7 +34,8 @@ sys.path.insert(0, str(REPO))
 from common import request_obs  # noqa: E402
 
 from client import wire  # noqa: E402
-from server.bundle import OrtPolicy, read_bundle  # noqa: E402
+from server.bundle import read_bundle  # noqa: E402
+from server.runtime import OrtPolicy  # noqa: E402
 
 
 def free_port() -> int:
@@ -281,7 +282,7 @@ def main():
     except Exception as e:  # noqa: BLE001
         raise SystemExit(f"cannot read bundle {args.bundle}: {e}") from None
     steps = args.steps or bundle.default_steps
-    from server.bundle import default_intra_op_threads
+    from server.runtime import default_intra_op_threads
 
     threads = args.threads or default_intra_op_threads()
     print(

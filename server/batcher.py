@@ -22,9 +22,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from server import sampler
-from server.bundle import OrtPolicy
 from server.errors import ApiError
 from server.metrics import Metrics
+from server.runtime import OrtPolicy
 
 log = logging.getLogger("dpag.server")
 

@@ -16,10 +16,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from server.batcher import Batcher, Job
-from server.bundle import MODEL_JSON, Bundle, BundleError, OrtPolicy, make_policy, read_bundle
+from server.bundle import MODEL_JSON, Bundle, BundleError, read_bundle
 from server.config import Settings
 from server.errors import ApiError
 from server.metrics import Metrics
+from server.runtime import OrtPolicy, make_policy
 
 log = logging.getLogger("dpag.server")
 

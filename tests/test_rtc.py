@@ -16,8 +16,9 @@ from test_server_http import metric
 
 from client import ActionChunker, ModelChanged, PolicyClient, PolicyRejected, ZenohPolicyClient, wire
 from client.protocol import max_prefix_len, prefix_rows
-from server.bundle import OrtPolicy, read_bundle
+from server.bundle import read_bundle
 from server.config import Settings
+from server.runtime import OrtPolicy
 from server.sampler import draw_noise
 from training.export import example_obs
 

@@ -10,7 +10,8 @@ import pytest
 from server_tiny_bundle import make_tiny_bundle, random_obs, reference_cond, reference_eps, tiny_meta, weights
 
 from server import sampler
-from server.bundle import BundleError, OrtPolicy, read_bundle, write_bundle
+from server.bundle import BundleError, read_bundle, write_bundle
+from server.runtime import OrtPolicy
 
 K = 100
 

@@ -16,8 +16,9 @@ import pytest
 from server_harness import ServerThread, copy_bundle, obs_for
 
 from client import wire
-from server.bundle import OrtPolicy, read_bundle
+from server.bundle import read_bundle
 from server.config import Settings
+from server.runtime import OrtPolicy
 
 MP = {"content-type": "application/msgpack"}
 

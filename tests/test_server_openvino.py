@@ -8,8 +8,9 @@ import pytest
 from server_harness import ServerThread, obs_for
 
 from client import wire
-from server.bundle import OpenVinoPolicy, OrtPolicy, make_policy, read_bundle
+from server.bundle import read_bundle
 from server.config import Settings
+from server.runtime import OpenVinoPolicy, OrtPolicy, make_policy
 
 pytest.importorskip("openvino", reason="the [openvino] extra is part of [all]; this install lacks it")
 

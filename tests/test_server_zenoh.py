@@ -18,8 +18,9 @@ import zenoh
 from server_harness import ServerThread, free_port, obs_for, zenoh_config
 
 from client import wire
-from server.bundle import OrtPolicy, read_bundle, write_bundle
+from server.bundle import read_bundle, write_bundle
 from server.config import Settings
+from server.runtime import OrtPolicy
 
 MP = {"content-type": "application/msgpack"}
 

@@ -12,9 +12,9 @@ and a batch of 8 costs about 8 single calls.  Here every Conv1d / ConvTranspose1
 (B * L, k * C_in) gathered windows by a (k * C_in, C_out) weight (the batch folded into the GEMM rows),
 GroupNorm is a LayerNormalization over (L, C / groups), Mish is x * n / (n + 2) with n = e^x (e^x + 2)
 (ONNX's Softplus kernel is scalar), and the FiLM linears of all residual blocks are one GEMM.
-Before anything is written to OUT, the chunk sampled by onnxruntime (server.bundle.OrtPolicy) and by PyTorch
-from the same observations and the same noise must agree within --tolerance (max abs, normalised units) for
-batch 1 and 4, DDPM and DDIM; otherwise export fails and says by how much.
+Before anything is written to OUT, the chunk sampled by onnxruntime (server.bundle.open_policy, the server's
+runtime) and by PyTorch from the same observations and the same noise must agree within --tolerance (max abs,
+normalised units) for batch 1 and 4, DDPM and DDIM; otherwise export fails and says by how much.
 """
 
 from __future__ import annotations
@@ -33,7 +33,6 @@ import torch
 import torch.nn.functional as F
 
 from server import bundle as bundle_lib
-from server.sampler import draw_noise
 from training.config import PolicyConfig
 from training.model import DiffusionPolicy
 
@@ -257,7 +256,7 @@ def export_onnx(policy: DiffusionPolicy, out: Path) -> None:
         )
 
 
-def parity(policy: DiffusionPolicy, ort_policy: bundle_lib.OrtPolicy, steps: list[int]) -> list[dict]:
+def parity(policy: DiffusionPolicy, ort_policy, steps: list[int]) -> list[dict]:
     """Max abs difference (normalised units) between torch and onnxruntime chunks, per (batch, steps)."""
     cfg = policy.cfg
     scale = policy.action_normalizer.action_scale.numpy()
@@ -266,9 +265,7 @@ def parity(policy: DiffusionPolicy, ort_policy: bundle_lib.OrtPolicy, steps: lis
     for batch in (1, 4):
         obs = example_obs(policy, batch, seed=batch)
         for n in steps:
-            noise = np.stack(
-                [draw_noise(s, cfg.horizon, cfg.action_dim, n, cfg.num_train_timesteps) for s in range(batch)]
-            )
+            noise = ort_policy.noise(list(range(batch)), n)
             ref = policy.predict_action(
                 {k: torch.from_numpy(v) for k, v in obs.items()},
                 noise=torch.from_numpy(noise),
@@ -347,7 +344,7 @@ def export(
         files = {f.name: f for f in staging.iterdir()}
         meta = bundle_meta(policy, config, run_dir, out.parent.name or "model", out.name, default_steps)
         bundle_lib.write_bundle(staging, meta, files)
-        rows = parity(policy, bundle_lib.OrtPolicy(staging, intra_op_threads=1), [cfg.num_train_timesteps, ddim])
+        rows = parity(policy, bundle_lib.open_policy(staging, intra_op_threads=1), [cfg.num_train_timesteps, ddim])
         worst = max(r["max_abs_diff"] for r in rows)
         if worst > tolerance:
             detail = ", ".join(f"batch {r['batch']} {r['sampler']}-{r['steps']}: {r['max_abs_diff']:.2e}" for r in rows)

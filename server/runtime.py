@@ -1,0 +1,204 @@
+"""Running a bundle: the policy a batcher calls, on onnxruntime (the default) or OpenVINO (``DPAG_RUNTIME``).
+
+``server.bundle`` is the format (files, manifest, checks); this module turns a verified bundle into
+``predict(obs, noise, num_steps, prefixes) -> actions`` with the numpy sampler of ``server.sampler``.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping
+
+import numpy as np
+
+from client.protocol import prefix_rows
+from server import sampler
+from server.bundle import NOISE_PRED, OBS_ENCODER, Bundle, BundleError, read_bundle
+
+
+def default_intra_op_threads() -> int:
+    """Half the cores, at least 1, at most 4: leaves room for the event loop and Zenoh on small machines."""
+    return max(1, min(4, (os.cpu_count() or 2) // 2))
+
+
+class OrtPolicy:
+    """A bundle made runnable on onnxruntime: observations + noise -> unnormalised action chunks.
+
+    ``predict(obs, noise, num_steps)``: ``obs`` maps every obs key to (B, n_obs_steps, *shape) (cast to the
+    spec dtype), ``noise`` is float32 (B, n_noise, horizon, action_dim) with n_noise = K for DDPM
+    (num_steps == K) else 1 (see :func:`server.sampler.draw_noise`); returns float32 (B, horizon, action_dim)
+    in the env's units.  Thread-safe (onnxruntime sessions are).
+    """
+
+    def __init__(
+        self,
+        bundle: Bundle | os.PathLike | str,
+        *,
+        intra_op_threads: int | None = None,
+        inter_op_threads: int = 1,
+    ):
+        import onnxruntime as ort
+
+        self.bundle = bundle if isinstance(bundle, Bundle) else read_bundle(bundle)
+        b = self.bundle
+        so = ort.SessionOptions()
+        so.intra_op_num_threads = int(intra_op_threads or default_intra_op_threads())
+        so.inter_op_num_threads = int(inter_op_threads)
+        so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        so.log_severity_level = 3
+        providers = ["CPUExecutionProvider"]
+        try:
+            self._enc = ort.InferenceSession(str(b.path / OBS_ENCODER), sess_options=so, providers=providers)
+            self._eps = ort.InferenceSession(str(b.path / NOISE_PRED), sess_options=so, providers=providers)
+        except Exception as e:  # onnxruntime raises its own exception types for bad graphs
+            raise BundleError(f"{b.path}: onnxruntime cannot load the graphs: {e}") from None
+        self._check_io()
+        self._init_sampling()
+
+    def _init_sampling(self) -> None:
+        b = self.bundle
+        sch = b.meta["scheduler"]
+        self.ac = sampler.alphas_cumprod(sch["num_train_timesteps"])
+        self.clip_sample = sch["clip_sample"]
+        self.clip_range = float(sch["clip_sample_range"])
+        act = b.meta["normalizer"]["action"]
+        self.scale = np.asarray(act["scale"], dtype=np.float32)
+        self.offset = np.asarray(act["offset"], dtype=np.float32)
+        self._dtypes = {k: np.dtype(s["dtype"]) for k, s in b.obs_spec.items()}
+
+    def _check_io(self) -> None:
+        p = self.bundle.path
+        enc_in = {i.name for i in self._enc.get_inputs()}
+        if enc_in != set(self.bundle.obs_spec):
+            raise BundleError(
+                f"{p}: {OBS_ENCODER} inputs {sorted(enc_in)} differ from obs_spec keys {sorted(self.bundle.obs_spec)}"
+            )
+        if "global_cond" not in {o.name for o in self._enc.get_outputs()}:
+            raise BundleError(f"{p}: {OBS_ENCODER} has no output named global_cond")
+        eps_in = {i.name for i in self._eps.get_inputs()}
+        if eps_in != {"sample", "timestep", "global_cond"}:
+            raise BundleError(f"{p}: {NOISE_PRED} inputs must be sample, timestep, global_cond; got {sorted(eps_in)}")
+        if "eps" not in {o.name for o in self._eps.get_outputs()}:
+            raise BundleError(f"{p}: {NOISE_PRED} has no output named eps")
+
+    def noise(self, seeds: list[int], num_steps: int) -> np.ndarray:
+        """Stacked per-seed noise, float32 (len(seeds), n_noise, horizon, action_dim)."""
+        b = self.bundle
+        return np.stack(
+            [sampler.draw_noise(s, b.horizon, b.action_dim, num_steps, b.num_train_timesteps) for s in seeds]
+        )
+
+    def encode(self, obs: Mapping[str, np.ndarray]) -> np.ndarray:
+        missing = set(self._dtypes) - set(obs)
+        if missing:
+            raise ValueError(f"observation keys missing: {sorted(missing)}")
+        feeds = {k: np.ascontiguousarray(obs[k], dtype=dt) for k, dt in self._dtypes.items()}
+        return self._run_encoder(feeds)
+
+    def _run_encoder(self, feeds: dict[str, np.ndarray]) -> np.ndarray:
+        return self._enc.run(["global_cond"], feeds)[0]
+
+    def _run_eps(self, x: np.ndarray, t: np.ndarray, cond: np.ndarray) -> np.ndarray:
+        return self._eps.run(["eps"], {"sample": x, "timestep": t, "global_cond": cond})[0]
+
+    def inpainting(self, prefixes: list[np.ndarray | None]) -> tuple[np.ndarray, np.ndarray]:
+        """(known, mask) for :func:`server.sampler.sample` from per-row prefixes (d, action_dim) in env units
+        (None or d = 0: nothing fixed): known float32 (B, H, A) normalised, mask bool (B, H, 1)."""
+        b = self.bundle
+        known = np.zeros((len(prefixes), b.horizon, b.action_dim), np.float32)
+        mask = np.zeros((len(prefixes), b.horizon, 1), bool)
+        for i, p in enumerate(prefixes):
+            if p is not None and len(p):
+                rows = prefix_rows(b.n_obs_steps, len(p))
+                known[i, rows] = p * self.scale + self.offset
+                mask[i, rows] = True
+        return known, mask
+
+    def predict(
+        self,
+        obs: Mapping[str, np.ndarray],
+        noise: np.ndarray,
+        num_steps: int,
+        prefixes: list[np.ndarray | None] | None = None,
+    ) -> np.ndarray:
+        """``prefixes``: per batch row, None or the (d, action_dim) actions its chunk must start with (env
+        units); those rows of the answer are the prefix exactly, the rest are sampled around it."""
+        cond = self.encode(obs)
+        noise = np.asarray(noise, dtype=np.float32)
+        if noise.shape[0] != cond.shape[0] or noise.shape[2:] != (self.bundle.horizon, self.bundle.action_dim):
+            raise ValueError(
+                f"noise shape {noise.shape} does not fit batch {cond.shape[0]}, horizon {self.bundle.horizon}, "
+                f"action_dim {self.bundle.action_dim}"
+            )
+
+        def eps_fn(x: np.ndarray, t: np.ndarray) -> np.ndarray:
+            return self._run_eps(x, t, cond)
+
+        known, mask = self.inpainting(prefixes) if prefixes is not None else (None, None)
+        x = sampler.sample(eps_fn, noise, num_steps, self.ac, self.clip_sample, self.clip_range, known, mask)
+        actions = ((x - self.offset) / self.scale).astype(np.float32, copy=False)
+        for i, p in enumerate(prefixes or ()):
+            if p is not None and len(p):  # exactly the robot's values, not their normalised round trip
+                actions[i, prefix_rows(self.bundle.n_obs_steps, len(p))] = p
+        return actions
+
+
+RUNTIMES = ("onnxruntime", "openvino")
+
+
+class OpenVinoPolicy(OrtPolicy):
+    """The same policy on OpenVINO's CPU plugin (``pip install 'dpag[openvino]'``, ``DPAG_RUNTIME=openvino``).
+
+    ``inference_precision``: None keeps fp32; "bf16" asks the CPU plugin for bfloat16 where the CPU has it
+    (AMX / AVX512-BF16), an opt-in with its own tolerance. One batcher thread per model calls it, so one
+    infer request per graph is enough."""
+
+    def __init__(
+        self,
+        bundle: Bundle | os.PathLike | str,
+        *,
+        intra_op_threads: int | None = None,
+        inference_precision: str | None = None,
+    ):
+        try:
+            import openvino as ov
+        except ImportError as e:
+            raise BundleError("DPAG_RUNTIME=openvino needs OpenVINO: pip install 'dpag[openvino]'") from e
+        self.bundle = bundle if isinstance(bundle, Bundle) else read_bundle(bundle)
+        b = self.bundle
+        config = {
+            "INFERENCE_NUM_THREADS": int(intra_op_threads or default_intra_op_threads()),
+            "PERFORMANCE_HINT": "LATENCY",
+        }
+        if inference_precision is not None:
+            config["INFERENCE_PRECISION_HINT"] = inference_precision
+        try:
+            core = ov.Core()
+            self._enc = core.compile_model(str(b.path / OBS_ENCODER), "CPU", config).create_infer_request()
+            self._eps = core.compile_model(str(b.path / NOISE_PRED), "CPU", config).create_infer_request()
+        except Exception as e:  # OpenVINO raises its own exception types for bad graphs
+            raise BundleError(f"{b.path}: OpenVINO cannot load the graphs: {e}") from None
+        self._init_sampling()
+
+    def _run_encoder(self, feeds: dict[str, np.ndarray]) -> np.ndarray:
+        return np.array(self._enc.infer(feeds)["global_cond"], dtype=np.float32)
+
+    def _run_eps(self, x: np.ndarray, t: np.ndarray, cond: np.ndarray) -> np.ndarray:
+        return np.array(self._eps.infer({"sample": x, "timestep": t, "global_cond": cond})["eps"], dtype=np.float32)
+
+
+def make_policy(
+    bundle: Bundle,
+    runtime: str = "onnxruntime",
+    *,
+    intra_op_threads: int | None = None,
+    inter_op_threads: int = 1,
+    inference_precision: str | None = None,
+) -> OrtPolicy:
+    """The runnable policy of a bundle on the chosen runtime (``DPAG_RUNTIME``)."""
+    if runtime == "openvino":
+        return OpenVinoPolicy(bundle, intra_op_threads=intra_op_threads, inference_precision=inference_precision)
+    if runtime != "onnxruntime":
+        raise ValueError(f"runtime must be one of {RUNTIMES}, got {runtime!r}")
+    return OrtPolicy(bundle, intra_op_threads=intra_op_threads, inter_op_threads=inter_op_threads)
