@@ -24,9 +24,7 @@ from __future__ import annotations
 import argparse
 import csv
 import math
-import shutil
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -36,13 +34,12 @@ from tqdm import tqdm
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from common import default_bundle_dir  # noqa: E402
+from common import default_bundle_dir, serving  # noqa: E402
 
 import sim_robot  # noqa: E402
 from client import ActionChunker, PolicyClient  # noqa: E402
 from server.bundle import read_bundle  # noqa: E402
 from sim_robot.rollout import TickDelayedPolicy, run_delayed_episode, run_episode  # noqa: E402
-from training.evaluate import Server  # noqa: E402
 from training.learning_curve import wilson_interval  # noqa: E402
 
 METHODS = ("naive", "ensemble", "weighted", "inpaint")
@@ -152,46 +149,41 @@ def main(argv=None) -> int:
     cells += [(m, d) for d in a.delays for m in METHODS if m in a.methods]
     rows = []
     t0 = time.perf_counter()
-    with tempfile.TemporaryDirectory(prefix="async-") as tmp:
-        models = Path(tmp) / "models"
-        shutil.copytree(bundle_dir, models / b.name / b.version)
-        with Server(models, Path(tmp) / "server.log") as srv:
-            client = PolicyClient(srv.url, timeout_s=30)
-            bar = tqdm(total=len(cells) * a.episodes, desc=f"{task} async execution", unit="ep")
-            for method, d in cells:
-                delayed = TickDelayedPolicy(client, d)
-                chunker = (
-                    None
-                    if method == "synchronous"
-                    else chunker_for(method, delayed, b.n_action_steps, b.n_obs_steps, env.control_hz, d)
+    with serving(bundle_dir, zenoh=False) as srv:
+        client = PolicyClient(srv.url, timeout_s=30)
+        bar = tqdm(total=len(cells) * a.episodes, desc=f"{task} async execution", unit="ep")
+        for method, d in cells:
+            delayed = TickDelayedPolicy(client, d)
+            chunker = (
+                None
+                if method == "synchronous"
+                else chunker_for(method, delayed, b.n_action_steps, b.n_obs_steps, env.control_hz, d)
+            )
+            for i in range(a.episodes):
+                seed = a.seed + i
+                if chunker is None:
+                    m = run_episode(env, client, seed=seed, n_obs_steps=b.n_obs_steps, n_action_steps=b.n_action_steps)
+                    holds = 0
+                else:
+                    m = run_delayed_episode(env, chunker, delayed, seed)
+                    holds = m["chunker"]["hold_ticks"] + m["chunker"]["none_ticks"]
+                rows.append(
+                    {
+                        "method": method,
+                        "delay_ticks": d,
+                        "seed": seed,
+                        "success": bool(m["success"]),
+                        "avg_jerk": float(m["avg_jerk"]),
+                        "time_to_complete": float(m["time_to_complete"])
+                        if m.get("time_to_complete") is not None
+                        else float("nan"),
+                        "hold_ticks": holds,
+                    }
                 )
-                for i in range(a.episodes):
-                    seed = a.seed + i
-                    if chunker is None:
-                        m = run_episode(
-                            env, client, seed=seed, n_obs_steps=b.n_obs_steps, n_action_steps=b.n_action_steps
-                        )
-                        holds = 0
-                    else:
-                        m = run_delayed_episode(env, chunker, delayed, seed)
-                        holds = m["chunker"]["hold_ticks"] + m["chunker"]["none_ticks"]
-                    rows.append(
-                        {
-                            "method": method,
-                            "delay_ticks": d,
-                            "seed": seed,
-                            "success": bool(m["success"]),
-                            "avg_jerk": float(m["avg_jerk"]),
-                            "time_to_complete": float(m["time_to_complete"])
-                            if m.get("time_to_complete") is not None
-                            else float("nan"),
-                            "hold_ticks": holds,
-                        }
-                    )
-                    bar.update()
-                if chunker is not None:
-                    chunker.close()
-            bar.close()
+                bar.update()
+            if chunker is not None:
+                chunker.close()
+        bar.close()
     a.out.mkdir(parents=True, exist_ok=True)
     write_csv(rows, a.out / f"{task}_episodes.csv")
     summary = summarise(rows)

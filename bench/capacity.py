@@ -14,9 +14,7 @@ N ~ throughput / (control_hz / n_action_steps), with the throughput that N robot
 from __future__ import annotations
 
 import argparse
-import shutil
 import sys
-import tempfile
 import threading
 import time
 from pathlib import Path
@@ -26,7 +24,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from common import default_bundle_dir  # noqa: E402
+from common import default_bundle_dir, serving  # noqa: E402
 
 from client import ActionChunker, PolicyClient, ZenohPolicyClient  # noqa: E402
 from server.bundle import read_bundle  # noqa: E402
@@ -114,24 +112,18 @@ def main(argv=None) -> int:
     bundle = read_bundle(bundle_dir)
     need = a.control_hz / bundle.n_action_steps  # chunks per second one robot needs
     rows = []
-    with tempfile.TemporaryDirectory(prefix="capacity-") as tmp:
-        models = Path(tmp) / "models"
-        shutil.copytree(bundle_dir, models / bundle.name / bundle.version)
-        srv = ServerProcess(models, Path(tmp)).start().wait_ready()
-        try:
-            for tr in a.transports:
-                for n in a.robots:
-                    r = measure(tr, srv, bundle, n, a.control_hz, a.seconds)
-                    rows.append(r)
-                    print(
-                        f"{tr} {n:3d} robots: holds {r['holds']}, p99 {r['p99_ms']:.0f} ms, "
-                        f"{r['chunks_per_s']:.1f} chunks/s",
-                        flush=True,
-                    )
-                    if not r["ok"] and n >= 4:
-                        break  # past capacity: larger N only holds more
-        finally:
-            srv.stop()
+    with serving(bundle_dir) as srv:
+        for tr in a.transports:
+            for n in a.robots:
+                r = measure(tr, srv, bundle, n, a.control_hz, a.seconds)
+                rows.append(r)
+                print(
+                    f"{tr} {n:3d} robots: holds {r['holds']}, p99 {r['p99_ms']:.0f} ms, "
+                    f"{r['chunks_per_s']:.1f} chunks/s",
+                    flush=True,
+                )
+                if not r["ok"] and n >= 4:
+                    break  # past capacity: larger N only holds more
     half = 500.0 * bundle.n_action_steps / a.control_hz
     print(
         f"\n{bundle.name} v{bundle.version}: {a.control_hz:g} Hz robots, a chunk every {bundle.n_action_steps} ticks "

@@ -1,12 +1,21 @@
-"""What several benchmarks share: the embedded default bundle and a valid request observation for any bundle."""
+"""What several benchmarks share: the embedded default bundle, a valid request observation, a server serving one
+bundle."""
 
 from __future__ import annotations
 
+import shutil
+import sys
+import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from sim_robot.demo import ServerProcess  # noqa: E402
 
 
 def default_bundle_dir() -> Path:
@@ -26,3 +35,20 @@ def request_obs(bundle, seed: int = 0, spread: float = 1.0) -> dict[str, np.ndar
             else rng.uniform(-spread, spread, shape).astype(np.float32)
         )
     return out
+
+
+@contextmanager
+def serving(bundle_dir: Path, zenoh: bool = True) -> Iterator[ServerProcess]:
+    """``uvicorn server.app:app`` (HTTP, and Zenoh on a free loopback port) serving only this bundle, from a
+    temporary models dir; stopped on exit."""
+    from server.bundle import read_bundle
+
+    bundle = read_bundle(bundle_dir)
+    with tempfile.TemporaryDirectory(prefix="bench-") as tmp:
+        models = Path(tmp) / "models"
+        shutil.copytree(bundle_dir, models / bundle.name / bundle.version)
+        srv = ServerProcess(models, Path(tmp), zenoh=zenoh).start().wait_ready()
+        try:
+            yield srv
+        finally:
+            srv.stop()

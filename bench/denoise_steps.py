@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import shutil
 import sys
 import tempfile
 from pathlib import Path
@@ -23,10 +22,9 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from common import default_bundle_dir  # noqa: E402
+from common import default_bundle_dir, serving  # noqa: E402
 
 from server.bundle import read_bundle  # noqa: E402
-from training.evaluate import Server  # noqa: E402
 from training.learning_curve import sync_episodes, wilson_interval  # noqa: E402
 
 
@@ -43,35 +41,32 @@ def main(argv=None) -> int:
     b = read_bundle(bundle_dir)
     task = a.task or b.name
     rows = []
-    with tempfile.TemporaryDirectory(prefix="steps-") as tmp:
-        models = Path(tmp) / "models"
-        shutil.copytree(bundle_dir, models / b.name / b.version)
-        with Server(models, Path(tmp) / "server.log") as srv:
-            for steps in a.steps:
-                res = sync_episodes(srv.url, task, a.episodes, a.seed, Path(tmp), ("--num-inference-steps", str(steps)))
-                eps, s = res["episodes"], res["summary"]
-                wins = sum(bool(e["metrics"]["success"]) for e in eps)
-                lo, hi = wilson_interval(wins, len(eps))
-                rows.append(
-                    {
-                        "steps": steps,
-                        "sampler": "DDPM" if steps == b.num_train_timesteps else "DDIM",
-                        "episodes": len(eps),
-                        "success_rate_%": 100.0 * wins / len(eps),
-                        "success_ci95_lo": lo,
-                        "success_ci95_hi": hi,
-                        "avg_jerk": s["avg_jerk"],
-                        "time_to_complete": s["time_to_complete"],
-                        "infer_p50_ms": s["infer_p50_ms"],
-                        "infer_p99_ms": s["infer_p99_ms"],
-                    }
-                )
-                r = rows[-1]
-                print(
-                    f"{r['sampler']}-{steps}: success {r['success_rate_%']:.0f}% [{lo:.0f}, {hi:.0f}], "
-                    f"inference p50 {r['infer_p50_ms']:.1f} ms",
-                    flush=True,
-                )
+    with serving(bundle_dir, zenoh=False) as srv, tempfile.TemporaryDirectory(prefix="steps-") as tmp:
+        for steps in a.steps:
+            res = sync_episodes(srv.url, task, a.episodes, a.seed, Path(tmp), ("--num-inference-steps", str(steps)))
+            eps, s = res["episodes"], res["summary"]
+            wins = sum(bool(e["metrics"]["success"]) for e in eps)
+            lo, hi = wilson_interval(wins, len(eps))
+            rows.append(
+                {
+                    "steps": steps,
+                    "sampler": "DDPM" if steps == b.num_train_timesteps else "DDIM",
+                    "episodes": len(eps),
+                    "success_rate_%": 100.0 * wins / len(eps),
+                    "success_ci95_lo": lo,
+                    "success_ci95_hi": hi,
+                    "avg_jerk": s["avg_jerk"],
+                    "time_to_complete": s["time_to_complete"],
+                    "infer_p50_ms": s["infer_p50_ms"],
+                    "infer_p99_ms": s["infer_p99_ms"],
+                }
+            )
+            r = rows[-1]
+            print(
+                f"{r['sampler']}-{steps}: success {r['success_rate_%']:.0f}% [{lo:.0f}, {hi:.0f}], "
+                f"inference p50 {r['infer_p50_ms']:.1f} ms",
+                flush=True,
+            )
     a.out.mkdir(parents=True, exist_ok=True)
     path = a.out / f"{b.name}.csv"
     with open(path, "w", newline="") as f:

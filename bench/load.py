@@ -14,9 +14,7 @@ Printed per phase: requests, throughput, round-trip p50/p99, failures by error t
 from __future__ import annotations
 
 import argparse
-import shutil
 import sys
-import tempfile
 import threading
 import time
 from collections import Counter
@@ -28,7 +26,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from common import default_bundle_dir, request_obs  # noqa: E402
+from common import default_bundle_dir, request_obs, serving  # noqa: E402
 
 from client import PolicyClient, PolicyError, ZenohPolicyClient  # noqa: E402
 from server.bundle import read_bundle  # noqa: E402
@@ -112,16 +110,10 @@ def main(argv=None) -> int:
     bundle_dir = (a.bundle or default_bundle_dir()).resolve()
     bundle = read_bundle(bundle_dir)
     rows = []
-    with tempfile.TemporaryDirectory(prefix="load-") as tmp:
-        models = Path(tmp) / "models"
-        shutil.copytree(bundle_dir, models / bundle.name / bundle.version)
-        srv = ServerProcess(models, Path(tmp)).start().wait_ready()
-        try:
-            for tr in a.transports:
-                print(f"{tr}: {a.clients} clients x {a.seconds:g} s ...", flush=True)
-                rows.append(phase(tr, srv, bundle, a.clients, a.seconds, a.reloads if tr == "zenoh" else 0))
-        finally:
-            srv.stop()
+    with serving(bundle_dir) as srv:
+        for tr in a.transports:
+            print(f"{tr}: {a.clients} clients x {a.seconds:g} s ...", flush=True)
+            rows.append(phase(tr, srv, bundle, a.clients, a.seconds, a.reloads if tr == "zenoh" else 0))
     print(f"\n{bundle.name} v{bundle.version}, server: 1 uvicorn process, ORT 1 thread; this machine's cores shared")
     print(
         f"{'transport':>9} {'clients':>7} {'requests':>8} {'chunks/s':>8} {'p50 ms':>7} {'p99 ms':>7} "

@@ -208,6 +208,11 @@ class ActionChunker:
         return self._tick
 
     @property
+    def requests_sent(self) -> int:
+        """Requests handed to the policy in this episode (warm-up included)."""
+        return self._counts["requests"]
+
+    @property
     def in_flight(self) -> bool:
         """True while a request is queued or running, or its answer is not yet taken by ``act``."""
         with self._cond:

@@ -228,6 +228,12 @@ class Bundle:
             for k, v in self.meta["normalizer"].get("obs", {}).items()
         }
 
+    @functools.cached_property
+    def action_limits(self) -> tuple[np.ndarray, np.ndarray]:
+        """(scale, offset) of the action normaliser as float64 arrays (parsed once, not per request)."""
+        act = self.meta["normalizer"]["action"]
+        return np.asarray(act["scale"], dtype=np.float64), np.asarray(act["offset"], dtype=np.float64)
+
     def public_info(self) -> dict:
         """What GET /v1/models/{name} shows: model.json without the file hashes, plus the request shapes."""
         info = {k: v for k, v in self.meta.items() if k != "files"}  # keeps manifest_sha256: what is served

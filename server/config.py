@@ -18,6 +18,10 @@ from client.protocol import DEFAULT_ZENOH_PREFIX
 DEFAULT_MODELS_DIR = Path(__file__).resolve().parent / "default_models"
 
 
+#: the runtimes a bundle can run on (server.runtime.make_policy)
+RUNTIMES = ("onnxruntime", "openvino")
+
+
 @dataclass(frozen=True)
 class Settings:
     models_dir: Path = DEFAULT_MODELS_DIR
@@ -86,8 +90,8 @@ class Settings:
         num("ORT_INTRA_THREADS", int, 1, "ort_intra_threads")
         num("ORT_INTER_THREADS", int, 1, "ort_inter_threads")
         if (v := get("RUNTIME")) is not None:
-            if v not in ("onnxruntime", "openvino"):
-                raise ValueError(f"DPAG_RUNTIME={v!r} must be onnxruntime or openvino")
+            if v not in RUNTIMES:
+                raise ValueError(f"DPAG_RUNTIME={v!r} must be one of {', '.join(RUNTIMES)}")
             kw["runtime"] = v
         if (v := get("INFERENCE_PRECISION")) is not None:
             if v not in ("bf16", "f32"):

@@ -14,6 +14,7 @@ import numpy as np
 from client.protocol import prefix_rows
 from server import sampler
 from server.bundle import NOISE_PRED, OBS_ENCODER, Bundle, BundleError, read_bundle
+from server.config import RUNTIMES
 
 
 def default_intra_op_threads() -> int:
@@ -62,9 +63,7 @@ class OrtPolicy:
         self.ac = sampler.alphas_cumprod(sch["num_train_timesteps"])
         self.clip_sample = sch["clip_sample"]
         self.clip_range = float(sch["clip_sample_range"])
-        act = b.meta["normalizer"]["action"]
-        self.scale = np.asarray(act["scale"], dtype=np.float32)
-        self.offset = np.asarray(act["offset"], dtype=np.float32)
+        self.scale, self.offset = (a.astype(np.float32) for a in b.action_limits)
         self._dtypes = {k: np.dtype(s["dtype"]) for k, s in b.obs_spec.items()}
 
     def _check_io(self) -> None:
@@ -142,9 +141,6 @@ class OrtPolicy:
             if p is not None and len(p):  # exactly the robot's values, not their normalised round trip
                 actions[i, prefix_rows(self.bundle.n_obs_steps, len(p))] = p
         return actions
-
-
-RUNTIMES = ("onnxruntime", "openvino")
 
 
 class OpenVinoPolicy(OrtPolicy):

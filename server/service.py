@@ -293,7 +293,7 @@ def _prefix(value: Any, b) -> np.ndarray:
             "prefix_actions: non-finite value(s) (NaN, inf, or beyond float32); all must be finite",
             key="prefix_actions",
         )
-    scale, offset = (np.asarray(b.meta["normalizer"]["action"][k], np.float64) for k in ("scale", "offset"))
+    scale, offset = b.action_limits
     worst = float(np.abs(prefix * scale + offset).max()) if prefix.size else 0.0
     if worst > MAX_NORMALIZED_OBS:
         raise invalid(

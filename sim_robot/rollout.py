@@ -203,12 +203,12 @@ def run_delayed_episode(
     chunker.reset()
     delayed.stop()
     chunker.warmup(ep.obs)  # the robot does not start moving before a first chunk
-    requests_before = chunker.stats()["requests"]
+    requests_before = chunker.requests_sent
     delayed.start()
     try:
         while not ep.done:
             action = chunker.act(ep.obs)
-            sent = chunker.stats()["requests"] - requests_before
+            sent = chunker.requests_sent - requests_before
             delayed.wait_entered(sent, timeout_s)  # its send tick is recorded before time moves on
             ep.tick(action)
             delayed.advance()

@@ -99,7 +99,7 @@ def check_held_out(run_dir: Path, seed: int, episodes: int) -> None:
 def sync_episodes(url: str, task: str, episodes: int, seed: int, work: Path, extra: tuple[str, ...] = ()) -> dict:
     """``sim_robot.run --pace sync --json`` on seeds ``seed .. seed + episodes - 1`` against the server at ``url``;
     returns its JSON (per-episode records, summary, latency; ``work`` gets the file and the log)."""
-    out = work / f"eval{'_'.join(('',) + extra)}.json"
+    out = work / "eval.json"
     cmd = [
         sys.executable,
         "-m",
