@@ -133,8 +133,8 @@ def shuffle_sensitivity(p: DiffusionPolicy, b: dict) -> float:
 
 @pytest.mark.slow
 def test_trained_paper_dpag_still_depends_on_its_observation(tmp_path):
-    """The mean reading of L_DP beside summed KL and InfoNCE made the U-Net ignore the observation (sensitivity
-    0.008 after these 200 steps; DP's is 0.34). The paper's sum reading keeps it (0.15)."""
+    """The mean reading of L_DP beside summed KL and InfoNCE made the U-Net ignore the observation: after these
+    200 steps its sensitivity is 0.009, the sum reading's 0.185 and DP's 0.381 (bench/shuffle_sensitivity.py)."""
     d, ends = data_lib.read_replay_buffer(str(write_reaching_zarr(tmp_path / "r.zarr", 8)))
     torch.manual_seed(0)
     p = DiffusionPolicy(cfg(lowdim_hidden=64))

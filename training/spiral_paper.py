@@ -31,6 +31,7 @@ Models (the same encoder, head and drift for both, with the same initialisation 
 
 from __future__ import annotations
 
+import csv
 import json
 import math
 import os
@@ -213,8 +214,19 @@ def run(
     bar.close()
     with open(os.path.join(out, "results_paper.json"), "w") as f:
         json.dump(results, f, indent=2)
+    write_csv(results, os.path.join(out, "results_paper.csv"))
     print(format_table(results))
     return results
+
+
+def write_csv(results: dict, path: str) -> None:
+    """One row per model and seed: every held-out MSE (standardised and in the generator's units)."""
+    rows = [{"model": key, "seed": seed, **r} for key in ("base", "vjp") for seed, r in enumerate(results[key])]
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, list(rows[0]))
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in r.items()})
 
 
 def format_table(results: dict) -> str:

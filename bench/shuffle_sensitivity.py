@@ -1,0 +1,71 @@
+"""Does a trained policy's noise predictor still depend on its observation? DP, DP-AG with the paper's sum
+reading of L_DP, and DP-AG with the mean reading, trained side by side (prints, asserts nothing).
+
+    python bench/shuffle_sensitivity.py [--steps 200]
+
+The tiny reaching data set of the tests (8 episodes), the same model and seed for each, AdamW 1e-3, batch 32.
+Sensitivity = RMS change of eps_theta when the batch's observations are permuted, relative to its RMS (0: the
+network ignores the observation). The mean reading made the extra terms H x A times heavier and the U-Net learnt
+to ignore the observation (the README's preset table).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "tests"))
+
+from conftest import write_reaching_zarr  # noqa: E402
+from test_dpag_fidelity import SPEC, shuffle_sensitivity  # noqa: E402
+
+from training import data as data_lib  # noqa: E402
+from training.config import PolicyConfig  # noqa: E402
+from training.model import DiffusionPolicy  # noqa: E402
+
+VARIANTS = {
+    "DP": {"algo": "dp"},
+    "DP-AG sum (paper)": {"algo": "dpag"},
+    "DP-AG mean": {"algo": "dpag", "dp_reduction": "mean"},
+}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--steps", type=int, default=200)
+    a = p.parse_args(argv)
+    torch.set_num_threads(1)
+    d, ends = data_lib.read_replay_buffer(str(write_reaching_zarr(Path(tempfile.mkdtemp()) / "r.zarr", 8)))
+    ds = data_lib.SequenceDataset(d, ends, np.arange(len(ends)), list(SPEC), 16, 2, 8)
+    held = ds.batch(np.random.default_rng(1).integers(0, len(ds), 64))
+    print(f"{'variant':<20} " + " ".join(f"{'step ' + str(s):>9}" for s in range(50, a.steps + 1, 50)))
+    for name, kw in VARIANTS.items():
+        torch.manual_seed(0)
+        cfg = PolicyConfig(obs_spec=SPEC, action_dim=2, down_dims=(16, 32, 64), lowdim_hidden=64, **kw)
+        pol = DiffusionPolicy(cfg)
+        pol.set_normalizer(data_lib.normalizer_stats(d, SPEC))
+        opt = torch.optim.AdamW(pol.parameters(), lr=1e-3)
+        rng = np.random.default_rng(0)
+        row = []
+        for step in range(1, a.steps + 1):
+            loss, _ = pol(ds.batch(rng.integers(0, len(ds), 32)))
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            if step % 50 == 0:
+                pol.eval()
+                row.append(shuffle_sensitivity(pol, held))
+                pol.train()
+        print(f"{name:<20} " + " ".join(f"{v:>9.3f}" for v in row), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
