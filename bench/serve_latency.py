@@ -6,7 +6,8 @@ BUNDLE_DIR defaults to the embedded default bundle (server/default_models/<name>
 hand-built bundle of tests/server_tiny_bundle.py, whose inference is nearly free.  In one run:
 * latency p50/p99 at batch 1: bare onnxruntime in-process (OrtPolicy.predict with per-seed noise), over HTTP
   (msgpack, kept-alive connection), over Zenoh (a querier on tcp/127.0.0.1) and over our WebSocket against a real
-  `uvicorn server.app:app` subprocess, and over an openpi-style WebSocket server (bench/openpi_style_server.py,
+  `uvicorn server.app:app` subprocess (and over HTTP on a second server on uvicorn's pure-Python h11 + asyncio,
+  to show what httptools + uvloop buy), and over an openpi-style WebSocket server (bench/openpi_style_server.py,
   its own process, same OrtPolicy), with the overhead each adds over bare onnxruntime;
 * throughput (chunks/s) with 1, 4 and 16 concurrent HTTP clients, dynamic batching on and off.
 Every loop is bounded by --n requests or --seconds.
@@ -37,6 +38,9 @@ from client import wire  # noqa: E402
 from server.bundle import read_bundle  # noqa: E402
 from server.runtime import OrtPolicy  # noqa: E402
 
+# uvicorn without httptools and uvloop, as a plain `pip install uvicorn` runs it
+PURE_PYTHON_UVICORN = ("--http", "h11", "--loop", "asyncio")
+
 
 def free_port() -> int:
     import socket
@@ -54,7 +58,9 @@ def pct(xs):
 class Server:
     """`python -m uvicorn server.app:app` on a models dir holding only this bundle."""
 
-    def __init__(self, bundle, tmp: Path, *, batching: bool, zenoh_port: int | None, threads: int):
+    def __init__(
+        self, bundle, tmp: Path, *, batching: bool, zenoh_port: int | None, threads: int, uvicorn_args: tuple = ()
+    ):
         self.models = tmp / ("models-b" if batching else "models-nb")
         dst = self.models / bundle.name / bundle.version
         if not dst.exists():
@@ -94,6 +100,7 @@ class Server:
                 "--log-level",
                 "warning",
                 "--no-access-log",
+                *uvicorn_args,
             ],
             cwd=REPO,
             env=env,
@@ -322,6 +329,11 @@ def main():
             tp_on = {c: throughput(srv.port, path, bundle, steps, c, args.seconds) for c in (1, 4, 16)}
         finally:
             srv.close()
+        srv = Server(bundle, tmp, batching=True, zenoh_port=None, threads=threads, uvicorn_args=PURE_PYTHON_UVICORN)
+        try:
+            lat_h11 = latency_http(srv.port, path, bundle, steps, args.n, args.seconds)
+        finally:
+            srv.close()
         srv = Server(bundle, tmp, batching=False, zenoh_port=None, threads=threads)
         try:
             tp_off = {c: throughput(srv.port, path, bundle, steps, c, args.seconds) for c in (1, 4, 16)}
@@ -333,6 +345,7 @@ def main():
     print(f"  bare onnxruntime in-process     {b50:8.2f} {b99:8.2f} {len(bare):5d}")
     for name, lat in (
         ("HTTP (msgpack, keep-alive)", lat_http),
+        ("HTTP on uvicorn's h11 + asyncio", lat_h11),
         ("Zenoh (query, tcp loopback)", lat_zenoh),
         ("our WebSocket (openpi protocol)", lat_ws),
         ("openpi-style reference server", lat_ref),

@@ -18,6 +18,7 @@ import math
 import threading
 import time
 import urllib.parse
+from collections.abc import AsyncIterator, Awaitable, Callable
 from contextlib import asynccontextmanager
 from typing import Any
 
@@ -25,7 +26,10 @@ import numpy as np
 from fastapi import FastAPI, Request, WebSocket
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import Response
+from starlette.datastructures import Headers
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.requests import ClientDisconnect
+from starlette.types import Receive, Scope, Send
 
 from client import wire
 from client.protocol import MSGPACK, TIMEOUT_HEADER
@@ -210,8 +214,8 @@ def zenoh_auth_configured(config_path: str | None) -> bool:
     return "usrpwd" in text or "tls/" in text
 
 
-async def _read_body(request: Request, limit: int) -> bytes:
-    cl = request.headers.get("content-length")
+async def _read_body(headers: Headers, stream: AsyncIterator[bytes], limit: int) -> bytes:
+    cl = headers.get("content-length")
     if cl is not None:
         try:
             n = int(cl)
@@ -222,12 +226,58 @@ async def _read_body(request: Request, limit: int) -> bytes:
                 413, "payload_too_large", f"body is {n} bytes, over the limit of {limit} bytes", {"limit": limit}
             )
     chunks, size = [], 0
-    async for chunk in request.stream():
+    async for chunk in stream:
         size += len(chunk)
         if size > limit:
             raise ApiError(413, "payload_too_large", f"body is over the limit of {limit} bytes", {"limit": limit})
         chunks.append(chunk)
     return b"".join(chunks)
+
+
+def _content_type(headers: Headers) -> str | None:
+    return (headers.get("content-type") or "").split(";")[0].strip().lower() or None
+
+
+def predict_target(path: str) -> str | None | bool:
+    """The model a predict path names: ``/v1/predict`` -> None (the default), ``/v1/models/NAME/predict`` ->
+    NAME; False for any other path."""
+    if path == "/v1/predict":
+        return None
+    if path.startswith("/v1/models/") and path.endswith("/predict"):
+        name = path[len("/v1/models/") : -len("/predict")]
+        if name and "/" not in name:
+            return name
+    return False
+
+
+async def _receive_chunks(receive: Receive) -> AsyncIterator[bytes]:
+    while True:
+        msg = await receive()
+        if msg["type"] == "http.disconnect":
+            raise ClientDisconnect()
+        yield msg.get("body", b"")
+        if not msg.get("more_body", False):
+            return
+
+
+class PolicyApp(FastAPI):
+    """FastAPI with the robots' hot path in front: a msgpack POST to a predict path goes straight to
+    ``fast_predict``, past FastAPI's middleware stack, routing, request object and dependency solving (a third of
+    the event loop's time per request, measured with py-spy). Every other request, a JSON predict included,
+    takes the FastAPI routes, which call the same predict function."""
+
+    fast_predict: Callable[[Headers, AsyncIterator[bytes], str | None], Awaitable[Response]]
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] == "http" and scope["method"] == "POST":
+            name = predict_target(scope["path"])
+            if name is not False:
+                headers = Headers(scope=scope)
+                if _content_type(headers) in MSGPACK_TYPES:
+                    response = await self.fast_predict(headers, _receive_chunks(receive), name)
+                    await response(scope, receive, send)
+                    return
+        await super().__call__(scope, receive, send)
 
 
 def _setup_logging(level: str) -> None:
@@ -239,7 +289,7 @@ def _setup_logging(level: str) -> None:
         log.propagate = False
 
 
-def create_app(settings: Settings | None = None) -> FastAPI:
+def create_app(settings: Settings | None = None) -> PolicyApp:
     s = settings or Settings.from_env()
     metrics = Metrics()
     registry = Registry(s, metrics)
@@ -248,7 +298,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     reload_lock = threading.Lock()
 
     @asynccontextmanager
-    async def lifespan(app: FastAPI):
+    async def lifespan(app: PolicyApp):
         _setup_logging(s.log_level)
         await asyncio.to_thread(registry.load)
         if zt is not None:
@@ -293,7 +343,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 await asyncio.to_thread(zt.close)
             log.info("dpag server stopped in %.2f s", time.monotonic() - t0)
 
-    app = FastAPI(
+    app = PolicyApp(
         title="DP-AG policy server",
         version="0.1.0",
         description="Action-chunk prediction for Action-Guided Diffusion Policy bundles on onnxruntime. " + _WIRE_DOC,
@@ -343,13 +393,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         except ApiError as e:
             return _error(e, "json")
 
-    async def predict(request: Request, name: str | None) -> Response:
+    async def predict(headers: Headers, stream: AsyncIterator[bytes], name: str | None) -> Response:
         t0 = time.perf_counter()
-        ctype = (request.headers.get("content-type") or "").split(";")[0].strip().lower() or None
-        fmt = _fmt(ctype, request.headers.get("accept", ""))
+        ctype = _content_type(headers)
+        fmt = _fmt(ctype, headers.get("accept", ""))
         model_label, rid = "_unknown", None
         try:
-            service.check_key(request.headers, s.api_key, "API")
+            service.check_key(headers, s.api_key, "API")
             entry = registry.get(name)
             model_label = entry.name
             if ctype not in MSGPACK_TYPES and ctype != JSON:
@@ -357,7 +407,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                     415, "unsupported_media_type", f"Content-Type {ctype!r} is not supported; send {MSGPACK} or {JSON}"
                 )
             budget = s.request_timeout_ms
-            if (h := request.headers.get(TIMEOUT_HEADER)) is not None:
+            if (h := headers.get(TIMEOUT_HEADER)) is not None:
                 try:
                     asked = float(h)
                 except ValueError:
@@ -368,7 +418,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                     )
                 budget = min(budget, asked)
             deadline = time.monotonic() + budget / 1000.0
-            body = await _read_body(request, s.max_body_bytes)
+            body = await _read_body(headers, stream, s.max_body_bytes)
             # msgpack decodes at memory speed with its limits checked as it reads; JSON parsing of a large
             # body is slow Python work, so it runs off the event loop (health checks stay prompt)
             obj = (
@@ -407,7 +457,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         response_class=Response,
     )
     async def predict_named(name: str, request: Request):
-        return await predict(request, name)
+        return await predict(request.headers, request.stream(), name)
 
     @app.post(
         "/v1/predict",
@@ -416,7 +466,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         response_class=Response,
     )
     async def predict_default(request: Request):
-        return await predict(request, None)
+        return await predict(request.headers, request.stream(), None)
 
     @app.websocket("/")
     async def websocket_default(websocket: WebSocket):
@@ -454,6 +504,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         data, ctype = metrics.render()
         return Response(data, media_type=ctype)
 
+    app.fast_predict = predict
     return app
 
 

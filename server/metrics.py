@@ -67,11 +67,16 @@ class Metrics:
         self.queue_depth = Gauge("dpag_queue_depth", "Requests waiting in the batch queue", ["model"], registry=r)
         self.models_loaded = Gauge("dpag_models_loaded", "Models being served", registry=r)
         self.reloads = Counter("dpag_reloads", "Model directory re-scans", ["result"], registry=r)
+        # (model, transport, status) -> its two children: .labels() validates and locks on every call
+        self._request_children: dict[tuple[str, str, str], tuple] = {}
 
     def observe_request(self, model: str, transport: str, status: int | str, seconds: float) -> None:
-        s = str(status)
-        self.requests.labels(model, transport, s).inc()
-        self.request_duration.labels(model, transport, s).observe(seconds)
+        key = (model, transport, str(status))
+        children = self._request_children.get(key)
+        if children is None:
+            children = self._request_children[key] = (self.requests.labels(*key), self.request_duration.labels(*key))
+        children[0].inc()
+        children[1].observe(seconds)
 
     def render(self) -> tuple[bytes, str]:
         return generate_latest(self.registry), CONTENT_TYPE_LATEST

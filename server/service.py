@@ -14,7 +14,6 @@ import json
 import math
 import secrets
 import time
-import uuid
 from concurrent.futures import Future
 from typing import Any
 
@@ -178,7 +177,7 @@ def build_job(
         raise invalid(f"unknown request field(s) {unknown}; allowed: {list(REQUEST_FIELDS)}", fields=unknown)
     rid = obj.get("request_id")
     if rid is None:
-        rid = uuid.uuid4().hex
+        rid = secrets.token_hex(16)
     elif not isinstance(rid, str) or not 0 < len(rid) <= MAX_REQUEST_ID or not rid.isprintable():
         what = (
             _describe(rid)

@@ -16,6 +16,7 @@ import pytest
 from server_harness import ServerThread, copy_bundle, obs_for
 
 from client import wire
+from server.app import predict_target
 from server.bundle import read_bundle
 from server.config import Settings
 from server.runtime import OrtPolicy
@@ -90,6 +91,42 @@ def test_predict_msgpack_and_json_same_seed_same_chunk(srv, bundle):
         if bundle.max_steps == k:
             r = post(c, "/v1/predict", {"obs": obs, "seed": 5, "num_inference_steps": k})
             np.testing.assert_allclose(wire.unpackb(r.content)["actions"], reference(bundle, obs, 5, k), atol=1e-5)
+
+
+def test_predict_target_names_only_the_two_predict_paths():
+    assert predict_target("/v1/predict") is None
+    assert predict_target("/v1/models/peg/predict") == "peg"
+    for path in ("/v1/models//predict", "/v1/models/a/b/predict", "/v1/predictx", "/v1/models/peg", "/predict"):
+        assert predict_target(path) is False, path
+
+
+def test_msgpack_fast_route_and_fastapi_routes_answer_alike(srv, bundle):
+    """The msgpack route skips FastAPI; what it answers (chunk, errors, metrics) is the JSON route's answer."""
+    obs = obs_for(bundle, 1)
+    with httpx.Client(base_url=srv.url) as c:
+        fast = post(c, f"/v1/models/{bundle.name}/predict", {"obs": obs, "seed": 3})
+        slow = c.post(
+            f"/v1/models/{bundle.name}/predict", json={"obs": {k: v.tolist() for k, v in obs.items()}, "seed": 3}
+        )
+        np.testing.assert_array_equal(
+            wire.unpackb(fast.content)["actions"], np.asarray(slow.json()["actions"], np.float32)
+        )
+        assert fast.headers["x-request-id"] and slow.headers["x-request-id"]
+        # the same refusals: unknown model, bad content, a body over the limit
+        for how in ("msgpack", "json"):
+            send = (lambda p, o: post(c, p, o)) if how == "msgpack" else (lambda p, o: c.post(p, json=o))
+            r = send("/v1/models/nope/predict", {"obs": {}})
+            assert r.status_code == 404 and r.headers["content-type"] == f"application/{how}", how
+            r = send("/v1/predict", {"obs": {"x": [1.0]}})
+            assert r.status_code == 422, how
+        r = c.post("/v1/predict", content=b"x" * (srv.app.state.settings.max_body_bytes + 1), headers=MP)
+        assert r.status_code == 413 and wire.unpackb(r.content)["error"]["code"] == "payload_too_large"
+        # a msgpack POST to a path that is not a predict path still gets FastAPI's 404 / 405
+        assert post(c, "/v1/models/a/b/predict", {"obs": {}}).status_code == 404
+        assert c.get("/v1/predict").status_code == 405
+        text = c.get("/metrics").text
+    assert metric(text, "dpag_requests_total", transport="http", status="200") >= 2
+    assert metric(text, "dpag_requests_total", transport="http", status="404") >= 2
 
 
 def test_info_routes_and_openapi(srv, bundle):
