@@ -13,7 +13,7 @@ import pytest
 import zarr
 
 import sim_robot
-from sim_robot.collect import collect
+from sim_robot.collect import DART_RHO, DartPerturbation, collect, expert_episode
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -74,6 +74,30 @@ def test_training_reader_loads_the_demos(peg_zarr):
     item = ds[0]
     assert tuple(item["obs"]["wrist_image"].shape) == (2, 96, 96, 3)
     assert tuple(item["action"].shape) == (16, 3)
+
+
+def test_dart_perturbation_has_its_std_and_correlation():
+    p = DartPerturbation(0.003, 2, seed=4)
+    xs = np.array([p(np.zeros(2, np.float32)) for _ in range(20_000)], dtype=np.float64)
+    assert np.allclose(xs.std(axis=0), 0.003, rtol=0.1)
+    lag1 = [np.corrcoef(xs[:-1, d], xs[1:, d])[0, 1] for d in range(2)]
+    assert np.allclose(lag1, DART_RHO, atol=0.03)
+
+
+def test_dart_records_the_experts_action_and_executes_the_perturbed_one():
+    """With DART the robot leaves the expert's path, and each recorded action is what the expert itself commands
+    from the state it saw: a fresh expert replayed on the recorded observations gives the same actions."""
+    env = sim_robot.make("candy_push")
+    seed = 3
+    obs, acts, _ = expert_episode(env, seed, dart_std=0.003)
+    plain_obs, _, _ = expert_episode(env, seed)
+    n = min(len(acts), len(plain_obs["ee_pos"]))
+    drift = np.linalg.norm(np.asarray(obs["ee_pos"][:n]) - np.asarray(plain_obs["ee_pos"][:n]), axis=1)
+    assert drift.max() > 0.003
+    expert = env.make_expert(seed)
+    replayed = [expert.act({k: obs[k][t] for k in obs}) for t in range(len(acts))]
+    np.testing.assert_array_equal(np.asarray(replayed, np.float32), np.asarray(acts))
+    env.close()
 
 
 def test_rendered_images_change_when_the_arm_moves():
