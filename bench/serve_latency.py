@@ -1,6 +1,6 @@
 """Per-chunk latency and throughput of the policy server, beside an openpi-style reference (prints, no asserts).
 
-    python bench/serve_latency.py [BUNDLE_DIR | --tiny] [--n 200] [--seconds 2] [--steps N]
+    python bench/serve_latency.py [BUNDLE_DIR | --tiny] [--n 200] [--seconds 2] [--steps N] [--baseline DIR]
 
 BUNDLE_DIR defaults to the embedded default bundle (server/default_models/<name>/<version>); ``--tiny`` serves the
 hand-built bundle of tests/server_tiny_bundle.py, whose inference is nearly free.  In one run:
@@ -59,7 +59,15 @@ class Server:
     """`python -m uvicorn server.app:app` on a models dir holding only this bundle."""
 
     def __init__(
-        self, bundle, tmp: Path, *, batching: bool, zenoh_port: int | None, threads: int, uvicorn_args: tuple = ()
+        self,
+        bundle,
+        tmp: Path,
+        *,
+        batching: bool,
+        zenoh_port: int | None,
+        threads: int,
+        uvicorn_args: tuple = (),
+        checkout: Path = REPO,
     ):
         self.models = tmp / ("models-b" if batching else "models-nb")
         dst = self.models / bundle.name / bundle.version
@@ -102,7 +110,7 @@ class Server:
                 "--no-access-log",
                 *uvicorn_args,
             ],
-            cwd=REPO,
+            cwd=checkout,
             env=env,
         )
         deadline = time.monotonic() + 60
@@ -278,6 +286,12 @@ def main():
     ap.add_argument("--seconds", type=float, default=2.0, help="time bound of each latency path / throughput cell")
     ap.add_argument("--steps", type=int, default=None, help="num_inference_steps (default: the bundle's default)")
     ap.add_argument("--threads", type=int, default=None, help="ORT intra-op threads (default: server default)")
+    ap.add_argument(
+        "--baseline",
+        type=Path,
+        default=None,
+        help="a checkout of another revision (git worktree add DIR REV): its server answers HTTP in the same run",
+    )
     args = ap.parse_args()
     if args.tiny:
         sys.path.insert(0, str(REPO / "tests"))
@@ -334,6 +348,13 @@ def main():
             lat_h11 = latency_http(srv.port, path, bundle, steps, args.n, args.seconds)
         finally:
             srv.close()
+        lat_base = None
+        if args.baseline:
+            srv = Server(bundle, tmp, batching=True, zenoh_port=None, threads=threads, checkout=args.baseline)
+            try:
+                lat_base = latency_http(srv.port, path, bundle, steps, args.n, args.seconds)
+            finally:
+                srv.close()
         srv = Server(bundle, tmp, batching=False, zenoh_port=None, threads=threads)
         try:
             tp_off = {c: throughput(srv.port, path, bundle, steps, c, args.seconds) for c in (1, 4, 16)}
@@ -346,6 +367,7 @@ def main():
     for name, lat in (
         ("HTTP (msgpack, keep-alive)", lat_http),
         ("HTTP on uvicorn's h11 + asyncio", lat_h11),
+        *([("HTTP, the --baseline checkout", lat_base)] if lat_base else []),
         ("Zenoh (query, tcp loopback)", lat_zenoh),
         ("our WebSocket (openpi protocol)", lat_ws),
         ("openpi-style reference server", lat_ref),
