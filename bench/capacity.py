@@ -28,7 +28,7 @@ from common import default_bundle_dir, serving  # noqa: E402
 
 from client import ActionChunker, PolicyClient, ZenohPolicyClient  # noqa: E402
 from server.bundle import read_bundle  # noqa: E402
-from sim_robot.demo import ServerProcess  # noqa: E402
+from server.launch import LocalServer  # noqa: E402
 
 
 def robot(make_client, bundle, hz: float, seconds: float, phase_s: float, out: dict) -> None:
@@ -64,7 +64,7 @@ def robot(make_client, bundle, hz: float, seconds: float, phase_s: float, out: d
     client.close()
 
 
-def measure(transport: str, srv: ServerProcess, bundle, n: int, hz: float, seconds: float) -> dict:
+def measure(transport: str, srv: LocalServer, bundle, n: int, hz: float, seconds: float) -> dict:
     if transport == "http":
 
         def make():

@@ -15,7 +15,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from sim_robot.demo import ServerProcess  # noqa: E402
+from server.launch import LocalServer  # noqa: E402
 
 
 def default_bundle_dir() -> Path:
@@ -38,7 +38,7 @@ def request_obs(bundle, seed: int = 0, spread: float = 1.0) -> dict[str, np.ndar
 
 
 @contextmanager
-def serving(bundle_dir: Path, zenoh: bool = True) -> Iterator[ServerProcess]:
+def serving(bundle_dir: Path, zenoh: bool = True) -> Iterator[LocalServer]:
     """``uvicorn server.app:app`` (HTTP, and Zenoh on a free loopback port) serving only this bundle, from a
     temporary models dir; stopped on exit."""
     from server.bundle import read_bundle
@@ -47,7 +47,7 @@ def serving(bundle_dir: Path, zenoh: bool = True) -> Iterator[ServerProcess]:
     with tempfile.TemporaryDirectory(prefix="bench-") as tmp:
         models = Path(tmp) / "models"
         shutil.copytree(bundle_dir, models / bundle.name / bundle.version)
-        srv = ServerProcess(models, Path(tmp), zenoh=zenoh).start().wait_ready()
+        srv = LocalServer(models, Path(tmp), zenoh=zenoh).start().wait_ready()
         try:
             yield srv
         finally:

@@ -30,7 +30,7 @@ from common import default_bundle_dir, request_obs, serving  # noqa: E402
 
 from client import PolicyClient, PolicyError, ZenohPolicyClient  # noqa: E402
 from server.bundle import read_bundle  # noqa: E402
-from sim_robot.demo import ServerProcess  # noqa: E402
+from server.launch import LocalServer  # noqa: E402
 
 
 def rss_mb(pid: int) -> float:
@@ -40,7 +40,7 @@ def rss_mb(pid: int) -> float:
     return float("nan")
 
 
-def phase(transport: str, srv: ServerProcess, bundle, clients: int, seconds: float, reloads: int) -> dict:
+def phase(transport: str, srv: LocalServer, bundle, clients: int, seconds: float, reloads: int) -> dict:
     def make_client():
         if transport == "http":
             return PolicyClient(srv.url, timeout_s=10)

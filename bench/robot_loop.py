@@ -13,10 +13,7 @@ when latency exceeds a tick. Total time is bounded: configs x delays x --seconds
 from __future__ import annotations
 
 import argparse
-import queue
-import socket
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -25,82 +22,12 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "tests"))
+
+from delay_proxy import DelayProxy  # noqa: E402
 
 from client import ActionChunker, LatencyStats, PolicyClient, ZenohPolicyClient  # noqa: E402
-from sim_robot.demo import ServerProcess  # noqa: E402
-
-
-class DelayProxy:
-    """TCP proxy 127.0.0.1:<port> -> upstream; bytes from upstream to the client are delayed ``delay`` s."""
-
-    def __init__(self, upstream_port: int, delay: float):
-        self.upstream_port = upstream_port
-        self.delay = delay
-        self.sock = socket.socket()
-        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        self.sock.bind(("127.0.0.1", 0))
-        self.sock.listen(16)
-        self.port = self.sock.getsockname()[1]
-        self.closed = False
-        self.conns: list[socket.socket] = []
-        threading.Thread(target=self._accept, daemon=True).start()
-
-    def _accept(self):
-        while not self.closed:
-            try:
-                c, _ = self.sock.accept()
-            except OSError:
-                return
-            try:
-                u = socket.create_connection(("127.0.0.1", self.upstream_port))
-            except OSError:
-                c.close()
-                continue
-            for s in (c, u):
-                s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-            self.conns += [c, u]
-            threading.Thread(target=self._pump, args=(c, u, 0.0), daemon=True).start()
-            threading.Thread(target=self._pump, args=(u, c, self.delay), daemon=True).start()
-
-    @staticmethod
-    def _pump(src: socket.socket, dst: socket.socket, delay: float):
-        # each received piece is sent ``delay`` after it arrived (pieces keep their order and spacing)
-        q: queue.Queue = queue.Queue()
-
-        def sender():
-            while True:
-                t, data = q.get()
-                if data is None:
-                    break
-                time.sleep(max(0.0, t + delay - time.monotonic()))
-                try:
-                    dst.sendall(data)
-                except OSError:
-                    break
-            try:
-                dst.shutdown(socket.SHUT_WR)
-            except OSError:
-                pass
-
-        th = threading.Thread(target=sender, daemon=True)
-        th.start()
-        while True:
-            try:
-                data = src.recv(65536)
-            except OSError:
-                data = b""
-            q.put((time.monotonic(), data or None))
-            if not data:
-                break
-
-    def close(self):
-        self.closed = True
-        self.sock.close()
-        for s in self.conns:
-            try:
-                s.close()
-            except OSError:
-                pass
+from server.launch import LocalServer  # noqa: E402
 
 
 def synthetic_obs(spec: dict, rng: np.random.Generator) -> dict:
@@ -221,7 +148,7 @@ def main(argv=None) -> int:
     if args.models_dir is not None:
         import tempfile
 
-        srv = ServerProcess(Path(args.models_dir).resolve(), Path(tempfile.mkdtemp(prefix="dpag-bench-"))).start()
+        srv = LocalServer(Path(args.models_dir).resolve(), Path(tempfile.mkdtemp(prefix="dpag-bench-"))).start()
         srv.wait_ready()
         url, zport = srv.url, srv.zenoh_port
     else:

@@ -36,18 +36,11 @@ from common import request_obs  # noqa: E402
 
 from client import wire  # noqa: E402
 from server.bundle import read_bundle  # noqa: E402
+from server.launch import LocalServer, free_port  # noqa: E402
 from server.runtime import OrtPolicy  # noqa: E402
 
 # uvicorn without httptools and uvloop, as a plain `pip install uvicorn` runs it
 PURE_PYTHON_UVICORN = ("--http", "h11", "--loop", "asyncio")
-
-
-def free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def pct(xs):
@@ -55,80 +48,23 @@ def pct(xs):
     return float(np.percentile(a, 50)), float(np.percentile(a, 99))
 
 
-class Server:
-    """`python -m uvicorn server.app:app` on a models dir holding only this bundle."""
-
-    def __init__(
-        self,
-        bundle,
-        tmp: Path,
-        *,
-        batching: bool,
-        zenoh_port: int | None,
-        threads: int,
-        uvicorn_args: tuple = (),
-        checkout: Path = REPO,
-    ):
-        self.models = tmp / ("models-b" if batching else "models-nb")
-        dst = self.models / bundle.name / bundle.version
-        if not dst.exists():
-            shutil.copytree(bundle.path, dst)
-        self.port = free_port()
-        env = {
-            **os.environ,
-            "DPAG_MODELS_DIR": str(self.models),
-            "DPAG_LOG_LEVEL": "warning",
-            "DPAG_ORT_INTRA_THREADS": str(threads),
-            "DPAG_QUEUE_CAPACITY": "256",
-            "DPAG_MAX_BATCH_SIZE": "16" if batching else "1",
-            "DPAG_MAX_QUEUE_DELAY_MS": "2" if batching else "0",
-        }
-        if zenoh_port:
-            cfg = tmp / "zenoh-server.json5"
-            cfg.write_text(
-                json.dumps(
-                    {
-                        "mode": "peer",
-                        "listen": {"endpoints": [f"tcp/127.0.0.1:{zenoh_port}"]},
-                        "scouting": {"multicast": {"enabled": False}},
-                    }
-                )
-            )
-            env.update(DPAG_ZENOH="1", DPAG_ZENOH_CONFIG=str(cfg))
-        self.proc = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "uvicorn",
-                "server.app:app",
-                "--host",
-                "127.0.0.1",
-                "--port",
-                str(self.port),
-                "--log-level",
-                "warning",
-                "--no-access-log",
-                *uvicorn_args,
-            ],
-            cwd=checkout,
-            env=env,
-        )
-        deadline = time.monotonic() + 60
-        while True:
-            try:
-                c = http.client.HTTPConnection("127.0.0.1", self.port, timeout=1)
-                c.request("GET", "/readyz")
-                if c.getresponse().status == 200:
-                    break
-            except OSError:
-                pass
-            if time.monotonic() > deadline or self.proc.poll() is not None:
-                raise SystemExit("server did not become ready")
-            time.sleep(0.1)
-
-    def close(self):
-        self.proc.terminate()
-        self.proc.wait(10)
+def server(
+    bundle, tmp: Path, *, batching: bool, zenoh: bool, threads: int, uvicorn_args: tuple = (), checkout: Path = REPO
+) -> LocalServer:
+    """`uvicorn server.app:app` on a models dir holding only this bundle, started and ready."""
+    models = tmp / ("models-b" if batching else "models-nb")
+    dst = models / bundle.name / bundle.version
+    if not dst.exists():
+        shutil.copytree(bundle.path, dst)
+    env = {
+        "DPAG_ORT_INTRA_THREADS": str(threads),
+        "DPAG_QUEUE_CAPACITY": "256",
+        "DPAG_MAX_BATCH_SIZE": "16" if batching else "1",
+        "DPAG_MAX_QUEUE_DELAY_MS": "2" if batching else "0",
+    }
+    args = ("--no-access-log", *uvicorn_args)
+    srv = LocalServer(models, tmp, zenoh=zenoh, env=env, uvicorn_args=args, checkout=checkout)
+    return srv.start().wait_ready()
 
 
 def http_predict(conn, path, body):
@@ -327,11 +263,10 @@ def main():
     path = f"/v1/models/{bundle.name}/predict"
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        zport = free_port()
-        srv = Server(bundle, tmp, batching=True, zenoh_port=zport, threads=threads)
+        srv = server(bundle, tmp, batching=True, zenoh=True, threads=threads)
         try:
             lat_http = latency_http(srv.port, path, bundle, steps, args.n, args.seconds)
-            lat_zenoh = latency_zenoh(zport, bundle, steps, args.n, args.seconds)
+            lat_zenoh = latency_zenoh(srv.zenoh_port, bundle, steps, args.n, args.seconds)
             lat_ws = latency_ws(
                 f"ws://127.0.0.1:{srv.port}/v1/models/{bundle.name}/ws",
                 bundle,
@@ -342,24 +277,24 @@ def main():
             )
             tp_on = {c: throughput(srv.port, path, bundle, steps, c, args.seconds) for c in (1, 4, 16)}
         finally:
-            srv.close()
-        srv = Server(bundle, tmp, batching=True, zenoh_port=None, threads=threads, uvicorn_args=PURE_PYTHON_UVICORN)
+            srv.stop()
+        srv = server(bundle, tmp, batching=True, zenoh=False, threads=threads, uvicorn_args=PURE_PYTHON_UVICORN)
         try:
             lat_h11 = latency_http(srv.port, path, bundle, steps, args.n, args.seconds)
         finally:
-            srv.close()
+            srv.stop()
         lat_base = None
         if args.baseline:
-            srv = Server(bundle, tmp, batching=True, zenoh_port=None, threads=threads, checkout=args.baseline)
+            srv = server(bundle, tmp, batching=True, zenoh=False, threads=threads, checkout=args.baseline)
             try:
                 lat_base = latency_http(srv.port, path, bundle, steps, args.n, args.seconds)
             finally:
-                srv.close()
-        srv = Server(bundle, tmp, batching=False, zenoh_port=None, threads=threads)
+                srv.stop()
+        srv = server(bundle, tmp, batching=False, zenoh=False, threads=threads)
         try:
             tp_off = {c: throughput(srv.port, path, bundle, steps, c, args.seconds) for c in (1, 4, 16)}
         finally:
-            srv.close()
+            srv.stop()
 
     b50, b99 = pct(bare)
     print("\nlatency per chunk at batch 1 (ms)      p50      p99     n   overhead p50 vs bare")

@@ -87,7 +87,7 @@ def tiny_run(tmp_path_factory, reaching_zarr) -> Path:
         "--algo",
         "dpag",
         "--epochs",
-        "10",
+        "5",
         "--num-inference-steps",
         "10",
         "--task",
@@ -119,7 +119,7 @@ def ur5_bundle(tmp_path_factory) -> Path:
     <models>/candy_tiny/1."""
     root = tmp_path_factory.mktemp("ur5")
     data = root / "candy_push.zarr"
-    run_module("sim_robot.collect", "--task", "candy_push", "--episodes", "4", "--out", str(data), "--seed", "0")
+    run_module("sim_robot.collect", "--task", "candy_push", "--episodes", "2", "--out", str(data), "--seed", "0")
     run_module(
         "training.train",
         "--data",

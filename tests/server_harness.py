@@ -13,7 +13,7 @@ import uvicorn
 from server.app import create_app
 from server.bundle import Bundle, read_bundle, write_bundle
 from server.config import Settings
-from sim_robot.demo import free_port
+from server.launch import free_port
 
 REPO = Path(__file__).resolve().parents[1]
 

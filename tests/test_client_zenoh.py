@@ -21,7 +21,7 @@ from client import (  # noqa: E402
     ZenohPolicyClient,
     wire,  # noqa: E402
 )
-from sim_robot.demo import free_port  # noqa: E402
+from server.launch import free_port  # noqa: E402
 
 OBS = {"agent_pos": np.zeros((2, 2), np.float32)}
 

@@ -27,6 +27,8 @@ from pathlib import Path
 
 import pytest
 
+from server.launch import free_port
+
 REPO = Path(__file__).resolve().parents[1]
 DOCKERFILE = REPO / "Dockerfile"
 PYPROJECT = tomllib.loads((REPO / "pyproject.toml").read_text())
@@ -321,12 +323,6 @@ def zenoh_config_of_image() -> dict:
             if cmd[0] == "printf" and cmd[-2:] == [">", path]:
                 return json.loads(cmd[-3])
     raise AssertionError(f"no RUN in the server stage writes {path}")
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def get(url: str) -> tuple[int, dict]:

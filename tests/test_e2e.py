@@ -35,8 +35,9 @@ REPO = Path(__file__).resolve().parents[1]
 pytestmark = [pytest.mark.e2e, pytest.mark.slow]
 
 
-sys.path.insert(0, str(REPO / "bench"))
-from robot_loop import DelayProxy, ServerProcess  # noqa: E402  (the bench's server runner and delaying proxy)
+from delay_proxy import DelayProxy  # noqa: E402
+
+from server.launch import LocalServer  # noqa: E402
 
 
 # ---------------------------------------------------------------------------------------------- fixtures
@@ -52,7 +53,7 @@ def meta(tiny_bundle) -> dict:
 
 @pytest.fixture(scope="module")
 def server(models_dir, tmp_path_factory):
-    s = ServerProcess(models_dir, tmp_path_factory.mktemp("server")).start()
+    s = LocalServer(models_dir, tmp_path_factory.mktemp("server")).start()
     try:
         yield s.wait_ready()
     finally:
@@ -188,7 +189,7 @@ def test_http_typed_errors_from_the_real_server(server, meta):
 def strict_server(models_dir, tmp_path_factory):
     """API key set, 4 KiB body limit, queue of 1 whose batches gather 300 ms, 1 ms request deadline:
     every valid request is queued past its deadline (504); a second one meanwhile finds the queue full (503)."""
-    s = ServerProcess(
+    s = LocalServer(
         models_dir,
         tmp_path_factory.mktemp("strict"),
         zenoh=False,
@@ -327,7 +328,7 @@ def test_server_killed_mid_episode_holds_then_resumes_with_fresh_chunks(models_d
     server boots, so the test cannot pass or fail by timing."""
     from sim_robot.run import run_wall_episode
 
-    srv = ServerProcess(models_dir, tmp_path, zenoh=transport == "zenoh").start().wait_ready()
+    srv = LocalServer(models_dir, tmp_path, zenoh=transport == "zenoh").start().wait_ready()
     env = episode_env(meta, time_limit=20.0)
     if transport == "http":
         client = PolicyClient(srv.url, model=meta["name"], timeout_s=2, max_retries=2)
@@ -477,7 +478,7 @@ def test_sim_robot_run_cli_refuses_a_model_that_does_not_fit_the_task(server, me
 @pytest.fixture(scope="module")
 def ur5_server(ur5_bundle, tmp_path_factory):
     """A server for the tiny DP-AG trained in this session on UR5 candy_push demos (conftest.ur5_bundle)."""
-    s = ServerProcess(ur5_bundle.parent.parent, tmp_path_factory.mktemp("ur5srv")).start()
+    s = LocalServer(ur5_bundle.parent.parent, tmp_path_factory.mktemp("ur5srv")).start()
     try:
         yield s.wait_ready()
     finally:

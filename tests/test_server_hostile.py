@@ -103,7 +103,7 @@ def test_api_key_alone_also_guards_admin(models_dir, bundle):
 def test_readyz_warns_when_zenoh_is_open_beside_an_api_key(models_dir, tmp_path):
     from server_harness import zenoh_config
 
-    from sim_robot.demo import free_port
+    from server.launch import free_port
 
     cfg = zenoh_config(tmp_path / "z.json5", listen=[f"tcp/127.0.0.1:{free_port()}"])
     with ServerThread(settings(models_dir, api_key="k", zenoh=True, zenoh_config=str(cfg))) as s:
@@ -167,7 +167,7 @@ def test_a_model_retired_by_reload_is_freed_without_a_gc_pass_after_zenoh_traffi
     import zenoh
     from server_harness import zenoh_config
 
-    from sim_robot.demo import free_port
+    from server.launch import free_port
 
     port = free_port()
     cfg = zenoh_config(tmp_path / "s.json5", listen=[f"tcp/127.0.0.1:{port}"])

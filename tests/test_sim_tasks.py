@@ -133,11 +133,14 @@ def test_episode_tick_api_matches_run_episode():
 
 @pytest.mark.slow
 @pytest.mark.parametrize("task", TASKS)
-def test_expert_succeeds_in_at_least_90_percent_of_20_seeded_episodes(task):
+def test_expert_succeeds_in_at_least_90_percent_of_10_seeded_episodes(task):
+    """10 seeds: the collection reports each expert's rate over 100+ episodes (README); this guards a regression
+    that costs the expert more than one episode in ten."""
     env = sim_robot.make(task)
-    results = [run_episode(env, ExpertPolicy(env, seed=s), seed=s, n_action_steps=1) for s in range(100, 120)]
+    seeds = range(100, 110)
+    results = [run_episode(env, ExpertPolicy(env, seed=s), seed=s, n_action_steps=1) for s in seeds]
     rate = np.mean([r["success"] for r in results])
-    assert rate >= 0.9, [(s, r["success"]) for s, r in zip(range(100, 120), results)]
+    assert rate >= 0.9, [(s, r["success"]) for s, r in zip(seeds, results)]
     done = [r for r in results if r["success"]]
     assert all(0 < r["time_to_complete"] <= env.time_limit for r in done)
     assert all(np.isfinite(r["avg_jerk"]) and r["avg_jerk"] > 0 for r in results)

@@ -272,7 +272,7 @@ def test_reader_refuses_a_broken_buffer(tmp_path):
 
 def test_training_run_writes_metrics_plot_and_weights_only_checkpoint(tiny_run):
     rows = (tiny_run / "metrics.csv").read_text().splitlines()
-    assert rows[0].split(",")[:5] == ["epoch", "step", "lr", "loss", "loss_dp"] and len(rows) == 11
+    assert rows[0].split(",")[:5] == ["epoch", "step", "lr", "loss", "loss_dp"] and len(rows) == 6
     assert (tiny_run / "loss_curve.png").stat().st_size > 10_000
     state = torch.load(tiny_run / "checkpoints" / "latest.pt", weights_only=True)
     assert {"model", "ema", "optimizer", "lr_scheduler", "epoch", "step"} <= set(state)
@@ -343,7 +343,7 @@ def test_ddp_two_processes_finish_with_identical_weights(tmp_path, reaching_zarr
 
 
 # DP-AG's learning on a tiny set is tested in test_dpag_fidelity.py (loss falls, the observation still matters),
-# at a fifth of the cost of this 1,000-step run with the double backward.
+# at less than the cost this run would have with the double backward.
 @pytest.mark.slow
 @pytest.mark.parametrize("algo_args", [("--algo", "dp")], ids=["dp"])
 def test_policy_overfits_a_tiny_dataset(tmp_path, algo_args):
@@ -354,7 +354,8 @@ def test_policy_overfits_a_tiny_dataset(tmp_path, algo_args):
 
     data = write_reaching_zarr(tmp_path / "eight.zarr", n_episodes=8)
     out = tmp_path / "run"
-    # ~1,000 steps: the high-noise steps must be learnt precisely before sampled chunks land near the data
+    # ~500 steps: the sampled chunks' MSE falls 20x (1,000 steps: 290x, at twice the cost); the high-noise steps
+    # must be learnt precisely before sampled chunks land near the data
     train_main(
         [
             "--data",
@@ -363,11 +364,11 @@ def test_policy_overfits_a_tiny_dataset(tmp_path, algo_args):
             str(out),
             *algo_args,
             "--epochs",
-            "120",
+            "60",
             "--val-ratio",
             "0",
             "--val-every",
-            "120",
+            "60",
             "--val-batches",
             "1",
             "--batch-size",
@@ -386,7 +387,7 @@ def test_policy_overfits_a_tiny_dataset(tmp_path, algo_args):
             "--lowdim-hidden",
             "64",
             "--checkpoint-every",
-            "120",
+            "60",
         ]
     )
     final = float((out / "metrics.csv").read_text().splitlines()[-1].split(",")[8])

@@ -5,7 +5,7 @@
     python -m training.evaluate --quick --out results/quick            # the reduced protocol (< 20 min, 2 cores)
 
 Diffusion Policy's "workspace" pattern: every part runs through its own CLI as a subprocess, so this module
-imports nothing from sim_robot/, server/ (beyond the import rule) or client/:
+imports nothing from sim_robot/ or client/, and from server/ only the launcher (``server.launch``, standard library):
 
 1. ``python -m sim_robot.collect`` per task (scripted-expert demonstrations, OUT/data/TASK.zarr);
 2. per task, method and training seed ``python -m training.train`` (OUT/runs/TASK/VARIANT/sSEED), DP and DP-AG
@@ -37,20 +37,18 @@ import csv
 import json
 import os
 import shlex
-import signal
-import socket
 import subprocess
 import sys
 import tempfile
 import threading
 import time
-import urllib.error
-import urllib.request
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
+
+from server.launch import LocalServer
 
 REPO = Path(__file__).resolve().parents[1]
 TASKS = ("painting", "candy_push", "peg_in_hole", "candy_push_dynamic")
@@ -501,87 +499,6 @@ def run_logged(cmd: list[str], log: Path, env: dict | None = None) -> None:
         raise RuntimeError(f"{shlex.join(cmd)} exited with {rc} (log {log}):\n{tail}")
 
 
-def free_port() -> int:
-    s = socket.socket()
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
-
-
-class Server:
-    """``uvicorn server.app:app`` on 127.0.0.1:<free port> serving one models dir (HTTP only)."""
-
-    def __init__(self, models_dir: Path, log: Path):
-        self.port = free_port()
-        self.url = f"http://127.0.0.1:{self.port}"
-        self.models_dir, self.log = models_dir, log
-        self.proc: subprocess.Popen | None = None
-
-    def __enter__(self) -> Server:
-        env = {
-            **child_env(),
-            "DPAG_MODELS_DIR": str(self.models_dir),
-            "DPAG_ORT_INTRA_THREADS": "1",
-            "DPAG_ZENOH": "0",
-            "DPAG_LOG_LEVEL": "warning",
-        }
-        self.log.parent.mkdir(parents=True, exist_ok=True)
-        with open(self.log, "ab") as f:
-            self.proc = subprocess.Popen(
-                [
-                    sys.executable,
-                    "-m",
-                    "uvicorn",
-                    "server.app:app",
-                    "--host",
-                    "127.0.0.1",
-                    "--port",
-                    str(self.port),
-                    "--log-level",
-                    "warning",
-                ],
-                cwd=REPO,
-                env=env,
-                stdout=f,
-                stderr=subprocess.STDOUT,
-            )
-        try:
-            self.wait_ready()
-        except BaseException:
-            self.stop()
-            raise
-        return self
-
-    def wait_ready(self, timeout_s: float = 180.0) -> None:
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            if self.proc.poll() is not None:
-                raise RuntimeError(
-                    f"server exited with {self.proc.returncode}: {self.log.read_text(errors='replace')[-2000:]}"
-                )
-            try:
-                with urllib.request.urlopen(self.url + "/readyz", timeout=2) as r:
-                    if r.status == 200:
-                        return
-            except (urllib.error.URLError, ConnectionError, TimeoutError, OSError):
-                pass
-            time.sleep(0.2)
-        raise RuntimeError(f"server not ready within {timeout_s:.0f} s (log {self.log})")
-
-    def stop(self) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(20)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(10)
-
-    def __exit__(self, *exc) -> None:
-        self.stop()
-
-
 @dataclass
 class Unit:
     task: str
@@ -726,7 +643,8 @@ class Workspace:
             serve = Path(tmp) / "models"
             serve.mkdir()
             (serve / u.name).symlink_to(self.bundle(u).parent.resolve(), target_is_directory=True)
-            with Server(serve, self.log(f"server_{u.name}")) as server:
+            log = self.log(f"server_{u.name}")
+            with LocalServer(serve, log.parent, zenoh=False, env=child_env(), log_path=log) as server:
                 cmd = [
                     self.py,
                     "-m",

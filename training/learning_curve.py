@@ -32,7 +32,8 @@ import numpy as np
 import zarr
 from tqdm import tqdm
 
-from training.evaluate import Server, child_env, run_logged
+from server.launch import LocalServer
+from training.evaluate import child_env, run_logged
 from training.export import export
 
 STANDARD_METRICS = ("success", "avg_jerk", "time_to_complete", "episode_time", "steps")
@@ -135,7 +136,8 @@ def evaluate_checkpoint(
     """Export, serve and run ``episodes`` sync-paced episodes; returns the per-checkpoint row (metrics part)."""
     models = work / ckpt.stem / "models"
     export(run_dir, models / task / "1", ckpt, default_steps=steps, sample_eps_scale=eps_scale)
-    with Server(models, work / ckpt.stem / "server.log") as srv:
+    log = work / ckpt.stem / "server.log"
+    with LocalServer(models, log.parent, zenoh=False, env=child_env(), log_path=log) as srv:
         eps = sync_episodes(srv.url, task, episodes, seed, work / ckpt.stem)["episodes"]
     wins = sum(bool(e["metrics"]["success"]) for e in eps)
     lo, hi = wilson_interval(wins, len(eps))
