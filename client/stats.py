@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import threading
 from collections import deque
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -35,11 +35,6 @@ class Timing:
         if self.server_ms is None:
             return None
         return max(self.round_trip_ms - self.server_ms, 0.0)
-
-    def as_dict(self) -> dict:
-        d = asdict(self)
-        d["network_ms"] = self.network_ms
-        return d
 
     @classmethod
     def from_reply(cls, round_trip_s: float, reply_timing) -> Timing:

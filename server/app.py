@@ -35,7 +35,7 @@ from client import wire
 from client.protocol import MSGPACK, TIMEOUT_HEADER
 from server import service
 from server.config import Settings
-from server.errors import ApiError
+from server.errors import ApiError, bad_request
 from server.metrics import Metrics
 from server.registry import Registry
 from server.websocket_transport import serve as serve_websocket
@@ -220,7 +220,7 @@ async def _read_body(headers: Headers, stream: AsyncIterator[bytes], limit: int)
         try:
             n = int(cl)
         except ValueError:
-            raise ApiError(400, "bad_request", f"Content-Length {cl[:40]!r} is not an integer") from None
+            raise bad_request(f"Content-Length {cl[:40]!r} is not an integer") from None
         if n > limit:
             raise ApiError(
                 413, "payload_too_large", f"body is {n} bytes, over the limit of {limit} bytes", {"limit": limit}
@@ -411,11 +411,9 @@ def create_app(settings: Settings | None = None) -> PolicyApp:
                 try:
                     asked = float(h)
                 except ValueError:
-                    raise ApiError(400, "bad_request", f"header X-DPAG-Timeout-Ms {h[:40]!r} is not a number") from None
+                    raise bad_request(f"header X-DPAG-Timeout-Ms {h[:40]!r} is not a number") from None
                 if not math.isfinite(asked) or asked < 0:
-                    raise ApiError(
-                        400, "bad_request", f"header X-DPAG-Timeout-Ms {h[:40]!r} must be a finite number of ms >= 0"
-                    )
+                    raise bad_request(f"header X-DPAG-Timeout-Ms {h[:40]!r} must be a finite number of ms >= 0")
                 budget = min(budget, asked)
             deadline = time.monotonic() + budget / 1000.0
             body = await _read_body(headers, stream, s.max_body_bytes)

@@ -10,7 +10,7 @@ import os
 import socket
 import uuid
 from collections.abc import Mapping
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from client.protocol import DEFAULT_ZENOH_PREFIX
@@ -120,6 +120,3 @@ class Settings:
                 raise ValueError(f"DPAG_LOG_LEVEL={v!r} must be debug, info, warning, error or critical")
             kw["log_level"] = v.lower()
         return cls(**kw)
-
-    def replace(self, **kw) -> Settings:
-        return type(self)(**{f.name: kw.get(f.name, getattr(self, f.name)) for f in fields(self)})

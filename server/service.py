@@ -23,7 +23,7 @@ from client import wire
 from client.protocol import max_prefix_len
 from server.batcher import Job, Result
 from server.config import Settings
-from server.errors import ApiError, invalid
+from server.errors import ApiError, bad_request, invalid
 from server.registry import ModelEntry, Registry
 
 REQUEST_FIELDS = ("obs", "request_id", "obs_timestamp", "seed", "num_inference_steps", "prefix_actions")
@@ -56,7 +56,7 @@ def check_key(headers, key: str | None, what: str, schemes: tuple[str, ...] = ("
 def decode(body: bytes, fmt: str, s: Settings) -> Any:
     """A request body or message (``fmt`` "msgpack" or "json") within the configured limits; 400/413 otherwise."""
     if not body:
-        raise ApiError(400, "bad_request", "empty body")
+        raise bad_request("empty body")
     if len(body) > s.max_body_bytes:
         raise ApiError(
             413,
@@ -70,11 +70,11 @@ def decode(body: bytes, fmt: str, s: Settings) -> Any:
                 body, max_bytes=s.max_body_bytes, max_arrays=s.max_arrays, max_array_bytes=s.max_array_bytes
             )
         except wire.WireError as e:
-            raise ApiError(400, "bad_request", f"undecodable msgpack body: {e}") from None
+            raise bad_request(f"undecodable msgpack body: {e}") from None
     try:
         return json.loads(body, object_pairs_hook=_bounded_object)
     except (ValueError, RecursionError) as e:
-        raise ApiError(400, "bad_request", f"undecodable JSON body: {str(e)[:200]}") from None
+        raise bad_request(f"undecodable JSON body: {str(e)[:200]}") from None
 
 
 def _bounded_object(pairs: list) -> dict:

@@ -27,7 +27,7 @@ from fastapi.responses import JSONResponse
 from client import wire
 from server import service
 from server.config import Settings
-from server.errors import ApiError
+from server.errors import ApiError, bad_request
 from server.metrics import Metrics
 from server.registry import Registry
 
@@ -59,9 +59,7 @@ async def serve(ws: WebSocket, name: str | None, registry: Registry, metrics: Me
         try:
             data = msg.get("bytes")
             if data is None:
-                raise ApiError(
-                    400,
-                    "bad_request",
+                raise bad_request(
                     "send each observation as a binary msgpack frame (openpi-client's msgpack_numpy), not text",
                 )
             obj = service.decode(data, "msgpack", s)

@@ -11,8 +11,7 @@ import time
 
 import numpy as np
 import pytest
-
-zenoh = pytest.importorskip("zenoh")
+import zenoh
 
 from client import (  # noqa: E402
     PolicyRejected,

@@ -413,17 +413,10 @@ class ReachEnv:
         return self._obs(), 0.0, False, truncated, info
 
 
-def episode_env(meta: dict, time_limit: float):
-    """A UR5 task whose spec the model fits, else the reaching env the tiny model was trained for."""
-    import sim_robot
-
-    for task in sorted(sim_robot.TASKS):
-        env = sim_robot.make(task, images=False, time_limit=time_limit)
-        if env.obs_spec == meta["obs_spec"] and env.action_dim == meta["action_dim"]:
-            return env
-        env.close()
+def episode_env(meta: dict, time_limit: float) -> ReachEnv:
+    """The reaching env the session's tiny model was trained for."""
     env = ReachEnv(time_limit=time_limit)
-    assert env.obs_spec == meta["obs_spec"], f"no env fits the tiny model's spec {meta['obs_spec']}"
+    assert env.obs_spec == meta["obs_spec"], f"the tiny model's spec {meta['obs_spec']} is not the reaching task's"
     return env
 
 
@@ -470,9 +463,7 @@ def test_sim_robot_run_cli_refuses_a_model_that_does_not_fit_the_task(server, me
         text=True,
         timeout=120,
     )
-    if "do not fit" not in out.stderr:
-        pytest.skip(f"the tiny model fits {task}")
-    assert out.returncode == 1 and "obs" in out.stderr
+    assert out.returncode == 1 and "do not fit" in out.stderr and "obs" in out.stderr, out.stderr[-2000:]
 
 
 @pytest.fixture(scope="module")

@@ -12,8 +12,6 @@ from server.bundle import read_bundle
 from server.config import Settings
 from server.runtime import OpenVinoPolicy, OrtPolicy, make_policy
 
-pytest.importorskip("openvino", reason="the [openvino] extra is part of [all]; this install lacks it")
-
 
 def test_openvino_policy_matches_onnxruntime(tiny_bundle):
     b = read_bundle(tiny_bundle)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import subprocess
 import sys
 from pathlib import Path
@@ -59,10 +58,6 @@ def test_zarr_steps_replay_the_recorded_episode(peg_zarr):
     assert term  # the kept episode succeeded on its last step
 
 
-@pytest.mark.skipif(
-    importlib.util.find_spec("torch") is None or not (REPO / "training" / "data.py").exists(),
-    reason="training.data (and torch) not available",
-)
 def test_training_reader_loads_the_demos(peg_zarr):
     from training.data import SequenceDataset, infer_obs_spec, read_replay_buffer
 

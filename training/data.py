@@ -44,6 +44,15 @@ def read_replay_buffer(path: str, keys: list[str] | None = None) -> tuple[dict[s
     return data, ends
 
 
+def collection_attrs(path: str) -> dict:
+    """What ``sim_robot.collect`` recorded about the demonstrations (task, control rate, obs spec, seeds tried,
+    DART std); empty for a replay buffer written by other tools, or none at ``path`` (reading it says why)."""
+    try:
+        return dict(zarr.open_group(str(path), mode="r").attrs)
+    except (zarr.errors.PathNotFoundError, zarr.errors.GroupNotFoundError, FileNotFoundError):
+        return {}
+
+
 def infer_obs_spec(data: dict[str, np.ndarray]) -> dict:
     """Observation spec of every non-action key: uint8 (T, H, W, 3) arrays are images, the rest low-dim."""
     spec = {}

@@ -317,6 +317,7 @@ def bundle_meta(
         "normalizer": policy.normalizer_stats(),
         "training": {
             "task": config["train"].get("extra", {}).get("task", ""),
+            "dart_std": config["train"].get("extra", {}).get("dart_std", 0.0),
             "preset": cfg.preset,
             "episodes": config["data"]["episodes"],
             "epochs": epochs,

@@ -29,10 +29,10 @@ import time
 from pathlib import Path
 
 import numpy as np
-import zarr
 from tqdm import tqdm
 
 from server.launch import LocalServer
+from training.data import collection_attrs
 from training.evaluate import child_env, run_logged
 from training.export import export
 
@@ -83,7 +83,7 @@ def training_progress(run_dir: Path) -> dict[int, dict]:
 
 def check_held_out(run_dir: Path, seed: int, episodes: int) -> None:
     config = json.loads((run_dir / "config.json").read_text())
-    tried = zarr.open_group(config["data"]["path"], mode="r").attrs.get("seeds_tried")
+    tried = collection_attrs(config["data"]["path"]).get("seeds_tried")
     if tried is None:
         raise SystemExit(
             f"{config['data']['path']} does not record its seeds_tried; cannot prove the evaluation "

@@ -231,7 +231,10 @@ def build_configs(args, obs_spec: dict, action_dim: int) -> tuple[PolicyConfig, 
         for f in dataclasses.fields(TrainConfig)
         if f.name != "extra" and getattr(args, f.name) is not None
     }
-    tcfg = TrainConfig(**{**tdefaults, **tkw}, extra={"task": args.task or Path(args.data).stem})
+    demos = data_lib.collection_attrs(args.data)
+    extra = {"task": args.task or demos.get("task") or Path(args.data).stem}
+    extra.update({k: demos[k] for k in ("seeds_tried", "dart_std") if k in demos})
+    tcfg = TrainConfig(**{**tdefaults, **tkw}, extra=extra)
     if isinstance(tcfg.betas, list):
         tcfg.betas = tuple(tcfg.betas)
     return pcfg, tcfg
