@@ -28,7 +28,7 @@ import numpy as np
 
 from . import wire
 from .errors import PolicyError, PolicyServerError, PolicyTimeout, PolicyUnavailable, error_from_body
-from .protocol import MSGPACK, TIMEOUT_HEADER, accept_response, build_request
+from .protocol import MSGPACK, TIMEOUT_HEADER, ModelInfo, accept_response, build_request
 from .stats import LatencyStats, Timing
 
 
@@ -114,6 +114,10 @@ class PolicyClient:
         if status != 200:
             raise error_from_body(status, reply, retry_after_s=_retry_after(headers))
         return reply
+
+    def model_info(self) -> ModelInfo:
+        """``info()`` as a typed :class:`~client.protocol.ModelInfo` (the default model when none was named)."""
+        return ModelInfo.from_info(self.info(), self.model)
 
     def health(self) -> dict:
         """``{"live": bool, "ready": bool, "readyz": <body>}`` from /healthz and /readyz.

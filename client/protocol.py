@@ -12,11 +12,16 @@ still execute before the new chunk takes over; the answer's rows ``n_obs_steps -
 
 Requests and responses. :func:`build_request` makes the predict map of DESIGN.md §4 and
 :func:`accept_response` checks a reply; every client (HTTP, Zenoh) uses both.
+
+Model info. :class:`ModelInfo` (with an :class:`ObsSpec` per observation key) is what a robot reads from a model's
+info map (``GET /v1/models/{name}``, Zenoh ``<prefix>/models/<name>/info``); both clients' ``model_info()``
+return it.
 """
 
 from __future__ import annotations
 
 import uuid
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -29,6 +34,8 @@ __all__ = [
     "DEFAULT_ZENOH_PREFIX",
     "MSGPACK",
     "TIMEOUT_HEADER",
+    "ModelInfo",
+    "ObsSpec",
     "accept_response",
     "build_request",
     "executed_rows",
@@ -153,3 +160,59 @@ def accept_response(client: Any, reply: Any, request: dict, rtt: float) -> np.nd
     client.last_timing = Timing.from_reply(rtt, reply.get("timing"))
     client.stats.record(client.last_timing)
     return actions
+
+
+@dataclass(frozen=True)
+class ObsSpec:
+    """One observation key: per-step ``shape``, ``dtype`` ("float32" | "uint8") and whether it is an image."""
+
+    shape: tuple[int, ...]
+    dtype: str
+    image: bool = False
+
+
+@dataclass(frozen=True)
+class ModelInfo:
+    """The fields of a model's info map that a robot loop needs."""
+
+    name: str
+    version: str
+    obs_spec: dict[str, ObsSpec]
+    n_obs_steps: int
+    n_action_steps: int
+    horizon: int
+    action_dim: int
+
+    @classmethod
+    def from_info(cls, info: dict, model: str | None = None) -> ModelInfo:
+        """From one model's info map, or from the listing (``GET /v1/models``): the entry named ``model``, else
+        the default model, else the first. ValueError naming what is missing."""
+        m = info
+        if "models" in info:
+            models = info["models"]
+            if not models:
+                raise ValueError("the server serves no model")
+            if model is not None:
+                matches = [x for x in models if x.get("name") == model]
+                if not matches:
+                    served = sorted(str(x.get("name")) for x in models)
+                    raise ValueError(f"the server does not serve model {model!r}; it serves {served}")
+                m = matches[0]
+            else:
+                default = info.get("default_model")
+                m = next((x for x in models if x.get("name") == default), models[0])
+        try:
+            return cls(
+                name=str(m["name"]),
+                version=str(m["version"]),
+                obs_spec={
+                    k: ObsSpec(tuple(int(n) for n in v["shape"]), str(v["dtype"]), bool(v.get("image", False)))
+                    for k, v in m["obs_spec"].items()
+                },
+                n_obs_steps=int(m["n_obs_steps"]),
+                n_action_steps=int(m["n_action_steps"]),
+                horizon=int(m["horizon"]),
+                action_dim=int(m["action_dim"]),
+            )
+        except KeyError as e:
+            raise ValueError(f"the model's info lacks {e.args[0]!r}: it has {sorted(m)}") from None

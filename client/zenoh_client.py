@@ -29,7 +29,14 @@ import numpy as np
 
 from . import wire
 from .errors import PolicyServerError, PolicyTimeout, PolicyUnavailable, error_from_body
-from .protocol import DEFAULT_ZENOH_PREFIX, accept_response, build_request, zenoh_info_key, zenoh_predict_key
+from .protocol import (
+    DEFAULT_ZENOH_PREFIX,
+    ModelInfo,
+    accept_response,
+    build_request,
+    zenoh_info_key,
+    zenoh_predict_key,
+)
 from .stats import LatencyStats, Timing
 
 _POLL_S = 0.01
@@ -188,6 +195,10 @@ class ZenohPolicyClient:
         if r.ok is None or not isinstance(body, dict):
             raise error_from_body(None, body)
         return body
+
+    def model_info(self) -> ModelInfo:
+        """``info()`` as a typed :class:`~client.protocol.ModelInfo` (the default model when none was named)."""
+        return ModelInfo.from_info(self.info(), self.model)
 
     def health(self) -> dict:
         """``{"live": any server replica alive, "ready": a server matches our key, "servers": [...]}``."""

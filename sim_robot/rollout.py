@@ -12,6 +12,11 @@ tick-based controller (e.g. client.ActionChunker's `act(obs)` once per tick) reu
 `n_action_steps` rows that `client.protocol.executed_rows` names (from row `n_obs_steps - 1`, the newest
 observation's action), ask again. The simulation waits for each chunk: the policy's quality without latency.
 
+`run_wall_episode` runs a `client.ActionChunker` at `control_hz` of wall-clock time, as a robot does: each tick asks
+the chunker for an action (it never waits longer than part of a tick), steps the simulation by one control
+period, then sleeps to the next tick's deadline; a tick that overran its period is counted and the schedule
+restarts from that moment. Server latency costs ticks exactly as on a real robot (`python -m sim_robot.run`).
+
 `run_delayed_episode` runs a `client.ActionChunker` as a robot does (it never waits for the server), with
 the latency counted in control ticks instead of wall time: the answer to a request sent during tick k is
 held back until tick k + 1 + delay_ticks. The outcome does not depend on the machine's speed (only on the
@@ -21,10 +26,14 @@ episode seed and the server's noise draws), so asynchronous execution schemes ca
 from __future__ import annotations
 
 import threading
+import time
 from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
 
 import numpy as np
 
+from client import ActionChunker, LatencyStats
 from client.protocol import executed_rows
 
 from .base import UR5Env
@@ -109,6 +118,76 @@ def run_episode(
     if record_frames:
         out["frames"] = ep.frames
     return out
+
+
+@dataclass
+class LoopResult:
+    metrics: dict
+    ticks: int
+    overruns: int
+    tick_s: list[float] = field(default_factory=list)  # wall time from one tick start to the next
+    act_s: list[float] = field(default_factory=list)  # time inside chunker.act
+    sources: list[str] = field(default_factory=list)  # "chunk" | "ensemble" | "hold" per tick
+    chunker: dict = field(default_factory=dict)
+    latency: dict = field(default_factory=dict)
+    frames: list = field(default_factory=list)
+
+
+def run_wall_episode(
+    env,
+    chunker: ActionChunker,
+    seed: int | None = None,
+    *,
+    record_frames: bool = False,
+    on_tick: Callable[[int, Episode, ActionChunker], None] | None = None,
+    latency: LatencyStats | None = None,
+    policy_stats: LatencyStats | None = None,
+) -> LoopResult:
+    """One wall-clock-paced episode (see the module docstring). ``on_tick(k, episode, chunker)`` runs after
+    each tick's step (tests use it to stop/start the server mid-episode). ``policy_stats`` is the client's
+    LatencyStats: the timings recorded during this episode are copied into ``latency``."""
+    ep = Episode(env, seed=seed, n_obs_steps=1, record_frames=record_frames)
+    chunker.reset()
+    n_before = policy_stats.count if policy_stats is not None else 0
+    chunker.warmup(ep.obs)  # the robot does not start moving before a first chunk
+    period = chunker.period_s
+    res = LoopResult(metrics={}, ticks=0, overruns=0)
+    start = time.perf_counter()
+    next_deadline = start
+    last_tick = None
+    k = 0
+    while not ep.done:
+        t_tick = time.perf_counter()
+        if last_tick is not None:
+            res.tick_s.append(t_tick - last_tick)
+        last_tick = t_tick
+        action = chunker.act(ep.obs)
+        res.act_s.append(chunker.last_step.act_s)
+        res.sources.append(chunker.last_step.source)
+        ep.tick(action)
+        if on_tick is not None:
+            on_tick(k, ep, chunker)
+        k += 1
+        next_deadline += period
+        now = time.perf_counter()
+        if now > next_deadline:
+            res.overruns += 1
+            next_deadline = now
+        else:
+            time.sleep(next_deadline - now)
+    res.ticks = k
+    res.metrics = ep.metrics
+    res.chunker = chunker.stats()
+    res.frames = ep.frames
+    if policy_stats is not None:
+        new = policy_stats.timings()[-(policy_stats.count - n_before) :] if policy_stats.count > n_before else []
+        ep_stats = LatencyStats(max(len(new), 1))
+        for t in new:
+            ep_stats.record(t)
+            if latency is not None:
+                latency.record(t)
+        res.latency = ep_stats.summary()
+    return res
 
 
 class ExpertPolicy:

@@ -3,13 +3,14 @@
     python -m sim_robot.run --server http://127.0.0.1:8000 --task candy_push --episodes 5 [--transport zenoh]
                             [--model NAME] [--render out.mp4] [--pace wall|sync] [--json OUT.json]
 
-Time. With ``--pace wall`` (the default) the loop runs at ``control_hz`` of wall-clock time, as a robot
-does: each tick asks the chunker for an action (never waiting longer than part of a tick), steps the
-simulation by one control period (1 / control_hz of simulated time; a few ms of compute), then sleeps to
-the next tick's deadline. Simulated time therefore advances 1:1 with wall time and server latency costs
-ticks exactly as on a real robot: actions that went stale in flight are dropped, and a late or unreachable
-server makes the arm hold its last target until fresh chunks come back. A tick whose work overran its
-period is counted (``overruns``) and the schedule restarts from that moment (no burst of catch-up ticks).
+Time. With ``--pace wall`` (the default, ``sim_robot.rollout.run_wall_episode``) the loop runs at
+``control_hz`` of wall-clock time, as a robot does: each tick asks the chunker for an action (never waiting longer
+than part of a tick), steps the simulation by one control period (1 / control_hz of simulated time; a few ms of
+compute), then sleeps to the next tick's deadline. Simulated time therefore advances 1:1 with wall time and
+server latency costs ticks exactly as on a real robot: actions that went stale in flight are dropped, and a late
+or unreachable server makes the arm hold its last target until fresh chunks come back. A tick whose work
+overran its period is counted (``overruns``) and the schedule restarts from that moment (no burst of catch-up
+ticks).
 With ``--pace sync`` simulated time stops while a chunk is computed (Diffusion Policy's evaluation loop,
 ``sim_robot.rollout.run_episode``): the policy's quality without latency effects.
 
@@ -30,144 +31,32 @@ import json
 import math
 import sys
 import time
-from collections.abc import Callable
-from dataclasses import dataclass, field
 
 import numpy as np
 
 import sim_robot
 from client import ActionChunker, LatencyStats, PolicyClient, PolicyError, ZenohPolicyClient
 from client.chunker import FALLBACKS
-from client.protocol import DEFAULT_ZENOH_ENDPOINT, DEFAULT_ZENOH_PREFIX
+from client.protocol import DEFAULT_ZENOH_ENDPOINT, DEFAULT_ZENOH_PREFIX, ObsSpec
 from sim_robot.render import write_video
-from sim_robot.rollout import Episode, run_episode
+from sim_robot.rollout import LoopResult, run_episode, run_wall_episode
 
 
-@dataclass
-class ModelMeta:
-    name: str
-    obs_spec: dict
-    n_obs_steps: int
-    n_action_steps: int
-    horizon: int
-    action_dim: int
-
-
-def model_meta(info: dict, model: str | None = None) -> ModelMeta:
-    """The fields of ``GET /v1/models/{name}`` (or of the default/only entry of ``GET /v1/models``) we need."""
-    m = info
-    if "models" in info:
-        models = info["models"]
-        if not models:
-            raise ValueError("the server serves no model")
-        if model is not None:
-            matches = [x for x in models if x.get("name") == model]
-            if not matches:
-                raise ValueError(
-                    f"the server does not serve model {model!r}; it serves {sorted(x.get('name') for x in models)}"
-                )
-            m = matches[0]
-        else:
-            default = info.get("default") or info.get("default_model")
-            m = next((x for x in models if x.get("name") == default), models[0])
-    try:
-        return ModelMeta(
-            name=str(m["name"]),
-            obs_spec=dict(m["obs_spec"]),
-            n_obs_steps=int(m["n_obs_steps"]),
-            n_action_steps=int(m["n_action_steps"]),
-            horizon=int(m["horizon"]),
-            action_dim=int(m["action_dim"]),
-        )
-    except KeyError as e:
-        raise ValueError(f"model metadata from the server lacks {e.args[0]!r}: {sorted(m)}") from None
-
-
-def check_spec(env_spec: dict, model_spec: dict, action_dim_env: int, action_dim_model: int) -> None:
+def check_spec(env_spec: dict, model_spec: dict[str, ObsSpec], action_dim_env: int, action_dim_model: int) -> None:
     """Raise ValueError naming every difference between what the env gives and what the model expects."""
     problems = []
     for k, s in model_spec.items():
         if k not in env_spec:
             problems.append(f"model needs obs {k!r}, the env has {sorted(env_spec)}")
-        elif list(env_spec[k]["shape"]) != list(s["shape"]) or env_spec[k]["dtype"] != s["dtype"]:
+        elif tuple(env_spec[k]["shape"]) != s.shape or env_spec[k]["dtype"] != s.dtype:
             problems.append(
-                f"obs {k!r}: model expects {s['shape']} {s['dtype']}, env gives "
+                f"obs {k!r}: model expects {list(s.shape)} {s.dtype}, env gives "
                 f"{env_spec[k]['shape']} {env_spec[k]['dtype']}"
             )
     if action_dim_env != action_dim_model:
         problems.append(f"action_dim: model {action_dim_model}, env {action_dim_env}")
     if problems:
         raise ValueError("model and task do not fit: " + "; ".join(problems))
-
-
-@dataclass
-class LoopResult:
-    metrics: dict
-    ticks: int
-    overruns: int
-    tick_s: list[float] = field(default_factory=list)  # wall time from one tick start to the next
-    act_s: list[float] = field(default_factory=list)  # time inside chunker.act
-    sources: list[str] = field(default_factory=list)  # "chunk" | "ensemble" | "hold" per tick
-    chunker: dict = field(default_factory=dict)
-    latency: dict = field(default_factory=dict)
-    frames: list = field(default_factory=list)
-
-
-def run_wall_episode(
-    env,
-    chunker: ActionChunker,
-    seed: int | None = None,
-    *,
-    record_frames: bool = False,
-    on_tick: Callable[[int, Episode, ActionChunker], None] | None = None,
-    latency: LatencyStats | None = None,
-    policy_stats: LatencyStats | None = None,
-) -> LoopResult:
-    """One wall-clock-paced episode (see the module docstring). ``on_tick(k, episode, chunker)`` runs after
-    each tick's step (tests use it to stop/start the server mid-episode). ``policy_stats`` is the client's
-    LatencyStats: the timings recorded during this episode are copied into ``latency``."""
-    ep = Episode(env, seed=seed, n_obs_steps=1, record_frames=record_frames)
-    chunker.reset()
-    n_before = policy_stats.count if policy_stats is not None else 0
-    chunker.warmup(ep.obs)  # the robot does not start moving before a first chunk
-    period = chunker.period_s
-    res = LoopResult(metrics={}, ticks=0, overruns=0)
-    start = time.perf_counter()
-    next_deadline = start
-    last_tick = None
-    k = 0
-    while not ep.done:
-        t_tick = time.perf_counter()
-        if last_tick is not None:
-            res.tick_s.append(t_tick - last_tick)
-        last_tick = t_tick
-        action = chunker.act(ep.obs)
-        res.act_s.append(chunker.last_step.act_s)
-        res.sources.append(chunker.last_step.source)
-        ep.tick(action)
-        if on_tick is not None:
-            on_tick(k, ep, chunker)
-        k += 1
-        next_deadline += period
-        now = time.perf_counter()
-        if now > next_deadline:
-            res.overruns += 1
-            next_deadline = now
-        else:
-            time.sleep(next_deadline - now)
-    res.ticks = k
-    res.metrics = ep.metrics
-    res.chunker = chunker.stats()
-    res.frames = ep.frames
-    if policy_stats is not None:
-        new = policy_stats.timings()[-(policy_stats.count - n_before) :] if policy_stats.count > n_before else []
-        ep_stats = LatencyStats(max(len(new), 1))
-        for t in new:
-            ep_stats.record(t)
-            if latency is not None:
-                latency.record(t)
-        res.latency = ep_stats.summary()
-    return res
 
 
 def _pct(v, q):
@@ -384,10 +273,10 @@ def main(argv: list[str] | None = None) -> int:
                 timeout_s=args.timeout_s,
                 connect=args.zenoh_connect or [DEFAULT_ZENOH_ENDPOINT],
             )
-            meta = model_meta(policy.info(), args.model)
+            meta = policy.model_info()
         else:
             http = PolicyClient(args.server, model=args.model, api_key=args.api_key, timeout_s=args.timeout_s)
-            meta = model_meta(http.info(), args.model)
+            meta = http.model_info()
             policy = http
             if args.transport == "zenoh":
                 policy = ZenohPolicyClient(
@@ -399,14 +288,14 @@ def main(argv: list[str] | None = None) -> int:
     except (PolicyError, ValueError) as e:
         print(f"cannot get the model's metadata from {args.server or 'Zenoh'}: {e}", file=sys.stderr)
         return 1
-    images = [k for k, s in meta.obs_spec.items() if s.get("image")]
+    images = [k for k, s in meta.obs_spec.items() if s.image]
     env_kw = {}
     if args.control_hz is not None:
         env_kw["control_hz"] = args.control_hz
     if args.time_limit is not None:
         env_kw["time_limit"] = args.time_limit
     if images:
-        env_kw["image_size"] = int(meta.obs_spec[images[0]]["shape"][0])
+        env_kw["image_size"] = meta.obs_spec[images[0]].shape[0]
     env = sim_robot.make(args.task, images=bool(images), **env_kw)
     if args.json:
         env = PathRecorder(env)

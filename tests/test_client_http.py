@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 from client import PolicyClient, PolicyError, PolicyRejected, PolicyServerError, PolicyTimeout, PolicyUnavailable, wire
+from client.protocol import ModelInfo, ObsSpec
 
 OBS = {"agent_pos": np.zeros((2, 2), np.float32)}
 
@@ -256,3 +257,31 @@ def test_bad_arguments_are_named():
         c.predict(OBS, seed=-1)
     with pytest.raises(ValueError, match="num_inference_steps"):
         c.predict(OBS, num_inference_steps=0)
+
+
+def test_model_info_reads_one_model_or_the_listing_and_names_what_is_missing():
+    one = {
+        "name": "peg",
+        "version": "2",
+        "obs_spec": {
+            "img": {"shape": [8, 8, 3], "dtype": "uint8", "image": True},
+            "pos": {"shape": [3], "dtype": "float32"},
+        },
+        "n_obs_steps": 2,
+        "n_action_steps": 8,
+        "horizon": 16,
+        "action_dim": 3,
+    }
+    m = ModelInfo.from_info(one)
+    assert m.name == "peg" and m.version == "2" and (m.horizon, m.n_obs_steps, m.n_action_steps) == (16, 2, 8)
+    assert m.obs_spec == {"img": ObsSpec((8, 8, 3), "uint8", True), "pos": ObsSpec((3,), "float32", False)}
+    other = {**one, "name": "cup"}
+    listing = {"default_model": "cup", "models": [one, other]}
+    assert ModelInfo.from_info(listing).name == "cup"  # the default
+    assert ModelInfo.from_info(listing, "peg").name == "peg"
+    with pytest.raises(ValueError, match="does not serve model 'x'.*'cup', 'peg'"):
+        ModelInfo.from_info(listing, "x")
+    with pytest.raises(ValueError, match="serves no model"):
+        ModelInfo.from_info({"models": []})
+    with pytest.raises(ValueError, match="lacks 'horizon'"):
+        ModelInfo.from_info({k: v for k, v in one.items() if k != "horizon"})

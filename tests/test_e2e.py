@@ -321,12 +321,12 @@ def test_slow_server_loop_keeps_its_period_and_executes_no_stale_action(server, 
 
 @pytest.mark.parametrize("transport", ["http", "zenoh"])
 def test_server_killed_mid_episode_holds_then_resumes_with_fresh_chunks(models_dir, meta, tmp_path, transport):
-    """SIGKILL the real server 1 s into a 10 Hz closed-loop episode (sim_robot.run.run_wall_episode), keep it down
+    """SIGKILL the real server 1 s into a 10 Hz closed-loop episode (sim_robot.rollout.run_wall_episode), keep it down
     until the chunker has held the last target for ``held_ticks`` ticks, then restart it on the same port(s): the
     loop never blocks beyond a tick, any reported error is typed, and the episode goes on with fresh chunks from
     the new server process and completes. The outage is decided by the chunker's state, not by how fast the
     server boots, so the test cannot pass or fail by timing."""
-    from sim_robot.run import run_wall_episode
+    from sim_robot.rollout import run_wall_episode
 
     srv = LocalServer(models_dir, tmp_path, zenoh=transport == "zenoh").start().wait_ready()
     env = episode_env(meta, time_limit=20.0)
@@ -424,7 +424,8 @@ def episode_env(meta: dict, time_limit: float) -> ReachEnv:
 def test_closed_loop_episodes_complete_with_metrics_and_latency(server, meta, transport):
     """sim_robot.run's wall-clock loop (run_wall_episode) with the trained tiny model over each transport:
     episodes complete, metrics and client latency statistics are filled, the server's /metrics counted them."""
-    from sim_robot.run import episode_row, format_rows, run_wall_episode
+    from sim_robot.rollout import run_wall_episode
+    from sim_robot.run import episode_row, format_rows
 
     env = episode_env(meta, time_limit=2.5)
     client = (

@@ -201,6 +201,12 @@ def test_prefix_over_both_clients_and_zenoh_streaming(models_dir, bundle, tmp_pa
             try:
                 if "model" in kw:  # the info key: the same map as over HTTP, no HTTP needed
                     assert z.info() == httpx.get(f"{srv.url}/v1/models/{bundle.name}").json()
+                    typed = z.model_info()
+                    assert typed == http.model_info() and typed.name == bundle.name
+                    assert typed.n_obs_steps == bundle.n_obs_steps and typed.horizon == bundle.horizon
+                    assert {k: list(v.shape) for k, v in typed.obs_spec.items()} == {
+                        k: v["shape"] for k, v in bundle.obs_spec.items()
+                    }
                 got = z.predict(obs, seed=1, prefix_actions=prefix)
                 assert np.array_equal(got[rows], prefix) and z.last_response["prefix_len"] == 2
             finally:
