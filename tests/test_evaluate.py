@@ -13,33 +13,33 @@ import math
 
 import pytest
 
-from training import evaluate as ev
+from training.evaluate import plots, stats, workspace
 
 
 # ---------------------------------------------------------------------------------------------- synthetic
 def test_mean_std_is_sample_std_over_finite_values():
-    m, s, n = ev.mean_std([1.0, 2.0, 3.0, float("nan"), None])
+    m, s, n = stats.mean_std([1.0, 2.0, 3.0, float("nan"), None])
     assert (m, n) == (2.0, 3)
     assert s == pytest.approx(1.0)  # ddof 1
-    assert ev.mean_std([4.0]) == (4.0, 0.0, 1)
-    m, s, n = ev.mean_std([float("nan")])
+    assert stats.mean_std([4.0]) == (4.0, 0.0, 1)
+    m, s, n = stats.mean_std([float("nan")])
     assert n == 0 and math.isnan(m) and math.isnan(s)
-    assert ev.fmt_ms([1.0, 2.0, 3.0]) == "2.0 ± 1.0"
-    assert ev.fmt_ms([]) == "-"
+    assert stats.fmt_ms([1.0, 2.0, 3.0]) == "2.0 ± 1.0"
+    assert stats.fmt_ms([]) == "-"
 
 
 def test_epochs_to_threshold_and_not_reached():
     curve = [(1, 1.0), (2, 0.6), (3, 0.5), (4, 0.7), (5, 0.3)]
-    assert ev.epochs_to_threshold(curve, 0.5) == 3  # first epoch at or below, even if it goes up again later
-    assert ev.epochs_to_threshold(list(reversed(curve)), 0.5) == 3  # order of the input does not matter
-    assert ev.epochs_to_threshold(curve, 0.1) is None
-    assert ev.epochs_to_threshold([(1, float("nan")), (2, 0.2)], 0.5) == 2
-    assert ev.fmt_epochs([2, 4]) == "3.0 ± 1.4"
-    assert ev.fmt_epochs([None, None, None]) == "not reached"
-    assert ev.fmt_epochs([6, None, None]) == "6.0 ± 0.0 (1/3 seeds)"
+    assert stats.epochs_to_threshold(curve, 0.5) == 3  # first epoch at or below, even if it goes up again later
+    assert stats.epochs_to_threshold(list(reversed(curve)), 0.5) == 3  # order of the input does not matter
+    assert stats.epochs_to_threshold(curve, 0.1) is None
+    assert stats.epochs_to_threshold([(1, float("nan")), (2, 0.2)], 0.5) == 2
+    assert stats.fmt_epochs([2, 4]) == "3.0 ± 1.4"
+    assert stats.fmt_epochs([None, None, None]) == "not reached"
+    assert stats.fmt_epochs([6, None, None]) == "6.0 ± 0.0 (1/3 seeds)"
 
 
-def synthetic_results() -> list[ev.RunResult]:
+def synthetic_results() -> list[stats.RunResult]:
     """2 tasks x (dp, dpag) x 3 seeds. DP's val MSE decays as 1/epoch, DP-AG's twice as fast on candy_push and
     never below 0.5 on painting (DP-AG's curves differ by 1 % per seed). Success: candy_push DP 40/50/60,
     DP-AG 70/80/90; painting DP 80, DP-AG 20."""
@@ -54,7 +54,7 @@ def synthetic_results() -> list[ev.RunResult]:
             curve = [(e, val(e) * (1 + 0.01 * seed * (method == "dpag"))) for e in range(1, 11)]
             path = [[0.1 * k, 0.05 * k * (1 if method == "dp" else -1)] for k in range(20)]
             out.append(
-                ev.RunResult(
+                stats.RunResult(
                     task,
                     method,
                     seed,
@@ -71,11 +71,11 @@ def synthetic_results() -> list[ev.RunResult]:
 
 def test_thresholds_aggregate_table_csv_and_verdicts(tmp_path):
     results = synthetic_results()
-    thr = ev.thresholds(results, 2.0, None)
+    thr = stats.thresholds(results, 2.0, None)
     assert thr["candy_push"] == pytest.approx(0.2)  # 2 x DP's final 0.1
-    assert ev.thresholds(results, 2.0, 0.25) == {"candy_push": 0.25, "painting": 0.25}
+    assert stats.thresholds(results, 2.0, 0.25) == {"candy_push": 0.25, "painting": 0.25}
 
-    rows = ev.aggregate(results, thr)
+    rows = stats.aggregate(results, thr)
     by = {(r["task"], r["variant"]): r for r in rows}
     m, s, n = by[("candy_push", "dpag")]["success"]
     assert (m, n) == (80.0, 3) and s == pytest.approx(10.0)
@@ -84,15 +84,15 @@ def test_thresholds_aggregate_table_csv_and_verdicts(tmp_path):
     assert by[("candy_push", "dpag")]["epochs_to_threshold"] == [3, 3, 3]
     assert by[("painting", "dpag")]["epochs_to_threshold"] == [None, None, None]
 
-    md = ev.markdown_table(rows)
+    md = stats.markdown_table(rows)
     assert "| candy_push | DP-AG | 3 | 80.0 ± 10.0 | 11.0 ± 1.0 | 51.0 ± 1.0 | 6.00 ± 1.00 |" in md
     assert "| painting | DP-AG | 3 | 20.0 ± 0.0 |" in md and "not reached" in md
 
-    v = ev.verdicts(rows)
+    v = stats.verdicts(rows)
     assert v[0].startswith("candy_push: DP-AG beats DP on success") and "DP-AG/DP = 0.60" in v[0]
     assert v[1].startswith("painting: DP-AG does not beat DP on success")
 
-    ev.write_csv(rows, tmp_path / "results.csv")
+    stats.write_csv(rows, tmp_path / "results.csv")
     got = list(csv.DictReader(open(tmp_path / "results.csv")))
     assert [(r["task"], r["variant"]) for r in got] == [
         ("candy_push", "dp"),
@@ -103,18 +103,18 @@ def test_thresholds_aggregate_table_csv_and_verdicts(tmp_path):
     assert float(got[1]["success_mean"]) == 80.0 and float(got[1]["success_std"]) == pytest.approx(10.0)
     assert got[1]["epochs_to_threshold_per_seed"] == "3 3 3" and got[3]["epochs_to_threshold_per_seed"] == "- - -"
     assert got[3]["seeds_reaching_threshold"] == "0"
-    ev.write_runs_csv(results, thr, tmp_path / "runs.csv")
+    stats.write_runs_csv(results, thr, tmp_path / "runs.csv")
     assert len(list(csv.DictReader(open(tmp_path / "runs.csv")))) == 12
 
 
 def test_plots_are_written(tmp_path):
     results = synthetic_results()
-    thr = ev.thresholds(results, 2.0, None)
-    rows = ev.aggregate(results, thr)
-    ev.plot_success_jerk(rows, tmp_path / "a.png")
-    ev.plot_val_mse(results, thr, tmp_path / "b.png")
-    ev.plot_trajectories(results, tmp_path / "c.png")
-    ev.plot_ablation([r for r in rows if r["task"] == "candy_push"], tmp_path / "d.png")
+    thr = stats.thresholds(results, 2.0, None)
+    rows = stats.aggregate(results, thr)
+    plots.plot_success_jerk(rows, tmp_path / "a.png")
+    plots.plot_val_mse(results, thr, tmp_path / "b.png")
+    plots.plot_trajectories(results, tmp_path / "c.png")
+    plots.plot_ablation([r for r in rows if r["task"] == "candy_push"], tmp_path / "d.png")
     for name in "abcd":
         data = (tmp_path / f"{name}.png").read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5000
@@ -134,7 +134,7 @@ def test_load_run_reads_the_run_json_and_metrics_csv(tmp_path):
     )
     mc = tmp_path / "metrics.csv"
     mc.write_text("epoch,step,val_action_mse\n0,5,\n1,10,0.5\n2,15,nan\n3,20,0.25\n")
-    r = ev.load_run("candy_push", "dp", 0, eval_json, mc)
+    r = stats.load_run("candy_push", "dp", 0, eval_json, mc)
     assert r.success == 50.0 and r.avg_jerk == 3.0 and r.time_to_complete == 4.0 and math.isnan(r.iou)
     assert r.val_curve == [(2, 0.5), (4, 0.25)] and r.final_val == 0.25
     assert r.paths[0] == ([[0, 0], [1, 1]], True)
@@ -142,12 +142,12 @@ def test_load_run_reads_the_run_json_and_metrics_csv(tmp_path):
 
 def test_bad_arguments_name_what_is_wrong(capsys):
     with pytest.raises(SystemExit):
-        ev.parse_args(["--out", "x", "--tasks", "juggling"])
+        workspace.parse_args(["--out", "x", "--tasks", "juggling"])
     assert "juggling" in capsys.readouterr().err
     with pytest.raises(SystemExit, match="unknown group"):
-        ev.ablation_variants("gamma,nope")
-    assert ev.ablation_variants("tau") == ["dpag-tau0.2", "dpag-tau1.5"]
-    assert len(ev.ablation_variants("all")) == 11 and ev.ablation_variants("none") == []
+        workspace.ablation_variants("gamma,nope")
+    assert workspace.ablation_variants("tau") == ["dpag-tau0.2", "dpag-tau1.5"]
+    assert len(workspace.ablation_variants("all")) == 11 and workspace.ablation_variants("none") == []
 
 
 def test_resume_forgets_metrics_rows_after_the_checkpoint(tmp_path):
@@ -157,7 +157,7 @@ def test_resume_forgets_metrics_rows_after_the_checkpoint(tmp_path):
     torch.save({"epoch": 1}, latest)
     mc = tmp_path / "metrics.csv"
     mc.write_text("epoch,step,val_action_mse\n0,5,0.9\n1,10,0.5\n2,15,0.4\n")
-    ev.drop_rows_after_checkpoint(mc, latest)
+    workspace.drop_rows_after_checkpoint(mc, latest)
     assert mc.read_text() == "epoch,step,val_action_mse\n0,5,0.9\n1,10,0.5\n"
 
 
@@ -188,7 +188,7 @@ def test_miniature_end_to_end_then_resume(tmp_path, capsys):
         "--val-batches",
         "1",
     ]
-    assert ev.main(argv) == 0
+    assert workspace.main(argv) == 0
     printed = capsys.readouterr().out
     assert "| peg_in_hole | DP | 1 |" in printed and "| peg_in_hole | DP-AG | 1 |" in printed
     for name in ("results.md", "results.csv", "runs.csv", "success_jerk.png", "val_mse.png", "trajectories.png"):
@@ -207,7 +207,7 @@ def test_miniature_end_to_end_then_resume(tmp_path, capsys):
         )
     before = {p: p.stat().st_mtime_ns for p in (out / "evals").iterdir()}
 
-    assert ev.main(argv) == 0  # everything is found finished: nothing reruns
+    assert workspace.main(argv) == 0  # everything is found finished: nothing reruns
     printed = capsys.readouterr()
     assert " done in " not in printed.out + printed.err
     assert {p: p.stat().st_mtime_ns for p in (out / "evals").iterdir()} == before
@@ -215,4 +215,4 @@ def test_miniature_end_to_end_then_resume(tmp_path, capsys):
     other = list(argv)
     other[other.index("--epochs") + 1] = "2"
     with pytest.raises(SystemExit, match="epochs"):  # other training settings: refuse to mix them in one OUT
-        ev.main(other)
+        workspace.main(other)

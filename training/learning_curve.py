@@ -33,7 +33,7 @@ from tqdm import tqdm
 
 from server.launch import LocalServer
 from training.data import collection_attrs
-from training.evaluate import child_env, run_logged
+from training.evaluate.workspace import child_env, run_logged
 from training.export import export
 
 STANDARD_METRICS = ("success", "avg_jerk", "time_to_complete", "episode_time", "steps")

@@ -1,0 +1,245 @@
+"""Aggregation over training seeds: mean +- std, epochs to a threshold, the results table, CSVs and verdicts."""
+
+from __future__ import annotations
+
+import csv
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+METHODS = ("dp", "dpag")
+
+
+# ---------------------------------------------------------------------------------------------- aggregation
+def mean_std(values) -> tuple[float, float, int]:
+    """Mean and sample standard deviation (ddof 1; 0 for a single value) over the finite values, and their count."""
+    v = np.asarray([x for x in values if x is not None and np.isfinite(x)], dtype=float)
+    if v.size == 0:
+        return float("nan"), float("nan"), 0
+    return float(v.mean()), float(v.std(ddof=1)) if v.size > 1 else 0.0, int(v.size)
+
+
+def fmt_ms(values, digits: int = 1) -> str:
+    m, s, n = mean_std(values)
+    if n == 0:
+        return "-"
+    return f"{m:.{digits}f} ± {s:.{digits}f}"
+
+
+def epochs_to_threshold(val_curve: list[tuple[int, float]], threshold: float) -> int | None:
+    """First epoch (1-based: epochs of training done) whose validation MSE is <= threshold; None if never."""
+    for epoch, mse in sorted(val_curve):
+        if np.isfinite(mse) and mse <= threshold:
+            return int(epoch)
+    return None
+
+
+def fmt_epochs(reached: list[int | None]) -> str:
+    """'m ± s' over the seeds that reached the threshold; '(k/n seeds)' when not all did; 'not reached' if none."""
+    hit = [e for e in reached if e is not None]
+    if not hit:
+        return "not reached"
+    txt = fmt_ms(hit, 1)
+    return txt if len(hit) == len(reached) else f"{txt} ({len(hit)}/{len(reached)} seeds)"
+
+
+def read_val_curve(metrics_csv: Path) -> list[tuple[int, float]]:
+    """(epochs done, val_action_mse) for every validated epoch of a training run's metrics.csv."""
+    out = []
+    with open(metrics_csv) as f:
+        for r in csv.DictReader(f):
+            v = r.get("val_action_mse", "")
+            if v not in ("", "nan", None):
+                out.append((int(r["epoch"]) + 1, float(v)))
+    return out
+
+
+@dataclass
+class RunResult:
+    """One (task, variant, training seed): its closed-loop evaluation and its validation curve."""
+
+    task: str
+    variant: str
+    seed: int
+    success: float  # % of episodes
+    avg_jerk: float
+    iou: float
+    time_to_complete: float  # mean over successful episodes (NaN when none)
+    val_curve: list[tuple[int, float]] = field(default_factory=list)
+    paths: list[tuple[list, bool]] = field(default_factory=list)  # (ee xy path, success) per episode
+
+    @property
+    def final_val(self) -> float:
+        return self.val_curve[-1][1] if self.val_curve else float("nan")
+
+
+def load_run(task: str, variant: str, seed: int, eval_json: Path, metrics_csv: Path) -> RunResult:
+    doc = json.loads(eval_json.read_text())
+    eps = doc["episodes"]
+
+    def f(k):
+        return [float(e[k]) if e.get(k) is not None else float("nan") for e in eps]
+
+    return RunResult(
+        task,
+        variant,
+        seed,
+        success=100.0 * float(np.mean([bool(e["success"]) for e in eps])),
+        avg_jerk=mean_std(f("avg_jerk"))[0],
+        iou=mean_std(f("iou"))[0],
+        time_to_complete=mean_std(f("time_to_complete"))[0],
+        val_curve=read_val_curve(metrics_csv),
+        paths=[(e.get("ee_xy") or [], bool(e["success"])) for e in eps],
+    )
+
+
+def thresholds(results: list[RunResult], factor: float, fixed: float | None) -> dict[str, float]:
+    """Per task: the fixed value, or factor x the mean over seeds of DP's final validation MSE."""
+    out = {}
+    for task in dict.fromkeys(r.task for r in results):
+        if fixed is not None:
+            out[task] = fixed
+        else:
+            m = mean_std([r.final_val for r in results if r.task == task and r.variant == "dp"])[0]
+            out[task] = factor * m
+    return out
+
+
+def aggregate(results: list[RunResult], thr: dict[str, float]) -> list[dict]:
+    """One row per (task, variant), in first-seen order: mean/std/n of every metric over training seeds."""
+    groups: dict[tuple[str, str], list[RunResult]] = {}
+    for r in results:
+        groups.setdefault((r.task, r.variant), []).append(r)
+    rows = []
+    for (task, variant), rs in groups.items():
+        rs = sorted(rs, key=lambda r: r.seed)
+        t = thr.get(task, float("nan"))
+        reached = [epochs_to_threshold(r.val_curve, t) if np.isfinite(t) else None for r in rs]
+        row = {"task": task, "variant": variant, "seeds": len(rs), "threshold": t, "epochs_to_threshold": reached}
+        for key in ("success", "avg_jerk", "iou", "time_to_complete", "final_val"):
+            m, s, n = mean_std([getattr(r, key) for r in rs])
+            row[key] = (m, s, n)
+        rows.append(row)
+    return rows
+
+
+def _cell(row: dict, key: str, digits: int) -> str:
+    m, s, n = row[key]
+    return "-" if n == 0 else f"{m:.{digits}f} ± {s:.{digits}f}"
+
+
+TABLE_COLS = [
+    ("success", "success %", 1),
+    ("avg_jerk", "avg jerk (m/s³)", 1),
+    ("iou", "IoU %", 1),
+    ("time_to_complete", "time to complete (s)", 2),
+    ("final_val", "final val action MSE", 4),
+]
+
+
+def markdown_table(rows: list[dict], first: tuple[str, str] = ("task", "method"), label=None) -> str:
+    head = (
+        [first[0], first[1], "seeds"] + [h for _, h, _ in TABLE_COLS] + ["epochs to val MSE <= threshold", "threshold"]
+    )
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        name = label(r["variant"]) if label else {"dp": "DP", "dpag": "DP-AG"}.get(r["variant"], r["variant"])
+        cells = [r["task"], name, str(r["seeds"])] + [_cell(r, k, d) for k, _, d in TABLE_COLS]
+        cells += [fmt_epochs(r["epochs_to_threshold"]), f"{r['threshold']:.4f}"]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def write_csv(rows: list[dict], path: Path) -> None:
+    fields = ["task", "variant", "seeds"]
+    for k, _, _ in TABLE_COLS:
+        fields += [f"{k}_mean", f"{k}_std", f"{k}_n"]
+    fields += [
+        "threshold",
+        "epochs_to_threshold_mean",
+        "epochs_to_threshold_std",
+        "seeds_reaching_threshold",
+        "epochs_to_threshold_per_seed",
+    ]
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fields)
+        w.writeheader()
+        for r in rows:
+            d = {"task": r["task"], "variant": r["variant"], "seeds": r["seeds"], "threshold": r["threshold"]}
+            for k, _, _ in TABLE_COLS:
+                d[f"{k}_mean"], d[f"{k}_std"], d[f"{k}_n"] = r[k]
+            m, s, n = mean_std([e for e in r["epochs_to_threshold"] if e is not None])
+            d.update(
+                epochs_to_threshold_mean=m,
+                epochs_to_threshold_std=s,
+                seeds_reaching_threshold=n,
+                epochs_to_threshold_per_seed=" ".join("-" if e is None else str(e) for e in r["epochs_to_threshold"]),
+            )
+            w.writerow(d)
+
+
+def write_runs_csv(results: list[RunResult], thr: dict[str, float], path: Path) -> None:
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(
+            [
+                "task",
+                "variant",
+                "seed",
+                "success_%",
+                "avg_jerk",
+                "iou",
+                "time_to_complete",
+                "final_val_action_mse",
+                "epochs_to_threshold",
+            ]
+        )
+        for r in results:
+            e = epochs_to_threshold(r.val_curve, thr[r.task]) if np.isfinite(thr.get(r.task, np.nan)) else None
+            w.writerow(
+                [
+                    r.task,
+                    r.variant,
+                    r.seed,
+                    r.success,
+                    r.avg_jerk,
+                    r.iou,
+                    r.time_to_complete,
+                    r.final_val,
+                    "" if e is None else e,
+                ]
+            )
+
+
+def verdicts(rows: list[dict]) -> list[str]:
+    """Plain statements per task: does DP-AG beat DP on success (and on epochs to the threshold)?"""
+    by = {(r["task"], r["variant"]): r for r in rows}
+    out = []
+    for task in dict.fromkeys(r["task"] for r in rows):
+        dp, ag = by.get((task, "dp")), by.get((task, "dpag"))
+        if dp is None or ag is None:
+            continue
+        (sd, ssd, _), (sa, ssa, _) = dp["success"], ag["success"]
+        if sa > sd + max(ssd, ssa):
+            word = "DP-AG beats DP on success"
+        elif sa > sd:
+            word = "DP-AG is ahead of DP on success by less than one std (not a clear win)"
+        elif sa == sd:
+            word = "DP-AG does not beat DP on success (equal)"
+        else:
+            word = "DP-AG does not beat DP on success"
+        e_dp = [e for e in dp["epochs_to_threshold"] if e is not None]
+        e_ag = [e for e in ag["epochs_to_threshold"] if e is not None]
+        conv = (
+            f"epochs to val MSE <= {dp['threshold']:.4f}: DP {fmt_epochs(dp['epochs_to_threshold'])}, "
+            f"DP-AG {fmt_epochs(ag['epochs_to_threshold'])}"
+        )
+        if e_dp and e_ag:
+            conv += f" (DP-AG/DP = {np.mean(e_ag) / np.mean(e_dp):.2f})"
+        out.append(
+            f"{task}: {word} ({sa:.1f} ± {ssa:.1f} % vs {sd:.1f} ± {ssd:.1f} %); "
+            f"final val MSE DP-AG {ag['final_val'][0]:.4f} vs DP {dp['final_val'][0]:.4f}; {conv}."
+        )
+    return out
