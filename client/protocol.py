@@ -94,7 +94,13 @@ def prefix_rows(n_obs_steps: int, d: int) -> slice:
 
 
 def build_request(
-    obs: dict, *, seed=None, num_inference_steps=None, obs_timestamp=None, request_id=None, prefix_actions=None
+    obs: dict,
+    *,
+    seed: int | None = None,
+    num_inference_steps: int | None = None,
+    obs_timestamp: float | None = None,
+    request_id: str | None = None,
+    prefix_actions: np.ndarray | None = None,
 ) -> dict:
     """The predict request map of DESIGN.md §4."""
     if not isinstance(obs, dict) or not obs:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import threading
 from collections import deque
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -37,11 +38,11 @@ class Timing:
         return max(self.round_trip_ms - self.server_ms, 0.0)
 
     @classmethod
-    def from_reply(cls, round_trip_s: float, reply_timing) -> Timing:
+    def from_reply(cls, round_trip_s: float, reply_timing: dict[str, Any] | None) -> Timing:
         """Timing from the measured round trip (seconds) and the reply's ``timing`` map (ms values)."""
         t = reply_timing if isinstance(reply_timing, dict) else {}
 
-        def ms(name):
+        def ms(name: str) -> float | None:
             v = t.get(name)
             return None if v is None else float(v)
 

@@ -21,9 +21,11 @@ Sessions are peers with multicast scouting off by default: give explicit ``conne
 from __future__ import annotations
 
 import json
+import os
 import threading
 import time
-from typing import Any
+from collections.abc import Iterable
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -39,6 +41,9 @@ from .protocol import (
 )
 from .stats import LatencyStats, Timing
 
+if TYPE_CHECKING:
+    import zenoh
+
 _POLL_S = 0.01
 
 
@@ -50,7 +55,13 @@ def _import_zenoh():
     return zenoh
 
 
-def make_config(connect=None, listen=None, mode: str = "peer", multicast_scouting: bool = False, config=None):
+def make_config(
+    connect: Iterable[str] | None = None,
+    listen: Iterable[str] | None = None,
+    mode: str = "peer",
+    multicast_scouting: bool = False,
+    config: str | os.PathLike[str] | zenoh.Config | None = None,
+) -> zenoh.Config:
     """A ``zenoh.Config``: ``config`` (path or Config) if given, else mode + endpoints with scouting as asked."""
     zenoh = _import_zenoh()
     if config is not None:

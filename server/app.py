@@ -298,7 +298,7 @@ def create_app(settings: Settings | None = None) -> PolicyApp:
     reload_lock = threading.Lock()
 
     @asynccontextmanager
-    async def lifespan(app: PolicyApp):
+    async def lifespan(app: PolicyApp) -> AsyncIterator[None]:
         _setup_logging(s.log_level)
         await asyncio.to_thread(registry.load)
         if zt is not None:
@@ -368,12 +368,16 @@ def create_app(settings: Settings | None = None) -> PolicyApp:
             problems.append(f"zenoh is not up: {zt.error or 'not opened yet'}")
         return problems
 
-    @app.get("/healthz", summary="liveness (no side effects)")
-    async def healthz():
+    @app.get("/healthz", summary="liveness (no side effects)", response_model=None)
+    async def healthz() -> dict[str, str]:
         return {"status": "ok"}
 
-    @app.get("/readyz", summary="200 once every model is loaded (and Zenoh is up when enabled), else 503")
-    async def readyz():
+    @app.get(
+        "/readyz",
+        summary="200 once every model is loaded (and Zenoh is up when enabled), else 503",
+        response_model=None,
+    )
+    async def readyz() -> Response | dict[str, Any]:
         problems = ready_problems()
         detail = {**registry.summary(), "zenoh": None if zt is None else {"up": zt.up, "error": zt.error}}
         if zenoh_open_despite_key:
@@ -382,12 +386,12 @@ def create_app(settings: Settings | None = None) -> PolicyApp:
             return _error(ApiError(503, "not_ready", "; ".join(problems), detail), "json")
         return {"ready": True, **detail}
 
-    @app.get("/v1/models", summary="the bundles served")
-    async def list_models():
+    @app.get("/v1/models", summary="the bundles served", response_model=None)
+    async def list_models() -> dict[str, Any]:
         return {**registry.summary(), "models": [e.bundle.public_info() for e in registry.entries.values()]}
 
-    @app.get("/v1/models/{name}", summary="one bundle's spec and metadata")
-    async def model_info(name: str):
+    @app.get("/v1/models/{name}", summary="one bundle's spec and metadata", response_model=None)
+    async def model_info(name: str) -> dict | Response:
         try:
             return registry.get(name).bundle.public_info()
         except ApiError as e:
@@ -454,7 +458,7 @@ def create_app(settings: Settings | None = None) -> PolicyApp:
         openapi_extra=PREDICT_OPENAPI,
         response_class=Response,
     )
-    async def predict_named(name: str, request: Request):
+    async def predict_named(name: str, request: Request) -> Response:
         return await predict(request.headers, request.stream(), name)
 
     @app.post(
@@ -463,30 +467,31 @@ def create_app(settings: Settings | None = None) -> PolicyApp:
         openapi_extra=PREDICT_OPENAPI,
         response_class=Response,
     )
-    async def predict_default(request: Request):
+    async def predict_default(request: Request) -> Response:
         return await predict(request.headers, request.stream(), None)
 
     @app.websocket("/")
-    async def websocket_default(websocket: WebSocket):
+    async def websocket_default(websocket: WebSocket) -> None:
         """openpi-compatible WebSocket for the default model (server.websocket_transport)."""
         await serve_websocket(websocket, None, registry, metrics, s)
 
     @app.websocket("/v1/models/{name}/ws")
-    async def websocket_named(websocket: WebSocket, name: str):
+    async def websocket_named(websocket: WebSocket, name: str) -> None:
         await serve_websocket(websocket, name, registry, metrics, s)
 
     @app.post(
         "/v1/admin/reload",
         summary="re-scan the models directory and swap atomically (admin key when set)",
         responses={401: _err_doc("missing or wrong admin key")},
+        response_model=None,
     )
-    async def reload(request: Request):
+    async def reload(request: Request) -> Response | dict:
         try:
             service.check_key(request.headers, s.admin_key or s.api_key, "admin")
         except ApiError as e:
             return _error(e, "json")
 
-        def run():
+        def run() -> dict:
             with reload_lock:
                 return registry.load()
 
@@ -498,7 +503,7 @@ def create_app(settings: Settings | None = None) -> PolicyApp:
         return summ
 
     @app.get("/metrics", summary="Prometheus text format", response_class=Response)
-    async def prom():
+    async def prom() -> Response:
         data, ctype = metrics.render()
         return Response(data, media_type=ctype)
 

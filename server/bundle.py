@@ -21,9 +21,12 @@ import shutil
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from server.runtime import OrtPolicy
 
 FORMAT_VERSION = 1
 MODEL_JSON = "model.json"
@@ -334,7 +337,7 @@ def write_bundle(out_dir: os.PathLike | str, meta: Mapping, files: Mapping[str, 
 # ------------------------------------------------------------------------------------------------ policy
 
 
-def open_policy(bundle: Bundle | os.PathLike | str, runtime: str = "onnxruntime", **kw):
+def open_policy(bundle: Bundle | os.PathLike | str, runtime: str = "onnxruntime", **kw: Any) -> OrtPolicy:
     """A verified bundle made runnable (``server.runtime.make_policy``): the one door through which code outside
     the server (``training/export.py``'s parity check) runs a bundle as the server does."""
     from server.runtime import make_policy

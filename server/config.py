@@ -57,7 +57,7 @@ class Settings:
             v = env.get(f"DPAG_{name}")
             return None if v is None or v.strip() == "" else v.strip()
 
-        def num(name: str, typ, lo, attr: str):
+        def num(name: str, typ: type[int] | type[float], lo: float, attr: str) -> None:
             v = get(name)
             if v is None:
                 return

@@ -30,9 +30,9 @@ class ApiError(Exception):
         return {"error": err}
 
 
-def bad_request(message: str, **detail) -> ApiError:
+def bad_request(message: str, **detail: Any) -> ApiError:
     return ApiError(400, "bad_request", message, detail or None)
 
 
-def invalid(message: str, **detail) -> ApiError:
+def invalid(message: str, **detail: Any) -> ApiError:
     return ApiError(422, "invalid_request", message, detail or None)

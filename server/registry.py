@@ -12,6 +12,7 @@ import ctypes
 import logging
 import threading
 from collections.abc import Callable
+from concurrent.futures import Future
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -114,7 +115,7 @@ class Registry:
         return problems
 
     # ------------------------------------------------------------------ writing
-    def submit(self, entry: ModelEntry, job: Job):
+    def submit(self, entry: ModelEntry, job: Job) -> Future | None:
         """Queue ``job`` on ``entry`` if that entry still takes work; None when it was swapped out meanwhile."""
         with self._lock:
             if not entry.batcher.accepting:

@@ -14,6 +14,7 @@ import json
 import math
 import secrets
 import time
+from collections.abc import Mapping
 from concurrent.futures import Future
 from typing import Any
 
@@ -40,7 +41,7 @@ def _few(names: list[str]) -> list[str]:
     return names if len(names) <= MAX_LISTED else names[:MAX_LISTED] + [f"... and {len(names) - MAX_LISTED} more"]
 
 
-def check_key(headers, key: str | None, what: str, schemes: tuple[str, ...] = ("bearer",)) -> None:
+def check_key(headers: Mapping[str, str], key: str | None, what: str, schemes: tuple[str, ...] = ("bearer",)) -> None:
     """Refuse (401) a request whose ``Authorization`` header does not carry ``key`` under one of ``schemes``
     (lower case; the WebSocket also takes openpi-client's ``Api-Key``). No key configured: open."""
     if key is None:

@@ -21,6 +21,7 @@ import logging
 import threading
 import time
 from concurrent.futures import Future
+from typing import TYPE_CHECKING
 
 from client import wire
 from client.protocol import DEFAULT_ZENOH_ENDPOINT, zenoh_info_key, zenoh_predict_key
@@ -30,12 +31,15 @@ from server.errors import ApiError
 from server.metrics import Metrics
 from server.registry import ModelEntry, Registry
 
+if TYPE_CHECKING:
+    import zenoh
+
 log = logging.getLogger("dpag.server")
 
 DEFAULT_LISTEN = DEFAULT_ZENOH_ENDPOINT
 
 
-def make_config(settings: Settings):
+def make_config(settings: Settings) -> zenoh.Config:
     import zenoh
 
     if settings.zenoh_config is not None:

@@ -8,6 +8,8 @@ obs, reward, terminated, truncated, info = env.step(env.action_low)   # info["me
 
 from __future__ import annotations
 
+from typing import Any
+
 from .base import UR5Env
 from .candy_push import CandyPushDynamicEnv, CandyPushEnv
 from .painting import PaintingEnv
@@ -21,7 +23,7 @@ TASKS: dict[str, type[UR5Env]] = {
 }
 
 
-def make(task: str, images: bool = False, **kwargs) -> UR5Env:
+def make(task: str, images: bool = False, **kwargs: Any) -> UR5Env:
     """Build a task env by name: images, image_size, control_hz, physics_hz, record_hz, time_limit."""
     if task not in TASKS:
         raise ValueError(f"unknown task {task!r}; available: {sorted(TASKS)}")

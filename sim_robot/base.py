@@ -10,11 +10,13 @@ and, with images=True, uint8 (H, W, 3) RGB frames from a scene camera ("scene_im
 from __future__ import annotations
 
 import os
+from typing import Any
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
+from numpy.typing import ArrayLike  # noqa: E402
 
 from . import metrics as M  # noqa: E402
 from . import ur5  # noqa: E402
@@ -24,7 +26,7 @@ TABLE_TOP = 0.0
 IMAGE_KEYS = ("scene_image", "wrist_image")
 
 
-def look_at_xyaxes(eye, target, up=(0.0, 0.0, 1.0)) -> str:
+def look_at_xyaxes(eye: ArrayLike, target: ArrayLike, up: ArrayLike = (0.0, 0.0, 1.0)) -> str:
     """MJCF camera xyaxes for a camera at `eye` looking at `target`."""
     eye, target, up = (np.asarray(v, dtype=float) for v in (eye, target, up))
     fwd = target - eye
@@ -182,11 +184,13 @@ class UR5Env:
     def _decorate_scene(self, scene: mujoco.MjvScene) -> None:
         """Add visual-only geoms (paint) to a scene before rendering."""
 
-    def make_expert(self, seed: int | None = None):
+    def make_expert(self, seed: int | None = None) -> Any:
         raise NotImplementedError
 
     # -- API -----------------------------------------------------------------------------------
-    def reset(self, seed: int | None = None, options: dict | None = None):
+    def reset(
+        self, seed: int | None = None, options: dict | None = None
+    ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         self.rng = np.random.default_rng(seed)
         mujoco.mj_resetData(self.model, self.data)
         self._randomize()
@@ -208,7 +212,7 @@ class UR5Env:
     def _after_reset(self) -> None:
         """Task state that needs the placed arm (tared sensors, paint...)."""
 
-    def step(self, action):
+    def step(self, action: ArrayLike) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
         if self._needs_reset:
             raise RuntimeError(f"{self.name}: call reset() before step() (and after an episode ends)")
         a = np.asarray(action, dtype=np.float64)
@@ -291,7 +295,7 @@ class UR5Env:
             self._renderer = None
 
 
-def add_segment(scene: mujoco.MjvScene, p0, p1, width: float, rgba) -> bool:
+def add_segment(scene: mujoco.MjvScene, p0: ArrayLike, p1: ArrayLike, width: float, rgba: ArrayLike) -> bool:
     """Append a flat box from p0 to p1 (half-width `width`, lying in the xy plane) to `scene`, visual only.
 
     Boxes rather than capsules: 12 triangles each, so a painted canvas costs little to render.

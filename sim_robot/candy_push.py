@@ -170,7 +170,7 @@ class CandyPushEnv(UR5Env):
     def _extra_metrics(self):
         return {"candies_in_goal": float(self._in_goal().sum())}
 
-    def make_expert(self, seed: int | None = None):
+    def make_expert(self, seed: int | None = None) -> CandyPushExpert:
         return CandyPushExpert(expert_rng(seed), dynamic=self.dynamic, control_hz=self.control_hz)
 
 

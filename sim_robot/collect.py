@@ -15,12 +15,14 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from typing import Any
 
 import numpy as np
 import zarr
 from tqdm import tqdm
 
 from . import TASKS, make
+from .base import UR5Env
 from .metrics import format_table, summarize
 from .rollout import Episode
 
@@ -43,7 +45,7 @@ class DartPerturbation:
         return (action + self.state).astype(np.float32)
 
 
-def expert_episode(env, seed: int, dart_std: float = 0.0) -> tuple[dict[str, list], list, dict]:
+def expert_episode(env: UR5Env, seed: int, dart_std: float = 0.0) -> tuple[dict[str, list], list, dict]:
     """One expert episode, stepped tick by tick: (observations per key, the expert's actions, metrics).
     ``dart_std`` > 0 executes each action with a DART perturbation (the recorded action stays the expert's)."""
     expert = env.make_expert(seed)
@@ -61,7 +63,11 @@ def expert_episode(env, seed: int, dart_std: float = 0.0) -> tuple[dict[str, lis
 
 
 def write_zarr(
-    path: str, episodes: list[tuple[dict[str, list], list]], env, seeds_tried: tuple[int, int], dart_std: float = 0.0
+    path: str,
+    episodes: list[tuple[dict[str, list], list]],
+    env: UR5Env,
+    seeds_tried: tuple[int, int],
+    dart_std: float = 0.0,
 ) -> None:
     root = zarr.open_group(path, mode="w")
     data = root.require_group("data")
@@ -95,7 +101,7 @@ def collect(
     seed: int = 0,
     progress: bool = True,
     dart_std: float = 0.0,
-    **env_kwargs,
+    **env_kwargs: Any,
 ) -> dict:
     """Collect `episodes` successful expert episodes; returns the expert's summary over all tries."""
     if episodes < 1:

@@ -20,8 +20,11 @@ Observation (low-dim):
 
 from __future__ import annotations
 
+from typing import Any
+
 import cv2
 import numpy as np
+from numpy.typing import ArrayLike
 
 from .base import TABLE_TOP, UR5Env, add_segment
 from .experts import HumanNoise, expert_rng
@@ -87,11 +90,11 @@ class PaintingEnv(UR5Env):
         return {"ee_pos": 3, "tool": 2, "target": 4}
 
     @property
-    def action_low(self):
+    def action_low(self) -> np.ndarray:
         return np.array([CANVAS_CENTER[0] - CANVAS_HALF, CANVAS_CENTER[1] - CANVAS_HALF, CANVAS_TOP - MAX_PRESS])
 
     @property
-    def action_high(self):
+    def action_high(self) -> np.ndarray:
         return np.array([CANVAS_CENTER[0] + CANVAS_HALF, CANVAS_CENTER[1] + CANVAS_HALF, CANVAS_TOP + 0.12])
 
     def _action_to_target(self, action):
@@ -161,7 +164,7 @@ class PaintingEnv(UR5Env):
     def _finished(self) -> bool:
         return self._coverage >= DONE_COVERAGE and self.controller.tcp_pos()[2] > CANVAS_TOP + 0.01
 
-    def step(self, action):
+    def step(self, action: ArrayLike) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
         obs, reward, terminated, truncated, info = super().step(action)
         if not terminated and not truncated and self._finished():
             # The stroke is done but too sloppy for success: the episode still ends here.
@@ -187,7 +190,7 @@ class PaintingEnv(UR5Env):
                 r = brush_radius(CANVAS_TOP - min(a[2], b[2]))
                 add_segment(scene, [a[0], a[1], z + 0.0004], [b[0], b[1], z + 0.0004], r, (0.85, 0.1, 0.1, 1.0))
 
-    def make_expert(self, seed=None):
+    def make_expert(self, seed: int | None = None) -> PaintingExpert:
         return PaintingExpert(expert_rng(seed), control_hz=self.control_hz)
 
 
@@ -207,7 +210,7 @@ class PaintingExpert:
         self.contour = None
         self.last = None
 
-    def reset(self):
+    def reset(self) -> None:
         self.phase, self.s, self.contour, self.last = "approach", 0.0, None, None
 
     def _toward(self, p, goal, v):
@@ -215,7 +218,7 @@ class PaintingExpert:
         n = np.linalg.norm(d)
         return goal if n <= v else p + d * (v / n)
 
-    def act(self, obs):
+    def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         p = np.asarray(obs["ee_pos"], dtype=float)
         is_heart, cx, cy, size = (float(v) for v in obs["target"])
         if self.contour is None:

@@ -92,11 +92,11 @@ class PegInHoleEnv(UR5Env):
         return {"ee_pos": 3, "hole_est": 2, "ft": 6}
 
     @property
-    def action_low(self):
+    def action_low(self) -> np.ndarray:
         return np.array([0.38, -0.12, BLOCK_TOP - HOLE_DEPTH])
 
     @property
-    def action_high(self):
+    def action_high(self) -> np.ndarray:
         return np.array([0.62, 0.12, BLOCK_TOP + 0.12])
 
     def _action_to_target(self, action):
@@ -144,7 +144,7 @@ class PegInHoleEnv(UR5Env):
     def _extra_metrics(self):
         return {"insertion_depth": max(0.0, self.tip_depth())}
 
-    def make_expert(self, seed=None):
+    def make_expert(self, seed: int | None = None) -> PegInHoleExpert:
         return PegInHoleExpert(expert_rng(seed), control_hz=self.control_hz)
 
 
@@ -163,7 +163,7 @@ class PegInHoleExpert:
         self.phase = "approach"
         self.last = None
 
-    def reset(self):
+    def reset(self) -> None:
         self.phase, self.last = "approach", None
 
     def _start_insert(self, p):
@@ -175,7 +175,7 @@ class PegInHoleExpert:
         n = np.linalg.norm(d)
         return goal if n <= v else p + d * (v / n)
 
-    def act(self, obs):
+    def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         p = np.asarray(obs["ee_pos"], dtype=float)
         est = np.asarray(obs["hole_est"], dtype=float) + self.aim_err
         ft = np.asarray(obs["ft"], dtype=float)

@@ -30,8 +30,10 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from client import ActionChunker, LatencyStats
 from client.protocol import executed_rows
@@ -71,7 +73,7 @@ class Episode:
         """key -> (n_obs_steps, *shape), oldest first."""
         return {k: np.stack([o[k] for o in self.history]) for k in self.obs}
 
-    def tick(self, action) -> bool:
+    def tick(self, action: ArrayLike) -> bool:
         """Execute one action (one control period). Returns True when the episode has ended."""
         if self.done:
             raise RuntimeError("the episode has ended; start a new Episode")
@@ -93,7 +95,7 @@ class Episode:
 
 def run_episode(
     env: UR5Env,
-    policy,
+    policy: Any,
     seed: int | None = None,
     n_obs_steps: int = 2,
     n_action_steps: int = 8,
@@ -134,7 +136,7 @@ class LoopResult:
 
 
 def run_wall_episode(
-    env,
+    env: UR5Env,
     chunker: ActionChunker,
     seed: int | None = None,
     *,
@@ -226,7 +228,7 @@ class TickDelayedPolicy:
         self._episode = 0  # a call from an earlier episode is released, never held into the next one
 
     @property
-    def last_response(self):
+    def last_response(self) -> dict | None:
         return getattr(self.policy, "last_response", None)
 
     def start(self) -> None:
@@ -234,7 +236,7 @@ class TickDelayedPolicy:
             self._started, self.tick, self.entered, self.pending_since = True, 0, 0, None
             self._episode += 1
 
-    def predict(self, obs, **kw):
+    def predict(self, obs: dict[str, np.ndarray], **kw: Any) -> np.ndarray:
         with self._cv:
             if not self._started:
                 return self.policy.predict(obs, **kw)
@@ -274,7 +276,7 @@ class TickDelayedPolicy:
 
 
 def run_delayed_episode(
-    env: UR5Env, chunker, delayed: TickDelayedPolicy, seed: int | None = None, timeout_s: float = 30.0
+    env: UR5Env, chunker: ActionChunker, delayed: TickDelayedPolicy, seed: int | None = None, timeout_s: float = 30.0
 ) -> dict:
     """One episode of ``chunker`` (an ``ActionChunker`` around ``delayed``, with ``max_wait_s=0``) whose
     answers arrive ``delayed.delay_ticks`` ticks late; returns the episode metrics plus the chunker's stats."""

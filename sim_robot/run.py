@@ -31,8 +31,10 @@ import json
 import math
 import sys
 import time
+from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 import sim_robot
 from client import ActionChunker, LatencyStats, PolicyClient, PolicyError, ZenohPolicyClient
@@ -98,7 +100,9 @@ def format_rows(rows: list[dict]) -> str:
     return "\n".join("  ".join(x.rjust(w) for x, w in zip(row, widths)) for row in cells)
 
 
-def episode_row(i: int, seed: int, metrics: dict, loop: LoopResult | None = None, latency: dict | None = None):
+def episode_row(
+    i: int, seed: int, metrics: dict, loop: LoopResult | None = None, latency: dict | None = None
+) -> dict[str, Any]:
     row = {
         "episode": i,
         "seed": seed,
@@ -131,7 +135,7 @@ def episode_row(i: int, seed: int, metrics: dict, loop: LoopResult | None = None
 
 
 def summary_row(rows: list[dict], latency: LatencyStats) -> dict:
-    def mean(k):
+    def mean(k: str) -> float:
         v = [r[k] for r in rows if r.get(k) is not None and not (isinstance(r[k], float) and math.isnan(r[k]))]
         return float(np.mean(v)) if v else float("nan")
 
@@ -224,12 +228,12 @@ class PathRecorder:
     def __getattr__(self, name):
         return getattr(self._env, name)
 
-    def reset(self, *a, **kw):
+    def reset(self, *a: Any, **kw: Any) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         obs, info = self._env.reset(*a, **kw)
         self.path = [self._xy(obs)]
         return obs, info
 
-    def step(self, action):
+    def step(self, action: ArrayLike) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
         out = self._env.step(action)
         self.path.append(self._xy(out[0]))
         return out
@@ -395,10 +399,10 @@ class DelayedReplies:
         self.policy, self.delay_s = policy, delay_s
 
     @property
-    def last_response(self):
+    def last_response(self) -> dict | None:
         return getattr(self.policy, "last_response", None)
 
-    def predict(self, obs, **kw):
+    def predict(self, obs: dict[str, np.ndarray], **kw: Any) -> np.ndarray:
         out = self.policy.predict(obs, **kw)
         time.sleep(self.delay_s)
         return out
@@ -410,7 +414,7 @@ class _KwPolicy:
     def __init__(self, policy, kw: dict):
         self.policy, self.kw = policy, kw
 
-    def predict(self, obs):
+    def predict(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         return self.policy.predict(obs, **self.kw)
 
 

@@ -8,6 +8,8 @@ offsets (tests/test_sim_kinematics.py checks it at random configurations).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 
 # Universal Robots UR5 (CB-series) DH parameters, metres / radians.
@@ -63,7 +65,7 @@ def _rod_inertia(mass: float, length: float, radius: float) -> np.ndarray:
     return np.array([ix, iyz, iyz])
 
 
-def arm_xml(tool_xml: str, base_pos=(0.0, 0.0, 0.0), base_yaw: float = 0.0) -> str:
+def arm_xml(tool_xml: str, base_pos: Sequence[float] = (0.0, 0.0, 0.0), base_yaw: float = 0.0) -> str:
     """MJCF <body> of the UR5 on its pedestal, with `tool_xml` (bodies/geoms/sites) inside the flange frame.
 
     The flange frame is DH frame 6: its z axis points out of the tool flange. Only tool geoms

@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 import zarr
+from numpy.typing import ArrayLike
 
 from training.model import limits_stats
 
@@ -101,7 +102,7 @@ class SequenceDataset(torch.utils.data.Dataset):
         w, s, end = self.windows[idx].T
         return np.clip(w[:, None] + np.arange(length), s[:, None], end[:, None] - 1)
 
-    def batch(self, idx) -> dict:
+    def batch(self, idx: ArrayLike) -> dict:
         """Windows ``idx`` stacked: obs {key: (B, n_obs_steps, *shape)}, action (B, horizon, action_dim)."""
         idx = np.asarray(idx, dtype=np.int64).reshape(-1)
         obs_idx = self._steps(idx, self.n_obs_steps)

@@ -21,6 +21,7 @@ import sys
 import tempfile
 import warnings
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -29,6 +30,9 @@ from server import bundle as bundle_lib
 from training.config import PolicyConfig
 from training.model import DiffusionPolicy
 from training.onnx_graphs import NoisePredGraph, ObsEncoderGraph
+
+if TYPE_CHECKING:
+    from server.runtime import OrtPolicy
 
 OPSET = 17
 
@@ -95,7 +99,7 @@ def export_onnx(policy: DiffusionPolicy, out: Path) -> None:
         )
 
 
-def parity(policy: DiffusionPolicy, ort_policy, steps: list[int]) -> list[dict]:
+def parity(policy: DiffusionPolicy, ort_policy: OrtPolicy, steps: list[int]) -> list[dict]:
     """Max abs difference (normalised units) between torch and onnxruntime chunks, per (batch, steps)."""
     cfg = policy.cfg
     scale = policy.action_normalizer.action_scale.numpy()
@@ -203,7 +207,7 @@ def export(
         shutil.rmtree(staging, ignore_errors=True)
 
 
-def main(argv=None) -> int:
+def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m training.export", description=__doc__.split("\n\n")[0])
     p.add_argument("run_dir", type=Path)
     p.add_argument("--out", type=Path, required=True, help="MODELS_DIR/NAME/VERSION")

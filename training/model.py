@@ -86,7 +86,7 @@ class BasicBlock(nn.Module):
         if stride != 1 or cin != cout:
             self.down = nn.Sequential(nn.Conv2d(cin, cout, 1, stride, bias=False), _group_norm(cout))
 
-    def forward(self, x):
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
         y = F.relu(self.norm1(self.conv1(x)))
         y = self.norm2(self.conv2(y))
         return F.relu(y + (x if self.down is None else self.down(x)))
@@ -101,7 +101,7 @@ class SpatialSoftmax(nn.Module):
         ys, xs = torch.meshgrid(torch.linspace(-1, 1, height), torch.linspace(-1, 1, width), indexing="ij")
         self.register_buffer("pos", torch.stack([xs.reshape(-1), ys.reshape(-1)], dim=1))  # (H*W, 2)
 
-    def forward(self, x):
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
         b = x.shape[0]
         attn = F.softmax(self.kp(x).flatten(2), dim=-1)  # (B, K, H*W)
         return (attn @ self.pos).reshape(b, -1)  # (B, 2K)
@@ -125,7 +125,7 @@ class ResNet18Encoder(nn.Module):
         self.pool = SpatialSoftmax(c, h, w, num_kp)
         self.proj = nn.Linear(2 * num_kp, feature_dim)
 
-    def forward(self, x):
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.proj(self.pool(self.layers(self.stem(x))))
 
 
@@ -205,7 +205,7 @@ class SinusoidalPosEmb(nn.Module):
         super().__init__()
         self.dim = dim
 
-    def forward(self, t):
+    def forward(self, t: torch.Tensor) -> torch.Tensor:
         half = self.dim // 2
         freq = torch.exp(torch.arange(half, device=t.device) * -(math.log(10000) / (half - 1)))
         arg = t.float()[:, None] * freq[None, :]
@@ -228,7 +228,7 @@ class ConditionalResidualBlock1D(nn.Module):
         self.residual = nn.Conv1d(cin, cout, 1) if cin != cout else nn.Identity()
         self.cout = cout
 
-    def forward(self, x, cond):
+    def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
         scale, bias = self.film(cond).reshape(-1, 2, self.cout, 1).unbind(1)
         y = self.block1(x) * scale + bias
         return self.block2(y) + self.residual(x)

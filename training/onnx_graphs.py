@@ -24,7 +24,7 @@ class ObsEncoderGraph(torch.nn.Module):
         super().__init__()
         self.policy, self.keys = policy, keys
 
-    def forward(self, *obs):
+    def forward(self, *obs: torch.Tensor) -> torch.Tensor:
         return self.policy.global_cond(dict(zip(self.keys, obs)))
 
 
@@ -51,7 +51,7 @@ class _Conv(torch.nn.Module):
         self.register_buffer("b", conv.bias.detach().clone())
         self.register_buffer("taps", torch.arange(self.lout)[:, None] * stride + torch.arange(k)[None, :])
 
-    def forward(self, x):
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
         if self.pointwise:
             return torch.matmul(x, self.w) + self.b
         windows = F.pad(x, (0, 0, self.pad, self.pad))[:, self.taps].reshape(-1, self.lout, self.w.shape[0])
@@ -76,7 +76,7 @@ class _ConvTranspose(torch.nn.Module):
         self.register_buffer("b", conv.bias.detach().repeat(2))
         self.length, self.cout = length, cout
 
-    def forward(self, x):
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
         n = self.length
         xp = F.pad(x, (0, 0, 1, 1))
         windows = torch.cat([xp[:, 0:n], xp[:, 1 : n + 1], xp[:, 2 : n + 2]], dim=-1)
@@ -92,7 +92,7 @@ class _GroupNorm(torch.nn.Module):
         self.register_buffer("w", gn.weight.detach().clone())
         self.register_buffer("b", gn.bias.detach().clone())
 
-    def forward(self, x):
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
         per_group = self.channels // self.groups
         y = x.reshape(-1, self.length, self.groups, per_group).transpose(1, 2)
         y = F.layer_norm(y, (self.length, per_group), eps=self.eps)
@@ -106,7 +106,7 @@ class _ConvBlock(torch.nn.Module):
         super().__init__()
         self.conv, self.norm = _Conv(block[0], length), _GroupNorm(block[1], length)
 
-    def forward(self, x):
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
         return _mish(self.norm(self.conv(x)))
 
 
@@ -119,7 +119,7 @@ class _ResBlock(torch.nn.Module):
         self.residual = _Conv(res.residual, length) if isinstance(res.residual, torch.nn.Conv1d) else None
         self.cout = res.cout
 
-    def forward(self, x, film):
+    def forward(self, x: torch.Tensor, film: torch.Tensor) -> torch.Tensor:
         y = self.block1(x) * film[:, None, : self.cout] + film[:, None, self.cout :]
         return self.block2(y) + (x if self.residual is None else self.residual(x))
 
@@ -156,7 +156,7 @@ class NoisePredGraph(torch.nn.Module):
         self.film_sizes = [f.out_features for f in films]
         self.eps_scale = float(policy.cfg.sample_eps_scale)  # baked in: the server's sampler stays the plain one
 
-    def forward(self, sample, timestep, global_cond):
+    def forward(self, sample: torch.Tensor, timestep: torch.Tensor, global_cond: torch.Tensor) -> torch.Tensor:
         cond = torch.cat([self.step_encoder(timestep), global_cond], dim=-1)
         films = iter(torch.split(torch.matmul(_mish(cond), self.film_w) + self.film_b, self.film_sizes, dim=-1))
         x, skips = sample, []  # (B, horizon, action_dim) is already channel-last

@@ -53,10 +53,14 @@ import json
 import math
 import os
 import time
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 from torch import nn
+
+if TYPE_CHECKING:
+    from tqdm import tqdm
 
 HIDDEN = 128
 LAYERS = 2
@@ -196,7 +200,7 @@ def train_model(
     seed: int,
     lr: float = 1e-3,
     batch_size: int = 32,
-    bar=None,
+    bar: tqdm | None = None,
 ) -> list[float]:
     """Adam on MSE(prediction, target) + the model's extra loss; returns the mean loss of each epoch."""
     opt = torch.optim.Adam(model.parameters(), lr=lr)

@@ -114,7 +114,7 @@ def tensors(data: dict, mean: np.ndarray, std: np.ndarray, mean_gap: float) -> d
     dt = np.diff(data["t"], axis=1) / mean_gap
     dt_obs = np.concatenate([np.zeros((len(dt), 1)), dt[:, : half - 1]], 1)
 
-    def f(a):
+    def f(a: np.ndarray) -> torch.Tensor:
         return torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32))
 
     return {

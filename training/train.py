@@ -20,8 +20,10 @@ import math
 import os
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
 import torch
 import torch.distributed as dist
 from tqdm import tqdm
@@ -44,7 +46,7 @@ METRIC_FIELDS = [
 ]
 
 
-def cosine_with_warmup(warmup: int, total: int):
+def cosine_with_warmup(warmup: int, total: int) -> Callable[[int], float]:
     def factor(step: int) -> float:
         if step < warmup:
             return step / max(1, warmup)
@@ -71,7 +73,14 @@ def weights_digest(model: torch.nn.Module) -> str:
 
 
 @torch.no_grad()
-def validation_mse(policy: DiffusionPolicy, dataset, batch_size: int, n_batches: int, steps: int, device) -> float:
+def validation_mse(
+    policy: DiffusionPolicy,
+    dataset: data_lib.SequenceDataset,
+    batch_size: int,
+    n_batches: int,
+    steps: int,
+    device: torch.device,
+) -> float:
     """Action MSE (normalised units, whole horizon) of chunks sampled with fixed noise on held-out windows."""
     if len(dataset) == 0:
         return float("nan")
@@ -117,7 +126,7 @@ def plot_losses(csv_path: Path, png_path: Path, title: str) -> None:
     plt.close(fig)
 
 
-def parse_args(argv=None):
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="python -m training.train", description=__doc__.split("\n\n")[0])
     p.add_argument("--data", required=True, help="Diffusion Policy zarr dataset (DESIGN.md §1)")
     p.add_argument("--out", required=True, help="run directory")
@@ -195,7 +204,7 @@ def recipe_flags(name_or_path: str) -> dict:
     return {k.replace("-", "_"): v for k, v in json.loads(path.read_text())["flags"].items()}
 
 
-def build_configs(args, obs_spec: dict, action_dim: int) -> tuple[PolicyConfig, TrainConfig]:
+def build_configs(args: argparse.Namespace, obs_spec: dict, action_dim: int) -> tuple[PolicyConfig, TrainConfig]:
     overrides = {
         k: getattr(args, k)
         for k in (
@@ -240,7 +249,7 @@ def build_configs(args, obs_spec: dict, action_dim: int) -> tuple[PolicyConfig, 
     return pcfg, tcfg
 
 
-def main(argv=None) -> int:
+def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
@@ -264,7 +273,7 @@ def main(argv=None) -> int:
         pcfg, tcfg = build_configs(args, data_lib.infer_obs_spec(data), int(data["action"].shape[-1]))
     train_eps, val_eps = data_lib.split_episodes(len(ends), tcfg.val_ratio, tcfg.seed)
 
-    def mk(eps):
+    def mk(eps: np.ndarray) -> data_lib.SequenceDataset:
         return data_lib.SequenceDataset(
             data, ends, eps, list(pcfg.obs_spec), pcfg.horizon, pcfg.n_obs_steps, pcfg.n_action_steps
         )

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -13,7 +14,7 @@ METHODS = ("dp", "dpag")
 
 
 # ---------------------------------------------------------------------------------------------- aggregation
-def mean_std(values) -> tuple[float, float, int]:
+def mean_std(values: Iterable[float | None]) -> tuple[float, float, int]:
     """Mean and sample standard deviation (ddof 1; 0 for a single value) over the finite values, and their count."""
     v = np.asarray([x for x in values if x is not None and np.isfinite(x)], dtype=float)
     if v.size == 0:
@@ -21,7 +22,7 @@ def mean_std(values) -> tuple[float, float, int]:
     return float(v.mean()), float(v.std(ddof=1)) if v.size > 1 else 0.0, int(v.size)
 
 
-def fmt_ms(values, digits: int = 1) -> str:
+def fmt_ms(values: Iterable[float | None], digits: int = 1) -> str:
     m, s, n = mean_std(values)
     if n == 0:
         return "-"
@@ -79,7 +80,7 @@ def load_run(task: str, variant: str, seed: int, eval_json: Path, metrics_csv: P
     doc = json.loads(eval_json.read_text())
     eps = doc["episodes"]
 
-    def f(k):
+    def f(k: str) -> list[float]:
         return [float(e[k]) if e.get(k) is not None else float("nan") for e in eps]
 
     return RunResult(
@@ -139,7 +140,9 @@ TABLE_COLS = [
 ]
 
 
-def markdown_table(rows: list[dict], first: tuple[str, str] = ("task", "method"), label=None) -> str:
+def markdown_table(
+    rows: list[dict], first: tuple[str, str] = ("task", "method"), label: Callable[[str], str] | None = None
+) -> str:
     head = (
         [first[0], first[1], "seeds"] + [h for _, h, _ in TABLE_COLS] + ["epochs to val MSE <= threshold", "threshold"]
     )

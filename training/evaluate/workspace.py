@@ -13,6 +13,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -328,7 +329,7 @@ def plan_units(tasks: list[str], seeds: int, ablation_task: str | None, ablation
     return units
 
 
-def parse_args(argv=None):
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(
         prog="python -m training.evaluate",
         description=__doc__.split("\n\n")[0],
@@ -395,7 +396,7 @@ def parse_args(argv=None):
     return a
 
 
-def check_plan(a, out: Path) -> None:
+def check_plan(a: argparse.Namespace, out: Path) -> None:
     plan = {k: getattr(a, k) for k in PLAN_KEYS}
     path = out / "plan.json"
     if path.exists():
@@ -410,15 +411,16 @@ def check_plan(a, out: Path) -> None:
     path.write_text(json.dumps(plan, indent=2))
 
 
-def execute(ws: Workspace, units: list[Unit], tasks: list[str], jobs: int) -> list[str]:
-    """Run the plan with `jobs` children at once; returns the failures (each stops only its own chain)."""
+def execute(ws: Workspace, units: list[Unit], tasks: list[str], jobs: int) -> tuple[list[str], int, int]:
+    """Run the plan with `jobs` children at once; returns (failures, steps run, steps planned). A failure stops
+    only its own chain."""
     total = len(tasks) + 3 * len(units)
     bar = tqdm(total=total, desc="evaluate", unit="step", dynamic_ncols=True)
     lock = threading.Lock()
     failures: list[str] = []
     ran = []
 
-    def step(label: str, fn, *x):
+    def step(label: str, fn: Callable[..., bool], *x: str | Unit) -> None:
         t0 = time.time()
         did = fn(*x)
         with lock:
@@ -428,7 +430,7 @@ def execute(ws: Workspace, units: list[Unit], tasks: list[str], jobs: int) -> li
                 ran.append(label)
                 tqdm.write(f"[{time.strftime('%H:%M:%S')}] {label} done in {time.time() - t0:.0f} s")
 
-    def chain(u: Unit, collected: cf.Future):
+    def chain(u: Unit, collected: cf.Future) -> None:
         collected.result()
         for name, fn in (("train", ws.train), ("export", ws.export), ("eval", ws.evaluate)):
             step(f"{name} {u.name}", fn, u)
@@ -456,7 +458,7 @@ def record_wall(out: Path, wall_s: float, ran: int) -> tuple[float, int]:
     return t["wall_s"], t["calls"]
 
 
-def report(ws: Workspace, units: list[Unit], a, wall_txt: str) -> str:
+def report(ws: Workspace, units: list[Unit], a: argparse.Namespace, wall_txt: str) -> str:
     results = []
     for u in units:
         ej, mc = ws.eval_json(u), ws.run_dir(u) / "metrics.csv"
@@ -532,7 +534,7 @@ def report(ws: Workspace, units: list[Unit], a, wall_txt: str) -> str:
     return md
 
 
-def main(argv=None) -> int:
+def main(argv: list[str] | None = None) -> int:
     a = parse_args(argv)
     a.argv = argv
     out = a.out
