@@ -120,9 +120,13 @@ class OrtPolicy:
         noise: np.ndarray,
         num_steps: int,
         prefixes: list[np.ndarray | None] | None = None,
+        *,
+        normalized: bool = False,
     ) -> np.ndarray:
         """``prefixes``: per batch row, None or the (d, action_dim) actions its chunk must start with (env
-        units); those rows of the answer are the prefix exactly, the rest are sampled around it."""
+        units); those rows of the answer are the prefix exactly, the rest are sampled around it.
+        ``normalized``: return the sampler's output in the network's units (the action normaliser's [-1, 1]),
+        as training's ``predict_action(normalized=True)`` does, instead of the robot's units."""
         cond = self.encode(obs)
         noise = np.asarray(noise, dtype=np.float32)
         if noise.shape[0] != cond.shape[0] or noise.shape[2:] != (self.bundle.horizon, self.bundle.action_dim):
@@ -136,6 +140,8 @@ class OrtPolicy:
 
         known, mask = self.inpainting(prefixes) if prefixes is not None else (None, None)
         x = sampler.sample(eps_fn, noise, num_steps, self.ac, self.clip_sample, self.clip_range, known, mask)
+        if normalized:
+            return x
         actions = ((x - self.offset) / self.scale).astype(np.float32, copy=False)
         for i, p in enumerate(prefixes or ()):
             if p is not None and len(p):  # exactly the robot's values, not their normalised round trip

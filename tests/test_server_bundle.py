@@ -96,6 +96,21 @@ def test_write_read_round_trip(tiny):
     assert "files" not in b.public_info() and b.public_info()["request_shapes"]["image"] == [2, 8, 8, 3]
 
 
+def test_normalized_answer_is_the_env_answer_in_the_networks_units(tiny):
+    """predict(normalized=True) is the sampler's output itself: mapped back through the action normaliser it is
+    the env-unit answer (what export's parity check compares against torch without re-scaling)."""
+    b = read_bundle(tiny)
+    pol = OrtPolicy(b, intra_op_threads=1)
+    obs = random_obs(3)
+    noise = pol.noise([1, 2, 3], 5)
+    env_units = pol.predict(obs, noise, 5)
+    normalized = pol.predict(obs, noise, 5, normalized=True)
+    scale, offset = b.action_limits
+    assert np.abs(normalized).max() <= 1.0 + 1e-6  # the clipped sampler's range
+    np.testing.assert_allclose(normalized, env_units * scale + offset, atol=1e-5)
+    assert not np.allclose(normalized, env_units)
+
+
 def _copy(src, dst):
     import shutil
 

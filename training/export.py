@@ -102,8 +102,6 @@ def export_onnx(policy: DiffusionPolicy, out: Path) -> None:
 def parity(policy: DiffusionPolicy, ort_policy: OrtPolicy, steps: list[int]) -> list[dict]:
     """Max abs difference (normalised units) between torch and onnxruntime chunks, per (batch, steps)."""
     cfg = policy.cfg
-    scale = policy.action_normalizer.action_scale.numpy()
-    offset = policy.action_normalizer.action_offset.numpy()
     rows = []
     for batch in (1, 4):
         obs = example_obs(policy, batch, seed=batch)
@@ -115,7 +113,7 @@ def parity(policy: DiffusionPolicy, ort_policy: OrtPolicy, steps: list[int]) -> 
                 num_steps=n,
                 normalized=True,
             ).numpy()
-            got = ort_policy.predict(obs, noise, n) * scale + offset
+            got = ort_policy.predict(obs, noise, n, normalized=True)
             rows.append(
                 {
                     "batch": batch,
@@ -199,9 +197,8 @@ def export(
         if out.exists():
             shutil.rmtree(out)
         out.parent.mkdir(parents=True, exist_ok=True)
-        staging.rename(out)
+        staging.rename(out)  # the bundle parity just ran is the one served: open_policy verified its hashes
         out.chmod(0o755)
-        bundle_lib.read_bundle(out)
         return rows
     finally:
         shutil.rmtree(staging, ignore_errors=True)
