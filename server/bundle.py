@@ -4,8 +4,9 @@ A bundle is a directory ``<models_dir>/<name>/<version>/`` holding ``model.json`
 fields of the team conventions) and the ONNX graphs ``obs_encoder.onnx`` and ``noise_pred.onnx`` plus any
 external-data files, every one of them listed with its sha256 under ``model.json["files"]``.
 
-Importable with onnxruntime + numpy only (training.export uses :func:`write_bundle` and runs
-:class:`OrtPolicy` for its parity check); no web stack, no torch.
+Producers (``training.export``, the tests' hand-built bundle) fill a :class:`BundleMeta`; :func:`validate_meta` is
+the single check of a model.json, run when a bundle is written and when it is read. Importable with numpy (and
+onnxruntime for :func:`open_policy`) only; no web stack, no torch.
 """
 
 from __future__ import annotations
@@ -19,11 +20,13 @@ import os
 import re
 import shutil
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+from client.protocol import ObsSpec
 
 if TYPE_CHECKING:
     from server.runtime import OrtPolicy
@@ -84,6 +87,55 @@ def _floats(v: Any, n: int, what: str, nonzero: bool = False) -> list[float]:
     if nonzero and any(x == 0 for x in v):
         raise BundleError(f"{what} must not contain 0")
     return [float(x) for x in v]
+
+
+@dataclass(frozen=True)
+class BundleMeta:
+    """What a producer says about a bundle; :meth:`to_json` adds the format's constants (format_version, the
+    DDPM scheduler type, beta schedule and epsilon prediction) and gives model.json's map, less ``created`` and
+    ``files``, which :func:`write_bundle` fills in."""
+
+    name: str
+    version: str
+    algo: str  # "dp" | "dpag"
+    obs_spec: Mapping[str, ObsSpec]
+    action_dim: int
+    horizon: int
+    n_obs_steps: int
+    n_action_steps: int
+    num_train_timesteps: int
+    default_steps: int
+    max_steps: int
+    normalizer: Mapping[str, Any]  # {"action": {"scale", "offset"}, "obs": {low-dim key: {"scale", "offset"}}}
+    clip_sample: bool = True
+    clip_sample_range: float = 1.0
+    training: Mapping[str, Any] = field(default_factory=dict)  # free-form summary: task, epochs, losses, ...
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "format_version": FORMAT_VERSION,
+            "name": self.name,
+            "version": self.version,
+            "algo": self.algo,
+            "obs_spec": {
+                k: {"shape": list(s.shape), "dtype": s.dtype, "image": s.image} for k, s in self.obs_spec.items()
+            },
+            "action_dim": self.action_dim,
+            "horizon": self.horizon,
+            "n_obs_steps": self.n_obs_steps,
+            "n_action_steps": self.n_action_steps,
+            "scheduler": {
+                "type": "ddpm",
+                "num_train_timesteps": self.num_train_timesteps,
+                "beta_schedule": "squaredcos_cap_v2",
+                "prediction_type": "epsilon",
+                "clip_sample": self.clip_sample,
+                "clip_sample_range": self.clip_sample_range,
+            },
+            "inference": {"default_steps": self.default_steps, "max_steps": self.max_steps},
+            "normalizer": json.loads(json.dumps(self.normalizer)),
+            "training": json.loads(json.dumps(self.training)),
+        }
 
 
 def validate_meta(meta: Mapping, *, require_files: bool = True) -> None:
@@ -295,15 +347,18 @@ def read_bundle(bundle_dir: os.PathLike | str) -> Bundle:
     return Bundle(path=path, meta=meta)
 
 
-def write_bundle(out_dir: os.PathLike | str, meta: Mapping, files: Mapping[str, bytes | os.PathLike | str]) -> Path:
+def write_bundle(
+    out_dir: os.PathLike | str, meta: BundleMeta | Mapping, files: Mapping[str, bytes | os.PathLike | str]
+) -> Path:
     """Write a bundle: ``files`` maps file name -> bytes, or -> path of a file to copy (a path already inside
-    ``out_dir`` under that name stays where it is).  The sha256 of every file goes into ``meta["files"]``;
+    ``out_dir`` under that name stays where it is). ``meta`` is a :class:`BundleMeta`, or the map of an existing
+    bundle's model.json (to copy or re-version it). The sha256 of every file goes into ``meta["files"]``;
     ``format_version`` and ``created`` are filled in when absent.  The result is read back with
     :func:`read_bundle` before returning, so a bundle this writes is one the server loads.
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    meta = json.loads(json.dumps(dict(meta)))  # deep copy, and proof it is JSON
+    meta = meta.to_json() if isinstance(meta, BundleMeta) else json.loads(json.dumps(dict(meta)))  # a JSON copy
     meta.setdefault("format_version", FORMAT_VERSION)
     meta.setdefault("created", _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"))
     meta.pop("files", None)

@@ -13,7 +13,7 @@ import numpy as np
 import onnx
 from onnx import TensorProto, helper, numpy_helper
 
-from server.bundle import write_bundle
+from server.bundle import BundleMeta, ObsSpec, write_bundle
 
 OBS_SPEC = {
     "agent_pos": {"shape": [2], "dtype": "float32", "image": False},
@@ -101,33 +101,25 @@ def _noise_pred(w: dict) -> onnx.ModelProto:
     return helper.make_model(g, opset_imports=[helper.make_opsetid("", 17)], ir_version=8)
 
 
-def tiny_meta(name: str = "tiny", version: str = "1") -> dict:
-    return {
-        "format_version": 1,
-        "name": name,
-        "version": version,
-        "algo": "dpag",
-        "created": "2025-01-01T00:00:00+00:00",
-        "obs_spec": OBS_SPEC,
-        "action_dim": ACTION_DIM,
-        "horizon": HORIZON,
-        "n_obs_steps": N_OBS,
-        "n_action_steps": N_ACT,
-        "scheduler": {
-            "type": "ddpm",
-            "num_train_timesteps": 100,
-            "beta_schedule": "squaredcos_cap_v2",
-            "prediction_type": "epsilon",
-            "clip_sample": True,
-            "clip_sample_range": 1.0,
-        },
-        "inference": {"default_steps": 10, "max_steps": 100},
-        "normalizer": {
+def tiny_meta(name: str = "tiny", version: str = "1") -> BundleMeta:
+    return BundleMeta(
+        name=name,
+        version=version,
+        algo="dpag",
+        obs_spec={k: ObsSpec(tuple(s["shape"]), s["dtype"], s["image"]) for k, s in OBS_SPEC.items()},
+        action_dim=ACTION_DIM,
+        horizon=HORIZON,
+        n_obs_steps=N_OBS,
+        n_action_steps=N_ACT,
+        num_train_timesteps=100,
+        default_steps=10,
+        max_steps=100,
+        normalizer={
             "action": {"scale": [2.0, 0.5], "offset": [0.1, -0.2]},
             "obs": {"agent_pos": {"scale": [1.0, 1.0], "offset": [0.0, 0.0]}},  # identity: the graph takes raw values
         },
-        "training": {"task": "tiny", "episodes": 0, "epochs": 0, "final_losses": {}},
-    }
+        training={"task": "tiny", "episodes": 0, "epochs": 0, "final_losses": {}},
+    )
 
 
 def make_tiny_bundle(models_dir, name: str = "tiny", version: str = "1", seed: int = 0) -> Path:

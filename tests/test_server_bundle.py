@@ -1,5 +1,6 @@
 """server/sampler.py and server/bundle.py: the sampler contract, bundle refusals and the ORT policy."""
 
+import dataclasses
 import json
 import math
 import subprocess
@@ -90,6 +91,9 @@ def tiny(tmp_path_factory):
 
 def test_write_read_round_trip(tiny):
     b = read_bundle(tiny)
+    assert {k: v for k, v in b.meta.items() if k not in ("files", "created", "manifest_sha256")} == (
+        tiny_meta().to_json()
+    )  # what the producer filled in is what is read back
     assert b.name == "tiny" and b.version == "1" and b.horizon == 8
     assert set(b.meta["files"]) == {"obs_encoder.onnx", "noise_pred.onnx"}
     assert all(len(v["sha256"]) == 64 for v in b.meta["files"].values())
@@ -153,8 +157,8 @@ def test_read_bundle_refusals(tiny, tmp_path, breaker, needle):
 
 
 def test_policy_refuses_graphs_that_do_not_fit_the_spec(tiny, tmp_path):
-    meta = tiny_meta()
-    meta["obs_spec"] = {"agent_pos": meta["obs_spec"]["agent_pos"]}
+    full = tiny_meta()
+    meta = dataclasses.replace(full, obs_spec={"agent_pos": full.obs_spec["agent_pos"]})
     files = {f: tiny / f for f in ("obs_encoder.onnx", "noise_pred.onnx")}
     b = write_bundle(tmp_path / "tiny" / "1", meta, files)
     with pytest.raises(BundleError, match="inputs .* differ from obs_spec keys"):
@@ -162,7 +166,7 @@ def test_policy_refuses_graphs_that_do_not_fit_the_spec(tiny, tmp_path):
 
 
 def test_write_bundle_refuses_bad_meta(tmp_path):
-    meta = tiny_meta()
+    meta = tiny_meta().to_json()
     del meta["obs_spec"]
     with pytest.raises(BundleError, match="missing field 'obs_spec'"):
         write_bundle(tmp_path / "x", meta, {"obs_encoder.onnx": b"", "noise_pred.onnx": b""})

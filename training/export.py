@@ -127,45 +127,38 @@ def parity(policy: DiffusionPolicy, ort_policy: OrtPolicy, steps: list[int]) -> 
 
 def bundle_meta(
     policy: DiffusionPolicy, config: dict, run_dir: Path, name: str, version: str, default_steps: int
-) -> dict:
+) -> bundle_lib.BundleMeta:
     cfg = policy.cfg
     final = {}
     metrics = run_dir / "metrics.csv"
-    if metrics.exists():
-        rows = list(csv.DictReader(open(metrics)))
-        if rows:
-            final = {k: float(v) for k, v in rows[-1].items() if k.startswith(("loss", "val")) and v not in ("", "nan")}
-    epochs = int(rows[-1]["epoch"]) + 1 if metrics.exists() and rows else 0
-    return {
-        "format_version": bundle_lib.FORMAT_VERSION,
-        "name": name,
-        "version": version,
-        "algo": cfg.algo,
-        "obs_spec": cfg.obs_spec,
-        "action_dim": cfg.action_dim,
-        "horizon": cfg.horizon,
-        "n_obs_steps": cfg.n_obs_steps,
-        "n_action_steps": cfg.n_action_steps,
-        "scheduler": {
-            "type": "ddpm",
-            "num_train_timesteps": cfg.num_train_timesteps,
-            "beta_schedule": cfg.beta_schedule,
-            "prediction_type": "epsilon",
-            "clip_sample": True,
-            "clip_sample_range": cfg.clip_sample_range,
-        },
-        "inference": {"default_steps": default_steps, "max_steps": cfg.num_train_timesteps},
-        "normalizer": policy.normalizer_stats(),
-        "training": {
-            "task": config["train"].get("extra", {}).get("task", ""),
-            "dart_std": config["train"].get("extra", {}).get("dart_std", 0.0),
+    rows = list(csv.DictReader(open(metrics))) if metrics.exists() else []
+    if rows:
+        final = {k: float(v) for k, v in rows[-1].items() if k.startswith(("loss", "val")) and v not in ("", "nan")}
+    extra = config["train"].get("extra", {})
+    return bundle_lib.BundleMeta(
+        name=name,
+        version=version,
+        algo=cfg.algo,
+        obs_spec={k: bundle_lib.ObsSpec(tuple(s["shape"]), s["dtype"], s["image"]) for k, s in cfg.obs_spec.items()},
+        action_dim=cfg.action_dim,
+        horizon=cfg.horizon,
+        n_obs_steps=cfg.n_obs_steps,
+        n_action_steps=cfg.n_action_steps,
+        num_train_timesteps=cfg.num_train_timesteps,
+        clip_sample_range=cfg.clip_sample_range,
+        default_steps=default_steps,
+        max_steps=cfg.num_train_timesteps,
+        normalizer=policy.normalizer_stats(),
+        training={
+            "task": extra.get("task", ""),
+            "dart_std": extra.get("dart_std", 0.0),
             "preset": cfg.preset,
             "episodes": config["data"]["episodes"],
-            "epochs": epochs,
+            "epochs": int(rows[-1]["epoch"]) + 1 if rows else 0,
             "final_losses": final,
             "parameters": sum(p.numel() for p in policy.parameters()),
         },
-    }
+    )
 
 
 def export(
