@@ -160,11 +160,13 @@ def models_dir(source_bundle, tmp_path) -> Path:
     return d
 
 
-TRAINED_FIXTURES = {"tiny_run", "tiny_bundle", "tiny_torch_policy", "ur5_bundle"}
+# fixtures whose cost makes every test that uses them slow: a model trained in the session, or scripted-expert
+# episodes (tests/test_chunk_rows.py's oracle episode, tests/test_sim_collect.py's recorded demos)
+SLOW_FIXTURES = {"tiny_run", "tiny_bundle", "tiny_torch_policy", "ur5_bundle", "expert_episode", "peg_zarr"}
 
 
 def pytest_collection_modifyitems(items):
-    """A test that needs a model trained in this session is slow (the training is the cost)."""
+    """A test that needs a model trained, or expert episodes run, in this session is slow."""
     for item in items:
-        if TRAINED_FIXTURES & set(getattr(item, "fixturenames", ())):
+        if SLOW_FIXTURES & set(getattr(item, "fixturenames", ())):
             item.add_marker(pytest.mark.slow)

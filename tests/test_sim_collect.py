@@ -79,6 +79,7 @@ def test_dart_perturbation_has_its_std_and_correlation():
     assert np.allclose(lag1, DART_RHO, atol=0.03)
 
 
+@pytest.mark.slow  # two expert episodes
 def test_dart_records_the_experts_action_and_executes_the_perturbed_one():
     """With DART the robot leaves the expert's path, and each recorded action is what the expert itself commands
     from the state it saw: a fresh expert replayed on the recorded observations gives the same actions."""
@@ -126,6 +127,7 @@ def test_paint_shows_up_in_the_rendered_canvas():
     assert red(after) > red(before) + 20
 
 
+@pytest.mark.slow  # expert episodes
 def test_collect_cli_prints_the_expert_table(tmp_path):
     out = tmp_path / "cp.zarr"
     r = subprocess.run(

@@ -74,6 +74,7 @@ def test_episodes_are_deterministic_for_a_seed(env):
     assert a.shape != c.shape or not np.array_equal(a, c)
 
 
+@pytest.mark.slow  # an episode to its time limit per task
 def test_time_limit_truncates_with_metrics(env):
     obs, _ = env.reset(seed=0)
     hold = obs["ee_pos"][: env.action_dim] if env.action_dim == 2 else obs["ee_pos"]
