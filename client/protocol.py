@@ -176,6 +176,14 @@ class ObsSpec:
     dtype: str
     image: bool = False
 
+    @classmethod
+    def from_json(cls, d: dict) -> ObsSpec:
+        """From an obs_spec entry of model.json / the info map: ``{"shape": [...], "dtype": ..., "image": ...}``."""
+        return cls(tuple(int(n) for n in d["shape"]), str(d["dtype"]), bool(d.get("image", False)))
+
+    def to_json(self) -> dict:
+        return {"shape": list(self.shape), "dtype": self.dtype, "image": self.image}
+
 
 @dataclass(frozen=True)
 class ModelInfo:
@@ -211,10 +219,7 @@ class ModelInfo:
             return cls(
                 name=str(m["name"]),
                 version=str(m["version"]),
-                obs_spec={
-                    k: ObsSpec(tuple(int(n) for n in v["shape"]), str(v["dtype"]), bool(v.get("image", False)))
-                    for k, v in m["obs_spec"].items()
-                },
+                obs_spec={k: ObsSpec.from_json(v) for k, v in m["obs_spec"].items()},
                 n_obs_steps=int(m["n_obs_steps"]),
                 n_action_steps=int(m["n_action_steps"]),
                 horizon=int(m["horizon"]),

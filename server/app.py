@@ -28,7 +28,6 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import Response
 from starlette.datastructures import Headers
 from starlette.exceptions import HTTPException as StarletteHTTPException
-from starlette.requests import ClientDisconnect
 from starlette.types import Receive, Scope, Send
 
 from client import wire
@@ -250,16 +249,6 @@ def predict_target(path: str) -> str | None | bool:
     return False
 
 
-async def _receive_chunks(receive: Receive) -> AsyncIterator[bytes]:
-    while True:
-        msg = await receive()
-        if msg["type"] == "http.disconnect":
-            raise ClientDisconnect()
-        yield msg.get("body", b"")
-        if not msg.get("more_body", False):
-            return
-
-
 class PolicyApp(FastAPI):
     """FastAPI with the robots' hot path in front: a msgpack POST to a predict path goes straight to
     ``fast_predict``, past FastAPI's middleware stack, routing, request object and dependency solving (a third of
@@ -272,9 +261,9 @@ class PolicyApp(FastAPI):
         if scope["type"] == "http" and scope["method"] == "POST":
             name = predict_target(scope["path"])
             if name is not False:
-                headers = Headers(scope=scope)
-                if _content_type(headers) in MSGPACK_TYPES:
-                    response = await self.fast_predict(headers, _receive_chunks(receive), name)
+                request = Request(scope, receive)  # a plain Starlette request: no routing, no dependency solving
+                if _content_type(request.headers) in MSGPACK_TYPES:
+                    response = await self.fast_predict(request.headers, request.stream(), name)
                     await response(scope, receive, send)
                     return
         await super().__call__(scope, receive, send)

@@ -117,9 +117,7 @@ class BundleMeta:
             "name": self.name,
             "version": self.version,
             "algo": self.algo,
-            "obs_spec": {
-                k: {"shape": list(s.shape), "dtype": s.dtype, "image": s.image} for k, s in self.obs_spec.items()
-            },
+            "obs_spec": {k: s.to_json() for k, s in self.obs_spec.items()},
             "action_dim": self.action_dim,
             "horizon": self.horizon,
             "n_obs_steps": self.n_obs_steps,

@@ -106,7 +106,7 @@ def tiny_meta(name: str = "tiny", version: str = "1") -> BundleMeta:
         name=name,
         version=version,
         algo="dpag",
-        obs_spec={k: ObsSpec(tuple(s["shape"]), s["dtype"], s["image"]) for k, s in OBS_SPEC.items()},
+        obs_spec={k: ObsSpec.from_json(s) for k, s in OBS_SPEC.items()},
         action_dim=ACTION_DIM,
         horizon=HORIZON,
         n_obs_steps=N_OBS,

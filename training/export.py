@@ -139,7 +139,7 @@ def bundle_meta(
         name=name,
         version=version,
         algo=cfg.algo,
-        obs_spec={k: bundle_lib.ObsSpec(tuple(s["shape"]), s["dtype"], s["image"]) for k, s in cfg.obs_spec.items()},
+        obs_spec={k: bundle_lib.ObsSpec.from_json(s) for k, s in cfg.obs_spec.items()},
         action_dim=cfg.action_dim,
         horizon=cfg.horizon,
         n_obs_steps=cfg.n_obs_steps,
