@@ -1,13 +1,14 @@
 """Per-chunk latency and throughput of the policy server, beside an openpi-style reference (prints, no asserts).
 
-    python bench/serve_latency.py [BUNDLE_DIR | --tiny] [--n 200] [--seconds 2] [--steps N] [--baseline DIR]
+    python bench/serve_latency.py [BUNDLE_DIR | --tiny] [--n 200] [--seconds 2] [--steps N] [--baseline DIR] [--csv OUT]
 
 BUNDLE_DIR defaults to the embedded default bundle (server/default_models/<name>/<version>); ``--tiny`` serves the
 hand-built bundle of tests/server_tiny_bundle.py, whose inference is nearly free.  In one run:
 * latency p50/p99 at batch 1: bare onnxruntime in-process (OrtPolicy.predict with per-seed noise), over HTTP
   (msgpack, kept-alive connection), over Zenoh (a querier on tcp/127.0.0.1) and over our WebSocket against a real
   `uvicorn server.app:app` subprocess (and over HTTP on a second server on uvicorn's pure-Python h11 + asyncio,
-  to show what httptools + uvloop buy), and over an openpi-style WebSocket server (bench/openpi_style_server.py,
+  to show what httptools + uvloop buy, and on a --baseline checkout's server; the HTTP rows are interleaved
+  request by request), and over an openpi-style WebSocket server (bench/openpi_style_server.py,
   its own process, same OrtPolicy), with the overhead each adds over bare onnxruntime;
 * throughput (chunks/s) with 1, 4 and 16 concurrent HTTP clients, dynamic batching on and off.
 Every loop is bounded by --n requests or --seconds.
@@ -16,6 +17,7 @@ Every loop is bounded by --n requests or --seconds.
 from __future__ import annotations
 
 import argparse
+import csv
 import http.client
 import json
 import os
@@ -76,20 +78,24 @@ def http_predict(conn, path, body):
     return data
 
 
-def latency_http(port, path, bundle, steps, n, seconds):
-    conn = http.client.HTTPConnection("127.0.0.1", port, timeout=30)
+def latency_http(ports, path, bundle, steps, n, seconds):
+    """Round trips to several HTTP servers, interleaved request by request (so a change in the machine's load
+    hits every server alike); one latency list per port."""
+    conns = [http.client.HTTPConnection("127.0.0.1", p, timeout=30) for p in ports]
     obs = request_obs(bundle)
-    lat, t_end = [], time.monotonic() + seconds
+    lats, t_end = [[] for _ in ports], time.monotonic() + seconds * len(ports)
     for i in range(n + 5):
         body = wire.packb({"obs": obs, "seed": i, "num_inference_steps": steps})
-        t0 = time.perf_counter()
-        wire.unpackb(http_predict(conn, path, body))
-        if i >= 5:
-            lat.append(time.perf_counter() - t0)
+        for conn, lat in zip(conns, lats):
+            t0 = time.perf_counter()
+            wire.unpackb(http_predict(conn, path, body))
+            if i >= 5:
+                lat.append(time.perf_counter() - t0)
         if time.monotonic() > t_end:
             break
-    conn.close()
-    return lat
+    for conn in conns:
+        conn.close()
+    return lats
 
 
 def latency_zenoh(zport, bundle, steps, n, seconds):
@@ -222,6 +228,7 @@ def main():
     ap.add_argument("--seconds", type=float, default=2.0, help="time bound of each latency path / throughput cell")
     ap.add_argument("--steps", type=int, default=None, help="num_inference_steps (default: the bundle's default)")
     ap.add_argument("--threads", type=int, default=None, help="ORT intra-op threads (default: server default)")
+    ap.add_argument("--csv", type=Path, default=None, help="also write the figures to this CSV")
     ap.add_argument(
         "--baseline",
         type=Path,
@@ -264,8 +271,16 @@ def main():
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         srv = server(bundle, tmp, batching=True, zenoh=True, threads=threads)
+        others = [server(bundle, tmp, batching=True, zenoh=False, threads=threads, uvicorn_args=PURE_PYTHON_UVICORN)]
+        if args.baseline:
+            others.append(server(bundle, tmp, batching=True, zenoh=False, threads=threads, checkout=args.baseline))
         try:
-            lat_http = latency_http(srv.port, path, bundle, steps, args.n, args.seconds)
+            lat_http, lat_h11, *rest = latency_http(
+                [srv.port, *(o.port for o in others)], path, bundle, steps, args.n, args.seconds
+            )
+            lat_base = rest[0] if rest else None
+            for o in others:
+                o.stop()
             lat_zenoh = latency_zenoh(srv.zenoh_port, bundle, steps, args.n, args.seconds)
             lat_ws = latency_ws(
                 f"ws://127.0.0.1:{srv.port}/v1/models/{bundle.name}/ws",
@@ -277,19 +292,9 @@ def main():
             )
             tp_on = {c: throughput(srv.port, path, bundle, steps, c, args.seconds) for c in (1, 4, 16)}
         finally:
+            for o in others:
+                o.stop()
             srv.stop()
-        srv = server(bundle, tmp, batching=True, zenoh=False, threads=threads, uvicorn_args=PURE_PYTHON_UVICORN)
-        try:
-            lat_h11 = latency_http(srv.port, path, bundle, steps, args.n, args.seconds)
-        finally:
-            srv.stop()
-        lat_base = None
-        if args.baseline:
-            srv = server(bundle, tmp, batching=True, zenoh=False, threads=threads, checkout=args.baseline)
-            try:
-                lat_base = latency_http(srv.port, path, bundle, steps, args.n, args.seconds)
-            finally:
-                srv.stop()
         srv = server(bundle, tmp, batching=False, zenoh=False, threads=threads)
         try:
             tp_off = {c: throughput(srv.port, path, bundle, steps, c, args.seconds) for c in (1, 4, 16)}
@@ -297,8 +302,10 @@ def main():
             srv.stop()
 
     b50, b99 = pct(bare)
+    rows = []
     print("\nlatency per chunk at batch 1 (ms)      p50      p99     n   overhead p50 vs bare")
     print(f"  bare onnxruntime in-process     {b50:8.2f} {b99:8.2f} {len(bare):5d}")
+    rows.append(("latency", "bare onnxruntime in-process", b50, b99, len(bare), ""))
     for name, lat in (
         ("HTTP (msgpack, keep-alive)", lat_http),
         ("HTTP on uvicorn's h11 + asyncio", lat_h11),
@@ -309,11 +316,20 @@ def main():
     ):
         p50, p99 = pct(lat)
         print(f"  {name:31s} {p50:8.2f} {p99:8.2f} {len(lat):5d}   {p50 - b50:+8.2f}")
+        rows.append(("latency", name, p50, p99, len(lat), p50 - b50))
     print("\nthroughput over HTTP (chunks/s)   batching on   batching off")
     for c in (1, 4, 16):
         (on, e1), (off, e2) = tp_on[c], tp_off[c]
         err = f"   errors: {(e1 + e2)[:2]}" if e1 or e2 else ""
         print(f"  {c:2d} concurrent clients       {on:10.1f}   {off:12.1f}{err}")
+        rows.append(("throughput", f"{c} clients, batching on / off (chunks/s)", on, off, c, ""))
+    if args.csv:
+        args.csv.parent.mkdir(parents=True, exist_ok=True)
+        with open(args.csv, "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(["kind", "path", "p50_ms_or_on", "p99_ms_or_off", "n", "overhead_p50_ms"])
+            w.writerows(rows)
+        print(f"wrote {args.csv}")
 
 
 if __name__ == "__main__":
