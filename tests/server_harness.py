@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import uvicorn
 
+from client import wire
 from server.app import create_app
 from server.bundle import Bundle, read_bundle, write_bundle
 from server.config import Settings
@@ -52,6 +53,25 @@ def zenoh_config(path: Path, *, listen=(), connect=(), extra: dict | None = None
         cfg.update(extra)
     path.write_text(json.dumps(cfg, indent=2))
     return path
+
+
+def query(session, key: str, payload: bytes, timeout: float = 10.0):
+    """-> ("ok" | "err", decoded payload) of the first reply, or None when nothing answered."""
+    for r in session.get(key, payload=payload, timeout=timeout):
+        if r.ok is not None:
+            return "ok", wire.unpackb(r.ok.payload.to_bytes())
+        return "err", wire.unpackb(r.err.payload.to_bytes())
+    return None
+
+
+def query_once_declared(session, key: str, payload: bytes, timeout: float = 10.0):
+    """`query`, repeated until a queryable answers: a new declaration reaches a peer asynchronously, and
+    until it does a get has no route and returns no reply at once."""
+    deadline = time.monotonic() + timeout
+    while (answer := query(session, key, payload)) is None:
+        assert time.monotonic() < deadline, f"no queryable answered on {key}"
+        time.sleep(0.02)
+    return answer
 
 
 class ServerThread:

@@ -10,7 +10,7 @@ import httpx
 import numpy as np
 import pytest
 from conftest import REPO
-from server_harness import ServerThread, obs_for
+from server_harness import ServerThread, obs_for, query_once_declared
 
 from client import PolicyClient, PolicyServerError, wire
 from client.protocol import accept_response
@@ -177,7 +177,7 @@ def test_a_model_retired_by_reload_is_freed_without_a_gc_pass_after_zenoh_traffi
         ServerThread(settings(models_dir, zenoh=True, zenoh_config=str(cfg), zenoh_prefix="leak")) as s,
         zenoh.open(zenoh.Config.from_file(str(ccfg))) as z,
     ):
-        time.sleep(0.5)
+        assert query_once_declared(z, f"leak/models/{bundle.name}/predict", payload)[0] == "ok"
         gc.disable()
         try:
             old = s.registry.entries[bundle.name]

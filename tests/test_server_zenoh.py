@@ -15,7 +15,7 @@ import httpx
 import numpy as np
 import pytest
 import zenoh
-from server_harness import ServerThread, free_port, obs_for, zenoh_config
+from server_harness import ServerThread, free_port, obs_for, query, query_once_declared, zenoh_config
 
 from client import wire
 from server.bundle import read_bundle, write_bundle
@@ -43,15 +43,6 @@ def zsettings(models_dir, cfg, **kw) -> Settings:
 def bundle(models_dir):
     name = next(p for p in models_dir.iterdir()).name
     return read_bundle(next((models_dir / name).iterdir()))
-
-
-def query(session, key: str, payload: bytes, timeout: float = 10.0):
-    """-> ("ok" | "err", decoded payload) of the first reply, or None when nothing answered."""
-    for r in session.get(key, payload=payload, timeout=timeout):
-        if r.ok is not None:
-            return "ok", wire.unpackb(r.ok.payload.to_bytes())
-        return "err", wire.unpackb(r.err.payload.to_bytes())
-    return None
 
 
 def wait_for(pred, timeout=10.0):
@@ -150,7 +141,7 @@ def test_zenoh_reload_redeclares_queryables(models_dir, bundle, tmp_path):
         write_bundle(models_dir / "other" / bundle.version, meta, {f: bundle.path / f for f in bundle.meta["files"]})
         shutil.rmtree(models_dir / bundle.name)
         assert httpx.post(srv.url + "/v1/admin/reload").json()["models"][0]["name"] == "other"
-        kind, body = query(z, "dpagtest/models/other/predict", obs)
+        kind, body = query_once_declared(z, "dpagtest/models/other/predict", obs)
         assert kind == "ok" and body["model"] == "other"
         assert query(z, f"dpagtest/models/{bundle.name}/predict", obs, timeout=0.5) is None
 
