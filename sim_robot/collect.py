@@ -8,6 +8,12 @@ the exclusive end index of each episode. Only successful episodes are kept; seed
 are tried until --episodes have succeeded (at most 2 * episodes + 20 tries). Step t stores the
 observation the expert saw and the action it took from it. The root attrs record the task,
 control rate, obs_spec, action_dim and `seeds_tried` [first, end) (evaluations use seeds outside it).
+
+DAgger (Ross et al., 2011), one round: with ``--dagger-server URL --aggregate-with demos.zarr`` a served policy
+drives (the expert drives a chunk's worth of ticks with probability ``--dagger-beta``), every visited state is
+labelled with the expert's action from it, and every episode is kept, failed ones included: they hold the
+states the policy reaches. The output holds the aggregate, the demonstrations' episodes followed by the new
+ones, with seeds continuing from the demonstrations' `seeds_tried`, so `seeds_tried` stays one range.
 """
 
 from __future__ import annotations
@@ -20,6 +26,9 @@ from typing import Any
 import numpy as np
 import zarr
 from tqdm import tqdm
+
+from client import PolicyClient
+from client.protocol import ModelInfo, executed_rows
 
 from . import TASKS, make
 from .base import UR5Env
@@ -60,6 +69,49 @@ def expert_episode(env: UR5Env, seed: int, dart_std: float = 0.0) -> tuple[dict[
         actions.append(a)
         ep.tick(a if perturb is None else perturb(a))
     return obs_log, actions, ep.metrics
+
+
+def dagger_episode(
+    env: UR5Env, seed: int, policy: Any, info: ModelInfo, beta: float
+) -> tuple[dict[str, list], list, dict]:
+    """One DAgger episode: the policy drives each chunk's worth of ticks, or the expert with probability
+    ``beta``; every tick records the observation and the expert's action from it (its state machine follows
+    the visited states)."""
+    expert = env.make_expert(seed)
+    rng = np.random.default_rng([seed, 0xDA66E4])
+    ep = Episode(env, seed=seed, n_obs_steps=info.n_obs_steps)
+    obs_log: dict[str, list] = {k: [] for k in ep.obs}
+    actions = []
+    while not ep.done:
+        if rng.random() < beta:
+            rows: list = [None] * info.n_action_steps
+        else:
+            rows = list(
+                executed_rows(
+                    policy.predict(ep.obs_stack(), seed=int(rng.integers(2**31))), info.n_obs_steps, info.n_action_steps
+                )
+            )
+        for row in rows:
+            for k, v in ep.obs.items():
+                obs_log[k].append(v)
+            a = np.asarray(expert.act(ep.obs), dtype=np.float32)
+            actions.append(a)
+            if ep.tick(a if row is None else row):
+                break
+    return obs_log, actions, ep.metrics
+
+
+def read_episodes(path: str) -> tuple[list[tuple[dict[str, list], list]], dict]:
+    """The episodes of a zarr written by `write_zarr`, as `write_zarr` takes them, and its root attrs."""
+    root = zarr.open_group(path, mode="r")
+    ends = root["meta/episode_ends"][:]
+    starts = np.r_[0, ends[:-1]]
+    attrs = dict(root.attrs)
+    data = {k: root["data"][k][:] for k in [*attrs["obs_spec"], "action"]}
+    episodes = [
+        ({k: list(data[k][s:e]) for k in attrs["obs_spec"]}, list(data["action"][s:e])) for s, e in zip(starts, ends)
+    ]
+    return episodes, attrs
 
 
 def write_zarr(
@@ -131,6 +183,38 @@ def collect(
     return summarize(all_metrics)
 
 
+def collect_dagger(
+    task: str, episodes: int, out: str, policy: Any, aggregate_with: str, beta: float = 0.5, progress: bool = True
+) -> dict:
+    """One DAgger round: `episodes` episodes driven by `policy` (a client: ``predict`` and ``model_info``) and
+    labelled by the expert, appended to the demonstrations in `aggregate_with`; returns the summary of the new
+    episodes (the policy's success, mixed with the expert's chunks)."""
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    if not 0.0 <= beta < 1.0:
+        raise ValueError(f"beta must be in [0, 1), got {beta}")
+    kept, attrs = read_episodes(aggregate_with)
+    if attrs["task"] != task:
+        raise ValueError(f"{aggregate_with} holds {attrs['task']} demonstrations, not {task}")
+    first, end = attrs["seeds_tried"]
+    info = policy.model_info()
+    env = make(task, images=any(s["image"] for s in attrs["obs_spec"].values()))
+    all_metrics = []
+    for s in tqdm(range(end, end + episodes), desc=f"{task} DAgger", unit="ep", disable=not progress):
+        obs, acts, m = dagger_episode(env, s, policy, info, beta)
+        kept.append((obs, acts))
+        all_metrics.append(m)
+    env.close()
+    write_zarr(out, kept, env, (first, end + episodes), attrs.get("dart_std", 0.0))
+    zarr.open_group(out, mode="r+").attrs["dagger"] = {
+        "model": f"{info.name}/{info.version}",
+        "beta": beta,
+        "episodes": episodes,
+        "aggregated": aggregate_with,
+    }
+    return summarize(all_metrics)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m sim_robot.collect", description=__doc__.split("\n\n")[0])
     p.add_argument("--task", required=True, choices=sorted(TASKS))
@@ -145,7 +229,23 @@ def main(argv: list[str] | None = None) -> int:
         help="execute each expert action with a DART perturbation of this std (action units, e.g. m); "
         "the recorded action stays the expert's (default 0: none)",
     )
+    p.add_argument("--dagger-server", help="DAgger: the URL of a policy server whose policy drives")
+    p.add_argument("--aggregate-with", help="DAgger: the demonstrations zarr the new episodes are appended to")
+    p.add_argument(
+        "--dagger-beta",
+        type=float,
+        default=0.5,
+        help="DAgger: probability that the expert drives a chunk's worth of ticks (default 0.5)",
+    )
     args = p.parse_args(argv)
+    if (args.dagger_server is None) != (args.aggregate_with is None):
+        p.error("--dagger-server and --aggregate-with go together")
+    if args.dagger_server is not None:
+        with PolicyClient(args.dagger_server) as policy:
+            summary = collect_dagger(args.task, args.episodes, args.out, policy, args.aggregate_with, args.dagger_beta)
+        print(f"wrote {args.aggregate_with}'s episodes and {args.episodes} DAgger episodes to {args.out}")
+        print(format_table({"policy (DAgger rollouts)": summary}))
+        return 0
     summary = collect(args.task, args.episodes, args.out, images=args.images, seed=args.seed, dart_std=args.dart_std)
     print(f"wrote {args.episodes} episodes to {args.out}")
     print(format_table({"expert": summary}))

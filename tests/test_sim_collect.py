@@ -12,7 +12,16 @@ import pytest
 import zarr
 
 import sim_robot
-from sim_robot.collect import DART_RHO, DartPerturbation, collect, expert_episode
+from client.protocol import ModelInfo, ObsSpec
+from sim_robot.collect import (
+    DART_RHO,
+    DartPerturbation,
+    collect,
+    collect_dagger,
+    dagger_episode,
+    expert_episode,
+    read_episodes,
+)
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -94,6 +103,57 @@ def test_dart_records_the_experts_action_and_executes_the_perturbed_one():
     replayed = [expert.act({k: obs[k][t] for k in obs}) for t in range(len(acts))]
     np.testing.assert_array_equal(np.asarray(replayed, np.float32), np.asarray(acts))
     env.close()
+
+
+class HoldPolicy:
+    """A chunk policy that commands the robot's current position (x, y) for every row: it never moves."""
+
+    def __init__(self, env):
+        spec = {k: ObsSpec(tuple(v["shape"]), v["dtype"], v["image"]) for k, v in env.obs_spec.items()}
+        self.info = ModelInfo("hold", "1", spec, n_obs_steps=2, n_action_steps=8, horizon=16, action_dim=env.action_dim)
+        self.calls = 0
+
+    def model_info(self) -> ModelInfo:
+        return self.info
+
+    def predict(self, obs: dict, seed: int | None = None) -> np.ndarray:
+        self.calls += 1
+        assert all(len(v) == self.info.n_obs_steps for v in obs.values())
+        return np.repeat(obs["ee_pos"][-1:, :2], self.info.horizon, axis=0).astype(np.float32)
+
+
+def test_dagger_records_the_experts_labels_on_the_states_the_policy_reaches():
+    env = sim_robot.make("candy_push", time_limit=10.0)
+    policy = HoldPolicy(env)
+    obs, acts, m = dagger_episode(env, 5, policy, policy.info, beta=0.0)
+    ee = np.asarray(obs["ee_pos"])
+    assert len(acts) == len(ee) == 100 and not m["success"]
+    assert policy.calls == 100 // policy.info.n_action_steps + 1  # one chunk per 8 ticks
+    assert np.abs(ee - ee[0]).max() < 0.003  # the policy held the arm where it started
+    expert = env.make_expert(5)
+    replayed = [expert.act({k: obs[k][t] for k in obs}) for t in range(len(acts))]
+    np.testing.assert_array_equal(np.asarray(replayed, np.float32), np.asarray(acts))
+    assert np.linalg.norm(np.asarray(acts) - ee[:, :2], axis=1).mean() > 0.005  # the labels ask it to move
+    env.close()
+
+
+@pytest.mark.slow  # one expert and two DAgger episodes
+def test_collect_dagger_aggregates_after_the_demonstrations_and_extends_seeds_tried(tmp_path):
+    demos, out = str(tmp_path / "demos.zarr"), str(tmp_path / "agg.zarr")
+    collect("candy_push", 1, demos, seed=0, progress=False)
+    base, base_attrs = read_episodes(demos)
+    policy = HoldPolicy(sim_robot.make("candy_push"))
+    summary = collect_dagger("candy_push", 2, out, policy, demos, beta=0.5, progress=False)
+    episodes, attrs = read_episodes(out)
+    assert len(episodes) == 3 and summary["episodes"] == 2
+    np.testing.assert_array_equal(np.stack(episodes[0][1]), np.stack(base[0][1]))
+    first, end = base_attrs["seeds_tried"]
+    assert attrs["seeds_tried"] == [first, end + 2]
+    assert attrs["dagger"] == {"model": "hold/1", "beta": 0.5, "episodes": 2, "aggregated": demos}
+    with pytest.raises(ValueError, match="holds candy_push demonstrations, not painting"):
+        collect_dagger("painting", 1, out, policy, demos, progress=False)
+    with pytest.raises(ValueError, match="beta must be in"):
+        collect_dagger("candy_push", 1, out, policy, demos, beta=1.0, progress=False)
 
 
 def test_rendered_images_change_when_the_arm_moves():
