@@ -1,13 +1,17 @@
 """Open-loop imitation error (prints, asserts nothing): a bundle's executed rows against the expert's own actions,
-on the states of held-out expert episodes.
+on the states of held-out expert episodes, and against a shadow expert on the states the policy itself reaches.
 
     python -m sim_robot.collect --task candy_push --episodes 8 --out heldout.zarr --seed 2000
-    python bench/open_loop.py BUNDLE_DIR heldout.zarr [--every 3]
+    python bench/open_loop.py BUNDLE_DIR heldout.zarr [--every 3] [--closed-loop 5]
 
 Every ``--every``-th tick of every episode, the bundle (through the server's runtime, DDIM at its default steps)
 predicts a chunk from the expert's last ``n_obs_steps`` observations; its executed rows
 (``client.protocol.executed_rows``) are compared with the actions the expert took next. Small open-loop errors
 beside a failing closed loop point to compounding error rather than to a model that cannot fit the data.
+
+``--closed-loop N``: N episodes (seeds 1000...) where the bundle drives (chunks of ``n_action_steps`` rows) and a
+shadow expert, fed the same observations, says what it would command at every tick; the distance between the two
+on the policy's own states is what DAgger trains away.
 """
 
 from __future__ import annotations
@@ -22,9 +26,11 @@ import zarr
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+import sim_robot  # noqa: E402
 from client.protocol import executed_rows  # noqa: E402
 from server.bundle import read_bundle  # noqa: E402
 from server.runtime import OrtPolicy  # noqa: E402
+from sim_robot.rollout import Episode  # noqa: E402
 
 
 def main() -> None:
@@ -32,6 +38,7 @@ def main() -> None:
     ap.add_argument("bundle")
     ap.add_argument("demos", help="a zarr of expert episodes the bundle was not trained on")
     ap.add_argument("--every", type=int, default=3, help="evaluate every k-th tick")
+    ap.add_argument("--closed-loop", type=int, default=0, metavar="N", help="also N policy-driven episodes")
     a = ap.parse_args()
     b = read_bundle(a.bundle)
     policy = OrtPolicy(b, intra_op_threads=1)
@@ -59,9 +66,33 @@ def main() -> None:
     rows = [("first executed row vs expert", first), (f"mean over the {n_act} executed rows", rows_mean)]
     if step:
         rows.append(("expert action - current position", step))
+    if a.closed_loop:
+        task = root.attrs["task"]
+        rows.append(("executed rows vs shadow expert", shadow_expert_gap(policy, task, a.closed_loop, rng)))
     for name, v in rows:
         v = np.asarray(v)
         print(f"  {name:36s} median {np.median(v):.4f}   p90 {np.percentile(v, 90):.4f}")
+
+
+def shadow_expert_gap(policy: OrtPolicy, task: str, episodes: int, rng: np.random.Generator) -> list[float]:
+    """Per tick of `episodes` policy-driven episodes (seeds 1000...): |executed row - what the expert would command
+    from the same state|."""
+    b = policy.bundle
+    env = sim_robot.make(task)
+    gaps, successes = [], 0
+    for seed in range(1000, 1000 + episodes):
+        ep, expert = Episode(env, seed=seed, n_obs_steps=b.n_obs_steps), env.make_expert(seed)
+        while not ep.done:
+            stack = {k: v[None] for k, v in ep.obs_stack().items()}
+            chunk = policy.predict(stack, policy.noise([int(rng.integers(2**31))], b.default_steps), b.default_steps)
+            for row in executed_rows(chunk[0], b.n_obs_steps, b.n_action_steps):
+                gaps.append(float(np.linalg.norm(row - expert.act(ep.obs))))
+                if ep.tick(row):
+                    break
+        successes += ep.metrics["success"]
+    env.close()
+    print(f"closed loop: {successes} of {episodes} policy-driven episodes succeeded, {len(gaps)} ticks")
+    return gaps
 
 
 if __name__ == "__main__":
