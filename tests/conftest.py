@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
+import importlib
+import io
 import os
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -36,17 +37,13 @@ def write_reaching_zarr(path: Path, n_episodes: int = 8, length: int = 40, seed:
     return path
 
 
-def run_module(*args: str, timeout: float = 600, env: dict | None = None) -> subprocess.CompletedProcess:
-    proc = subprocess.run(
-        [sys.executable, "-m", *args],
-        cwd=REPO,
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        env={**os.environ, **(env or {})},
-    )
-    assert proc.returncode == 0, f"{args} failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
-    return proc
+def run_cli(module: str, *args: str) -> None:
+    """``python -m module args`` in this process: the CLI's own ``main(argv)``, without a new interpreter's
+    seconds of importing torch (``python -m`` itself is exercised by the DDP, evaluate and collect CLI tests)."""
+    main = importlib.import_module(module).main
+    with contextlib.redirect_stdout(io.StringIO()) as out:
+        rc = main(list(args))
+    assert rc in (0, None), f"{module} {args} returned {rc}:\n{out.getvalue()[-3000:]}"
 
 
 TINY_TRAIN_ARGS = (
@@ -78,7 +75,7 @@ def reaching_zarr(tmp_path_factory) -> Path:
 def tiny_run(tmp_path_factory, reaching_zarr) -> Path:
     """A DP-AG run trained for a few seconds on the reaching data."""
     out = tmp_path_factory.mktemp("runs") / "tiny"
-    run_module(
+    run_cli(
         "training.train",
         "--data",
         str(reaching_zarr),
@@ -101,7 +98,7 @@ def tiny_run(tmp_path_factory, reaching_zarr) -> Path:
 def tiny_bundle(tmp_path_factory, tiny_run) -> Path:
     """tiny_run exported by training.export into <models_dir>/tiny/1 (models_dir = the bundle's grandparent)."""
     out = tmp_path_factory.mktemp("models") / "tiny" / "1"
-    run_module("training.export", str(tiny_run), "--out", str(out))
+    run_cli("training.export", str(tiny_run), "--out", str(out))
     return out
 
 
@@ -119,8 +116,8 @@ def ur5_bundle(tmp_path_factory) -> Path:
     <models>/candy_tiny/1."""
     root = tmp_path_factory.mktemp("ur5")
     data = root / "candy_push.zarr"
-    run_module("sim_robot.collect", "--task", "candy_push", "--episodes", "2", "--out", str(data), "--seed", "0")
-    run_module(
+    run_cli("sim_robot.collect", "--task", "candy_push", "--episodes", "2", "--out", str(data), "--seed", "0")
+    run_cli(
         "training.train",
         "--data",
         str(data),
@@ -137,7 +134,7 @@ def ur5_bundle(tmp_path_factory) -> Path:
         *TINY_TRAIN_ARGS,
     )
     out = root / "models" / "candy_tiny" / "1"
-    run_module("training.export", str(root / "run"), "--out", str(out))
+    run_cli("training.export", str(root / "run"), "--out", str(out))
     return out
 
 

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
-from conftest import REPO, TINY_TRAIN_ARGS, run_module
+from conftest import REPO, TINY_TRAIN_ARGS, run_cli
 
 from training import data as data_lib
 from training import diffusion, losses
@@ -297,13 +297,13 @@ def test_resume_reproduces_an_uninterrupted_run(tmp_path, reaching_zarr):
         *TINY_TRAIN_ARGS[:-4],
     )
     full, part = tmp_path / "full", tmp_path / "part"
-    run_module("training.train", "--out", str(full), *common)
+    run_cli("training.train", "--out", str(full), *common)
     part.mkdir()
     shutil.copy(full / "config.json", part / "config.json")
     (part / "checkpoints").mkdir()
     shutil.copy(full / "checkpoints" / "epoch_0002.pt", part / "checkpoints" / "latest.pt")
     (part / "metrics.csv").write_text("\n".join((full / "metrics.csv").read_text().splitlines()[:3]) + "\n")
-    run_module("training.train", "--out", str(part), "--data", str(reaching_zarr), "--resume")
+    run_cli("training.train", "--out", str(part), "--data", str(reaching_zarr), "--resume")
     a = torch.load(full / "checkpoints" / "latest.pt", weights_only=True)
     b = torch.load(part / "checkpoints" / "latest.pt", weights_only=True)
     assert a["step"] == b["step"]
