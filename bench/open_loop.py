@@ -17,6 +17,7 @@ on the policy's own states is what DAgger trains away.
 from __future__ import annotations
 
 import argparse
+import csv
 import sys
 from pathlib import Path
 
@@ -39,6 +40,8 @@ def main() -> None:
     ap.add_argument("demos", help="a zarr of expert episodes the bundle was not trained on")
     ap.add_argument("--every", type=int, default=3, help="evaluate every k-th tick")
     ap.add_argument("--closed-loop", type=int, default=0, metavar="N", help="also N policy-driven episodes")
+    ap.add_argument("--label", help="the row's name in --csv (default: the bundle's directory name)")
+    ap.add_argument("--csv", help="append one row (median and p90 of each figure) to this CSV")
     a = ap.parse_args()
     b = read_bundle(a.bundle)
     policy = OrtPolicy(b, intra_op_threads=1)
@@ -63,15 +66,30 @@ def main() -> None:
             if "ee_pos" in data:
                 step.append(np.linalg.norm(act[t] - data["ee_pos"][t, : act.shape[1]]))
     print(f"bundle {b.name}/{b.version}, {len(ends)} episodes, {len(first)} states (action units: m for the UR5 tasks)")
-    rows = [("first executed row vs expert", first), (f"mean over the {n_act} executed rows", rows_mean)]
+    rows = [("first executed row vs expert", first), ("mean over the executed rows", rows_mean)]
     if step:
         rows.append(("expert action - current position", step))
     if a.closed_loop:
         task = root.attrs["task"]
         rows.append(("executed rows vs shadow expert", shadow_expert_gap(policy, task, a.closed_loop, rng)))
+    stats = {}
     for name, v in rows:
-        v = np.asarray(v)
-        print(f"  {name:36s} median {np.median(v):.4f}   p90 {np.percentile(v, 90):.4f}")
+        stats[name] = np.median(v), np.percentile(v, 90)
+        print(f"  {name:36s} median {stats[name][0]:.4f}   p90 {stats[name][1]:.4f}")
+    if a.csv:
+        append_csv(a.csv, a.label or Path(a.bundle).name, Path(a.demos).name, stats)
+
+
+def append_csv(path: str, label: str, demos: str, stats: dict[str, tuple[float, float]]) -> None:
+    """One row per run; a figure that was not measured (no --closed-loop, no ee_pos) is left empty."""
+    names = ["first executed row vs expert", "mean over the executed rows", "expert action - current position"]
+    names.append("executed rows vs shadow expert")
+    new = not Path(path).exists()
+    with open(path, "a", newline="") as f:
+        w = csv.writer(f)
+        if new:
+            w.writerow(["bundle", "demos"] + [f"{n} {q}" for n in names for q in ("median", "p90")])
+        w.writerow([label, demos] + [f"{x:.5f}" if n in stats else "" for n in names for x in stats.get(n, (0, 0))])
 
 
 def shadow_expert_gap(policy: OrtPolicy, task: str, episodes: int, rng: np.random.Generator) -> list[float]:
