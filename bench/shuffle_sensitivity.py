@@ -3,7 +3,8 @@ reading of L_DP, and DP-AG with the mean reading, trained side by side (prints, 
 
     python bench/shuffle_sensitivity.py [--steps 200]
 
-The tiny reaching data set of the tests (8 episodes), the same model and seed for each, AdamW 1e-3, batch 32.
+The tiny reaching data set of the tests (8 episodes), the test's network (SENSITIVITY_NET) and seed for each,
+AdamW 1e-3, batch 32.
 Sensitivity = RMS change of eps_theta when the batch's observations are permuted, relative to its RMS (0: the
 network ignores the observation). The mean reading made the extra terms H x A times heavier and the U-Net learnt
 to ignore the observation (the README's preset table).
@@ -24,7 +25,7 @@ sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "tests"))
 
 from conftest import write_reaching_zarr  # noqa: E402
-from test_dpag_fidelity import SPEC, shuffle_sensitivity  # noqa: E402
+from test_dpag_fidelity import SENSITIVITY_NET, SPEC, shuffle_sensitivity  # noqa: E402
 
 from training import data as data_lib  # noqa: E402
 from training.config import PolicyConfig  # noqa: E402
@@ -48,7 +49,7 @@ def main(argv=None) -> int:
     print(f"{'variant':<20} " + " ".join(f"{'step ' + str(s):>9}" for s in range(50, a.steps + 1, 50)))
     for name, kw in VARIANTS.items():
         torch.manual_seed(0)
-        cfg = PolicyConfig(obs_spec=SPEC, action_dim=2, down_dims=(16, 32, 64), lowdim_hidden=64, **kw)
+        cfg = PolicyConfig(obs_spec=SPEC, action_dim=2, **SENSITIVITY_NET, **kw)
         pol = DiffusionPolicy(cfg)
         pol.set_normalizer(data_lib.normalizer_stats(d, SPEC))
         opt = torch.optim.AdamW(pol.parameters(), lr=1e-3)

@@ -21,7 +21,14 @@ H, A = 16, 2
 
 
 def cfg(**kw) -> PolicyConfig:
-    return PolicyConfig(obs_spec=SPEC, action_dim=A, horizon=H, down_dims=(16, 32, 64), **{"lowdim_hidden": 32, **kw})
+    return PolicyConfig(
+        obs_spec=SPEC, action_dim=A, horizon=H, **{"down_dims": (16, 32, 64), "lowdim_hidden": 32, **kw}
+    )
+
+
+# the network of the observation-dependence test and of bench/shuffle_sensitivity.py: two U-Net levels train DP-AG's
+# double backward in 58% of the time three take, and the readings separate as clearly
+SENSITIVITY_NET = {"down_dims": (16, 32), "lowdim_hidden": 64}
 
 
 def batch(b: int = 6, seed: int = 0) -> dict:
@@ -134,10 +141,10 @@ def shuffle_sensitivity(p: DiffusionPolicy, b: dict) -> float:
 @pytest.mark.slow
 def test_trained_paper_dpag_still_depends_on_its_observation(tmp_path):
     """The mean reading of L_DP beside summed KL and InfoNCE made the U-Net ignore the observation: after these
-    200 steps its sensitivity is 0.009, the sum reading's 0.185 and DP's 0.381 (bench/shuffle_sensitivity.py)."""
+    200 steps its sensitivity is 0.011, the sum reading's 0.135 and DP's 0.242 (bench/shuffle_sensitivity.py)."""
     d, ends = data_lib.read_replay_buffer(str(write_reaching_zarr(tmp_path / "r.zarr", 8)))
     torch.manual_seed(0)
-    p = DiffusionPolicy(cfg(lowdim_hidden=64))
+    p = DiffusionPolicy(cfg(**SENSITIVITY_NET))
     p.set_normalizer(data_lib.normalizer_stats(d, SPEC))
     ds = data_lib.SequenceDataset(d, ends, np.arange(len(ends)), list(SPEC), H, 2, 8)
     opt = torch.optim.AdamW(p.parameters(), lr=1e-3)
