@@ -28,10 +28,10 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 import sim_robot  # noqa: E402
-from client.protocol import executed_rows  # noqa: E402
+from client.protocol import ModelInfo, executed_rows  # noqa: E402
 from server.bundle import read_bundle  # noqa: E402
 from server.runtime import OrtPolicy  # noqa: E402
-from sim_robot.rollout import Episode  # noqa: E402
+from sim_robot.collect import dagger_episode  # noqa: E402
 
 
 def main() -> None:
@@ -71,7 +71,7 @@ def main() -> None:
         rows.append(("expert action - current position", step))
     if a.closed_loop:
         task = root.attrs["task"]
-        rows.append(("executed rows vs shadow expert", shadow_expert_gap(policy, task, a.closed_loop, rng)))
+        rows.append(("executed rows vs shadow expert", shadow_expert_gap(policy, task, a.closed_loop)))
     stats = {}
     for name, v in rows:
         stats[name] = np.median(v), np.percentile(v, 90)
@@ -92,22 +92,31 @@ def append_csv(path: str, label: str, demos: str, stats: dict[str, tuple[float, 
         w.writerow([label, demos] + [f"{x:.5f}" if n in stats else "" for n in names for x in stats.get(n, (0, 0))])
 
 
-def shadow_expert_gap(policy: OrtPolicy, task: str, episodes: int, rng: np.random.Generator) -> list[float]:
+class ServedRuntime:
+    """The bundle's runtime behind the client's ``predict(obs_stack, seed=...)``, keeping the rows it hands out."""
+
+    def __init__(self, policy: OrtPolicy):
+        self.policy, self.rows = policy, []
+
+    def predict(self, obs: dict[str, np.ndarray], seed: int) -> np.ndarray:
+        b = self.policy.bundle
+        stack = {k: v[None] for k, v in obs.items()}
+        chunk = self.policy.predict(stack, self.policy.noise([seed], b.default_steps), b.default_steps)[0]
+        self.rows.extend(executed_rows(chunk, b.n_obs_steps, b.n_action_steps))
+        return chunk
+
+
+def shadow_expert_gap(policy: OrtPolicy, task: str, episodes: int) -> list[float]:
     """Per tick of `episodes` policy-driven episodes (seeds 1000...): |executed row - what the expert would command
-    from the same state|."""
-    b = policy.bundle
+    from the same state|, from DAgger's own rollout (`dagger_episode` with beta 0: the policy drives every tick)."""
     env = sim_robot.make(task)
+    info = ModelInfo.from_info(policy.bundle.meta)
     gaps, successes = [], 0
     for seed in range(1000, 1000 + episodes):
-        ep, expert = Episode(env, seed=seed, n_obs_steps=b.n_obs_steps), env.make_expert(seed)
-        while not ep.done:
-            stack = {k: v[None] for k, v in ep.obs_stack().items()}
-            chunk = policy.predict(stack, policy.noise([int(rng.integers(2**31))], b.default_steps), b.default_steps)
-            for row in executed_rows(chunk[0], b.n_obs_steps, b.n_action_steps):
-                gaps.append(float(np.linalg.norm(row - expert.act(ep.obs))))
-                if ep.tick(row):
-                    break
-        successes += ep.metrics["success"]
+        served = ServedRuntime(policy)
+        _, labels, metrics = dagger_episode(env, seed, served, info, beta=0.0)
+        gaps.extend(np.linalg.norm(np.asarray(served.rows[: len(labels)]) - np.asarray(labels), axis=1).tolist())
+        successes += metrics["success"]
     env.close()
     print(f"closed loop: {successes} of {episodes} policy-driven episodes succeeded, {len(gaps)} ticks")
     return gaps
