@@ -1,7 +1,7 @@
 """Does a trained policy's noise predictor still depend on its observation? DP, DP-AG with the paper's sum
 reading of L_DP, and DP-AG with the mean reading, trained side by side (prints, asserts nothing).
 
-    python bench/shuffle_sensitivity.py [--steps 200]
+    python bench/shuffle_sensitivity.py [--steps 200] [--csv results/ablations/shuffle_sensitivity.csv]
 
 The tiny reaching data set of the tests (8 episodes), the test's network (SENSITIVITY_NET) and seed for each,
 AdamW 1e-3, batch 32.
@@ -13,6 +13,7 @@ to ignore the observation (the README's preset table).
 from __future__ import annotations
 
 import argparse
+import csv
 import sys
 import tempfile
 from pathlib import Path
@@ -41,12 +42,15 @@ VARIANTS = {
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--steps", type=int, default=200)
+    p.add_argument("--csv", help="also write variant x step sensitivities to this CSV")
     a = p.parse_args(argv)
     torch.set_num_threads(1)
     d, ends = data_lib.read_replay_buffer(str(write_reaching_zarr(Path(tempfile.mkdtemp()) / "r.zarr", 8)))
     ds = data_lib.SequenceDataset(d, ends, np.arange(len(ends)), list(SPEC), 16, 2, 8)
     held = ds.batch(np.random.default_rng(1).integers(0, len(ds), 64))
-    print(f"{'variant':<20} " + " ".join(f"{'step ' + str(s):>9}" for s in range(50, a.steps + 1, 50)))
+    steps = list(range(50, a.steps + 1, 50))
+    print(f"{'variant':<20} " + " ".join(f"{'step ' + str(s):>9}" for s in steps))
+    table = []
     for name, kw in VARIANTS.items():
         torch.manual_seed(0)
         cfg = PolicyConfig(obs_spec=SPEC, action_dim=2, **SENSITIVITY_NET, **kw)
@@ -65,6 +69,10 @@ def main(argv=None) -> int:
                 row.append(shuffle_sensitivity(pol, held))
                 pol.train()
         print(f"{name:<20} " + " ".join(f"{v:>9.3f}" for v in row), flush=True)
+        table.append([name] + [f"{v:.4f}" for v in row])
+    if a.csv:
+        with open(a.csv, "w", newline="") as f:
+            csv.writer(f).writerows([["variant"] + [f"step {s}" for s in steps], *table])
     return 0
 
 

@@ -26,8 +26,8 @@ def cfg(**kw) -> PolicyConfig:
     )
 
 
-# the network of the observation-dependence test and of bench/shuffle_sensitivity.py: two U-Net levels train DP-AG's
-# double backward in 58% of the time three take, and the readings separate as clearly
+# the network of the observation-dependence test and of bench/shuffle_sensitivity.py: two U-Net levels make DP-AG's
+# double backward cheaper than three, and the readings still separate
 SENSITIVITY_NET = {"down_dims": (16, 32), "lowdim_hidden": 64}
 
 
