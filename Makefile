@@ -16,11 +16,14 @@ venv: $(STAMP)
 demo: $(STAMP)
 	MUJOCO_GL=$${MUJOCO_GL:-egl} $(PY) -m sim_robot.demo
 
+# one pytest worker per core (at most 4); a file's tests stay on one worker, so its fixtures are built once there
+PYTEST_WORKERS := -n auto --maxprocesses=4 --dist loadfile
+
 test: $(STAMP)
-	MUJOCO_GL=$${MUJOCO_GL:-egl} $(PY) -m pytest -q
+	MUJOCO_GL=$${MUJOCO_GL:-egl} $(PY) -m pytest -q $(PYTEST_WORKERS)
 
 test-fast: $(STAMP)
-	MUJOCO_GL=$${MUJOCO_GL:-egl} $(PY) -m pytest -q -m "not slow"
+	MUJOCO_GL=$${MUJOCO_GL:-egl} $(PY) -m pytest -q $(PYTEST_WORKERS) -m "not slow"
 
 lint: $(STAMP)
 	.venv/bin/ruff check .

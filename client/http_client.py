@@ -24,15 +24,14 @@ import time
 from typing import Any
 from urllib.parse import quote, urlsplit
 
-import numpy as np
-
 from . import wire
+from .base import BasePolicyClient
 from .errors import PolicyError, PolicyServerError, PolicyTimeout, PolicyUnavailable, error_from_body
-from .protocol import MSGPACK, TIMEOUT_HEADER, ModelInfo, accept_response, build_request
+from .protocol import MSGPACK, TIMEOUT_HEADER
 from .stats import LatencyStats, Timing
 
 
-class PolicyClient:
+class PolicyClient(BasePolicyClient):
     """``predict(obs) -> np.ndarray (horizon, action_dim)`` against ``uvicorn server.app:app``.
 
     url: ``http://host:port`` (an optional path prefix is kept). model: the model name
@@ -76,35 +75,15 @@ class PolicyClient:
         self.last_response: dict | None = None
         self.attempts = 0  # requests put on the wire or tried, retries included (for diagnostics)
 
-    # ------------------------------------------------------------------ public API
-    def predict(
-        self,
-        obs: dict,
-        *,
-        seed: int | None = None,
-        num_inference_steps: int | None = None,
-        obs_timestamp: float | None = None,
-        request_id: str | None = None,
-        prefix_actions: np.ndarray | None = None,
-    ) -> np.ndarray:
-        """Send one observation (``{key: (n_obs_steps, *shape)}``), return the action chunk (float32).
-
-        ``prefix_actions`` (d, action_dim): actions the robot will still execute; the answer continues them."""
-        req = build_request(
-            obs,
-            seed=seed,
-            num_inference_steps=num_inference_steps,
-            obs_timestamp=obs_timestamp,
-            request_id=request_id,
-            prefix_actions=prefix_actions,
-        )
+    # ------------------------------------------------------------------ transport
+    def _exchange(self, req: dict) -> tuple[Any, float]:
         path = f"/v1/models/{quote(self.model, safe='')}/predict" if self.model else "/v1/predict"
         body = wire.packb(req)
         status, headers, data, rtt = self._call("POST", path, body, idempotent=False)
         reply = _decode(status, headers, data)
         if status != 200:
             raise error_from_body(status, reply, retry_after_s=_retry_after(headers))
-        return accept_response(self, reply, req, rtt)
+        return reply, rtt
 
     def info(self) -> dict:
         """The model's metadata (``GET /v1/models/{name}``; without a model name, ``GET /v1/models``)."""
@@ -114,10 +93,6 @@ class PolicyClient:
         if status != 200:
             raise error_from_body(status, reply, retry_after_s=_retry_after(headers))
         return reply
-
-    def model_info(self) -> ModelInfo:
-        """``info()`` as a typed :class:`~client.protocol.ModelInfo` (the default model when none was named)."""
-        return ModelInfo.from_info(self.info(), self.model)
 
     def health(self) -> dict:
         """``{"live": bool, "ready": bool, "readyz": <body>}`` from /healthz and /readyz.
@@ -136,13 +111,6 @@ class PolicyClient:
         with self._lock:
             self._drop()
 
-    def __enter__(self) -> PolicyClient:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
-    # ------------------------------------------------------------------ transport
     def _headers(self, has_body: bool, left_s: float) -> dict:
         h = {"Accept": MSGPACK, "Connection": "keep-alive"}
         if has_body:

@@ -27,18 +27,10 @@ import time
 from collections.abc import Iterable
 from typing import TYPE_CHECKING, Any
 
-import numpy as np
-
 from . import wire
+from .base import BasePolicyClient
 from .errors import PolicyServerError, PolicyTimeout, PolicyUnavailable, error_from_body
-from .protocol import (
-    DEFAULT_ZENOH_PREFIX,
-    ModelInfo,
-    accept_response,
-    build_request,
-    zenoh_info_key,
-    zenoh_predict_key,
-)
+from .protocol import DEFAULT_ZENOH_PREFIX, zenoh_info_key, zenoh_predict_key
 from .stats import LatencyStats, Timing
 
 if TYPE_CHECKING:
@@ -78,7 +70,7 @@ def make_config(
     return cfg
 
 
-class ZenohPolicyClient:
+class ZenohPolicyClient(BasePolicyClient):
     """``predict(obs) -> np.ndarray (horizon, action_dim)`` over Zenoh.
 
     model: the served model's name (the key ``<prefix>/models/<model>/predict``; required in query mode).
@@ -152,24 +144,7 @@ class ZenohPolicyClient:
             raise
 
     # ------------------------------------------------------------------ public API
-    def predict(
-        self,
-        obs: dict,
-        *,
-        seed: int | None = None,
-        num_inference_steps: int | None = None,
-        obs_timestamp: float | None = None,
-        request_id: str | None = None,
-        prefix_actions: np.ndarray | None = None,
-    ) -> np.ndarray:
-        req = build_request(
-            obs,
-            seed=seed,
-            num_inference_steps=num_inference_steps,
-            obs_timestamp=obs_timestamp,
-            request_id=request_id,
-            prefix_actions=prefix_actions,
-        )
+    def _exchange(self, req: dict) -> tuple[Any, float]:
         if self._publisher is not None and self.model:
             req["model"] = self.model  # streaming: the server uses its default model without this field
         payload = wire.packb(req)
@@ -187,7 +162,7 @@ class ZenohPolicyClient:
             except self._zenoh.ZError as e:  # the session failed under us: typed, never a bare zenoh error
                 raise PolicyUnavailable(f"Zenoh error on {self.key}: {e}; not resent", code="connection_lost") from None
             rtt = time.perf_counter() - t0
-        return accept_response(self, reply, req, rtt)
+        return reply, rtt
 
     def info(self) -> dict:
         """The model's info map from ``<prefix>/models/<model>/info``: the same map as ``GET /v1/models/{name}``
@@ -207,10 +182,6 @@ class ZenohPolicyClient:
             raise error_from_body(None, body)
         return body
 
-    def model_info(self) -> ModelInfo:
-        """``info()`` as a typed :class:`~client.protocol.ModelInfo` (the default model when none was named)."""
-        return ModelInfo.from_info(self.info(), self.model)
-
     def health(self) -> dict:
         """``{"live": any server replica alive, "ready": a server matches our key, "servers": [...]}``."""
         servers = self._servers()
@@ -227,12 +198,6 @@ class ZenohPolicyClient:
         if self._own_session and self._session is not None:
             self._session.close()
         self._session = None
-
-    def __enter__(self) -> ZenohPolicyClient:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
     # ------------------------------------------------------------------ internals
     def _matching(self) -> bool:
