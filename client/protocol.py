@@ -41,8 +41,11 @@ __all__ = [
     "executed_rows",
     "max_prefix_len",
     "prefix_rows",
+    "zenoh_actions_key",
     "zenoh_info_key",
+    "zenoh_obs_key",
     "zenoh_predict_key",
+    "zenoh_server_token",
 ]
 
 #: Zenoh key-expression prefix of every key (DESIGN.md §6) and the server's built-in loopback endpoint
@@ -58,6 +61,21 @@ def zenoh_predict_key(prefix: str, model: str) -> str:
 def zenoh_info_key(prefix: str, model: str) -> str:
     """The queryable that answers with ``model``'s info map, the same as ``GET /v1/models/{name}``."""
     return f"{prefix}/models/{model}/info"
+
+
+def zenoh_obs_key(prefix: str, robot_id: str) -> str:
+    """Where a streaming robot publishes its requests (``robot_id`` "*": the server's subscription)."""
+    return f"{prefix}/robots/{robot_id}/obs"
+
+
+def zenoh_actions_key(prefix: str, robot_id: str) -> str:
+    """Where the server publishes the answers to ``robot_id``'s streamed requests."""
+    return f"{prefix}/robots/{robot_id}/actions"
+
+
+def zenoh_server_token(prefix: str, server_id: str) -> str:
+    """A server replica's liveliness token (``server_id`` "*": every replica)."""
+    return f"{prefix}/servers/{server_id}"
 
 
 #: HTTP: the codec's content type, and the header carrying the time a client will still wait (DESIGN.md §5)

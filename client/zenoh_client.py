@@ -30,7 +30,14 @@ from typing import TYPE_CHECKING, Any
 from . import wire
 from .base import BasePolicyClient
 from .errors import PolicyServerError, PolicyTimeout, PolicyUnavailable, error_from_body
-from .protocol import DEFAULT_ZENOH_PREFIX, zenoh_info_key, zenoh_predict_key
+from .protocol import (
+    DEFAULT_ZENOH_PREFIX,
+    zenoh_actions_key,
+    zenoh_info_key,
+    zenoh_obs_key,
+    zenoh_predict_key,
+    zenoh_server_token,
+)
 from .stats import LatencyStats, Timing
 
 if TYPE_CHECKING:
@@ -130,8 +137,8 @@ class ZenohPolicyClient(BasePolicyClient):
                 self.key = zenoh_predict_key(self.prefix, model)
                 self._querier = self._session.declare_querier(self.key, timeout=self.timeout_s)
             else:
-                self.key = f"{self.prefix}/robots/{robot_id}/obs"
-                self.actions_key = f"{self.prefix}/robots/{robot_id}/actions"
+                self.key = zenoh_obs_key(self.prefix, robot_id)
+                self.actions_key = zenoh_actions_key(self.prefix, robot_id)
                 self._subscriber = self._session.declare_subscriber(self.actions_key, self._on_actions)
                 # observations are latest-wins: under congestion an old one is dropped rather than queued
                 # behind a newer one (a robot wants its newest state computed); each drop shows up as an
@@ -206,7 +213,7 @@ class ZenohPolicyClient(BasePolicyClient):
 
     def _servers(self) -> list[str]:
         out = []
-        for r in self._session.liveliness().get(f"{self.prefix}/servers/*", timeout=min(self.timeout_s, 1.0)):
+        for r in self._session.liveliness().get(zenoh_server_token(self.prefix, "*"), timeout=min(self.timeout_s, 1.0)):
             if r.ok is not None:
                 out.append(str(r.ok.key_expr).rsplit("/", 1)[-1])
         return sorted(out)

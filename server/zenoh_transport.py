@@ -24,7 +24,14 @@ from concurrent.futures import Future
 from typing import TYPE_CHECKING
 
 from client import wire
-from client.protocol import DEFAULT_ZENOH_ENDPOINT, zenoh_info_key, zenoh_predict_key
+from client.protocol import (
+    DEFAULT_ZENOH_ENDPOINT,
+    zenoh_actions_key,
+    zenoh_info_key,
+    zenoh_obs_key,
+    zenoh_predict_key,
+    zenoh_server_token,
+)
 from server import service
 from server.config import Settings
 from server.errors import ApiError
@@ -84,8 +91,9 @@ class ZenohTransport:
 
         try:
             self.session = zenoh.open(make_config(self.settings))
-            self._token = self.session.liveliness().declare_token(f"{self.prefix}/servers/{self.settings.server_id}")
-            self._subscriber = self.session.declare_subscriber(f"{self.prefix}/robots/*/obs", self._on_obs)
+            token = zenoh_server_token(self.prefix, self.settings.server_id)
+            self._token = self.session.liveliness().declare_token(token)
+            self._subscriber = self.session.declare_subscriber(zenoh_obs_key(self.prefix, "*"), self._on_obs)
             self.sync(self.registry.entries)
         except Exception as e:  # noqa: BLE001 - zenoh raises ZError for bad configs/endpoints
             self.error = f"{type(e).__name__}: {e}"
@@ -210,7 +218,7 @@ class ZenohTransport:
     def _on_obs(self, sample) -> None:
         t0 = time.perf_counter()
         robot = str(sample.key_expr).split("/")[-2]
-        out_key = f"{self.prefix}/robots/{robot}/actions"
+        out_key = zenoh_actions_key(self.prefix, robot)
         rid = None
         name = None
         try:
