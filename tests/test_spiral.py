@@ -159,3 +159,28 @@ def test_vjp_flow_noise_only_in_training():
         assert torch.equal(m(x, dt_obs, dt_q), m(x, dt_obs, dt_q))  # xi = 0 at evaluation: deterministic
     m.train()
     assert not torch.equal(m(x, dt_obs, dt_q), m(x, dt_obs, dt_q))  # xi ~ N(0, I) in training
+
+
+def test_state_diffusion_runs_away_and_the_constant_one_does_not():
+    """softplus(Linear(z)) noise grows the latent that sets it: the VJP flow's collapse, seen at initialisation."""
+    from training import spiral_paper as sp
+
+    d = sp.chen_spirals(40, 0)
+    mean, std = d["obs"].reshape(-1, 2).mean(0), d["obs"].reshape(-1, 2).std(0)
+    t = sp.tensors(d, mean, std, float(np.diff(d["t"], axis=1).mean()))
+    last_norm = {}
+    for diffusion in sp.DIFFUSIONS:
+        torch.manual_seed(0)
+        m = sp.Flow(vjp=True, diffusion=diffusion)
+        seen = []
+        sigma = m.sigma
+        m.sigma = lambda z, sigma=sigma, seen=seen: (seen.append(float(z.norm(dim=1).mean())), sigma(z))[1]
+        m.train()
+        with torch.no_grad():  # the VJP re-enables autograd locally
+            m(t["x_obs"], t["dt_obs"], t["dt_query"])
+        last_norm[diffusion] = seen[-1]
+    assert last_norm["state"] > 100 * last_norm["constant"], last_norm
+    m = sp.Flow(vjp=True)
+    assert torch.allclose(m.sigma(torch.zeros(2, sp.HIDDEN)), torch.tensor(np.exp(-2.0), dtype=torch.float32))
+    with pytest.raises(ValueError, match="diffusion"):
+        sp.Flow(vjp=True, diffusion="softplus")

@@ -385,6 +385,12 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--data-seed", type=int, default=0)
     p.add_argument("--gamma", type=float, default=1.0, help="VJP strength")
     p.add_argument("--kl-weight", type=float, default=1.0, help="lambda_KL")
+    p.add_argument(
+        "--diffusion",
+        choices=("constant", "state"),
+        default="constant",
+        help="paper protocol: the VJP flow's sigma, a learned constant per latent dimension or softplus(Linear(z))",
+    )
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--batch-size", type=int, default=32)
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
@@ -396,7 +402,16 @@ def main(argv: list[str] | None = None) -> dict:
 
         out = a.out if a.out != "outputs/spiral" else "results/spiral"
         return spiral_paper.run(
-            a.seeds, a.epochs, out, a.n_spirals, a.data_seed, a.gamma, a.lr, a.batch_size, progress=not a.no_progress
+            a.seeds,
+            a.epochs,
+            out,
+            a.n_spirals,
+            a.data_seed,
+            a.gamma,
+            a.lr,
+            a.batch_size,
+            progress=not a.no_progress,
+            diffusion=a.diffusion,
         )
     results = run(
         a.seeds,

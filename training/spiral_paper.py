@@ -25,7 +25,10 @@ Models (the same encoder, head and drift for both, with the same initialisation 
   VJP-Guided Flow: the paper's SDE by Euler-Maruyama,
       z <- z + [mu(z) + gamma J^T y(z)] dt + sigma(z) sqrt(dt) xi,  J = d head / d z,  J^T y by one VJP,
     with xi ~ N(0, I) in training and xi = 0 at evaluation. The loss is the MSE only, as Section 6.1 names:
-    there is no KL term.
+    there is no KL term. sigma(z) is a learned constant per latent dimension by default
+    (``diffusion="constant"``); ``"state"``, softplus(Linear(z)), feeds back on itself: the noise it adds grows
+    the latent, which grows sigma, and from initialisation on the training latents run to norms of 1e5 and
+    more, so the head learns to ignore them and the flow predicts the mean trajectory.
   Training: Adam 1e-3, batch 32, 100 epochs, MSE on all 100 noisy points.
 """
 
@@ -47,6 +50,10 @@ HIDDEN, LAYERS = 128, 2
 N_DENSE, WINDOW, N_POINTS = 1000, 200, 100
 SPEED_RANGE = (0.5, 1.5)
 SIGMA_RANGE = (0.02, 0.1)
+# the VJP flow's diffusion sigma(z): "constant", a learned log-variance per latent dimension (initial sigma
+# exp(-2) = 0.135); "state", softplus(Linear(z)), which grows with the latent it drives and diverges
+DIFFUSIONS = ("constant", "state")
+CONSTANT_LOGVAR_INIT = -4.0
 
 
 def chen_spirals(n_spirals: int = 1000, seed: int = 0) -> dict[str, np.ndarray]:
@@ -82,13 +89,24 @@ def chen_spirals(n_spirals: int = 1000, seed: int = 0) -> dict[str, np.ndarray]:
 class Flow(nn.Module):
     """Encoder + latent flow + head. ``vjp=False`` is the Base Flow, ``vjp=True`` the VJP-Guided Flow."""
 
-    def __init__(self, vjp: bool, gamma: float = 1.0):
+    def __init__(self, vjp: bool, gamma: float = 1.0, diffusion: str = "constant"):
         super().__init__()
+        if diffusion not in DIFFUSIONS:
+            raise ValueError(f"diffusion must be one of {DIFFUSIONS}, got {diffusion!r}")
         self.encoder = nn.LSTM(3, HIDDEN, num_layers=LAYERS, batch_first=True)
         self.mu = nn.Sequential(nn.Linear(HIDDEN, HIDDEN), nn.Tanh(), nn.Linear(HIDDEN, HIDDEN))
         self.head = nn.Sequential(nn.Linear(HIDDEN, HIDDEN), nn.Tanh(), nn.Linear(HIDDEN, 2))
-        self.log_sigma = nn.Linear(HIDDEN, HIDDEN) if vjp else None
-        self.vjp, self.gamma = vjp, gamma
+        self.log_sigma = nn.Linear(HIDDEN, HIDDEN) if vjp and diffusion == "state" else None
+        self.diffusion_logvar = (
+            nn.Parameter(torch.full((HIDDEN,), CONSTANT_LOGVAR_INIT)) if vjp and diffusion == "constant" else None
+        )
+        self.vjp, self.gamma, self.diffusion = vjp, gamma, diffusion
+
+    def sigma(self, z: torch.Tensor) -> torch.Tensor:
+        """The SDE's diffusion sigma(z), one value per latent dimension."""
+        if self.diffusion == "state":
+            return nn.functional.softplus(self.log_sigma(z))
+        return torch.exp(0.5 * self.diffusion_logvar).expand_as(z)
 
     def forward(self, x_obs: torch.Tensor, dt_obs: torch.Tensor, dt_query: torch.Tensor) -> torch.Tensor:
         """x_obs (B, P/2, 2) and its gaps dt_obs (B, P/2) (dt_obs[:, 0] = 0); dt_query (B, P - 1): gaps between
@@ -102,8 +120,7 @@ class Flow(nn.Module):
             if self.vjp:
                 drift = drift + self.gamma * vjp_term(self.head, z, create_graph=self.training)
                 if self.training:
-                    sigma = nn.functional.softplus(self.log_sigma(z))
-                    drift = drift + sigma * torch.randn_like(z) / dt.clamp_min(1e-6).sqrt()
+                    drift = drift + self.sigma(z) * torch.randn_like(z) / dt.clamp_min(1e-6).sqrt()
             z = z + drift * dt
             ys.append(self.head(z))
         return torch.stack(ys, 1)
@@ -157,6 +174,7 @@ def run(
     lr: float = 1e-3,
     batch_size: int = 32,
     progress: bool = True,
+    diffusion: str = "constant",
 ) -> dict:
     from tqdm import tqdm
 
@@ -180,6 +198,7 @@ def run(
             "n_spirals": n_spirals,
             "n_test": n_spirals - n_train,
             "gamma": gamma,
+            "diffusion": diffusion,
             "lr": lr,
             "batch_size": batch_size,
             "position_mean": mean.tolist(),
@@ -194,7 +213,7 @@ def run(
     for seed in range(seeds):
         for key in ("base", "vjp"):
             torch.manual_seed(seed)
-            model = Flow(vjp=key == "vjp", gamma=gamma)
+            model = Flow(vjp=key == "vjp", gamma=gamma, diffusion=diffusion)
             opt = torch.optim.Adam(model.parameters(), lr=lr)
             gen = torch.Generator().manual_seed(seed)
             t0 = time.perf_counter()
@@ -211,9 +230,9 @@ def run(
                 bar.update(1)
             results["seconds"][key].append(time.perf_counter() - t0)
             results[key].append(errors(model, d_test, std))
+            with open(os.path.join(out, "results_paper.json"), "w") as f:  # finished runs survive an interruption
+                json.dump(results, f, indent=2)
     bar.close()
-    with open(os.path.join(out, "results_paper.json"), "w") as f:
-        json.dump(results, f, indent=2)
     write_csv(results, os.path.join(out, "results_paper.csv"))
     print(format_table(results))
     return results
