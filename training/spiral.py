@@ -391,6 +391,9 @@ def main(argv: list[str] | None = None) -> dict:
         default="constant",
         help="paper protocol: the VJP flow's sigma, a learned constant per latent dimension or softplus(Linear(z))",
     )
+    p.add_argument(
+        "--clip-grad-norm", type=float, default=1.0, help="paper protocol: clip each step's gradient norm (0: off)"
+    )
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--batch-size", type=int, default=32)
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
@@ -412,6 +415,7 @@ def main(argv: list[str] | None = None) -> dict:
             a.batch_size,
             progress=not a.no_progress,
             diffusion=a.diffusion,
+            clip_grad_norm=a.clip_grad_norm,
         )
     results = run(
         a.seeds,

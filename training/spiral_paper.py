@@ -29,7 +29,9 @@ Models (the same encoder, head and drift for both, with the same initialisation 
     (``diffusion="constant"``); ``"state"``, softplus(Linear(z)), feeds back on itself: the noise it adds grows
     the latent, which grows sigma, and from initialisation on the training latents run to norms of 1e5 and
     more, so the head learns to ignore them and the flow predicts the mean trajectory.
-  Training: Adam 1e-3, batch 32, 100 epochs, MSE on all 100 noisy points.
+  Training: Adam 1e-3, batch 32, 100 epochs, MSE on all 100 noisy points, the gradient's norm clipped to 1 for
+    both models (0 turns it off). The 99 unrolled steps, with the VJP's second-order graph, otherwise blow the
+    loss up in spikes from which the VJP flow ends predicting the mean trajectory.
 """
 
 from __future__ import annotations
@@ -175,6 +177,7 @@ def run(
     batch_size: int = 32,
     progress: bool = True,
     diffusion: str = "constant",
+    clip_grad_norm: float = 1.0,
 ) -> dict:
     from tqdm import tqdm
 
@@ -199,6 +202,7 @@ def run(
             "n_test": n_spirals - n_train,
             "gamma": gamma,
             "diffusion": diffusion,
+            "clip_grad_norm": clip_grad_norm,
             "lr": lr,
             "batch_size": batch_size,
             "position_mean": mean.tolist(),
@@ -224,6 +228,8 @@ def run(
                     loss = nn.functional.mse_loss(y, d_train["noisy"][idx])
                     opt.zero_grad(set_to_none=True)
                     loss.backward()
+                    if clip_grad_norm:
+                        nn.utils.clip_grad_norm_(model.parameters(), clip_grad_norm)
                     opt.step()
                 bar.set_description(f"seed {seed} {key}")
                 bar.set_postfix(loss=f"{loss.item():.4f}")
