@@ -166,6 +166,44 @@ def errors(model: Flow, d: dict[str, torch.Tensor], std: np.ndarray) -> dict[str
     return out
 
 
+def split(n_spirals: int, data_seed: int) -> tuple[dict, dict, dict]:
+    """The generated spirals as training and held-out tensors (80/20), standardised with the training set's
+    position mean and std; returns (train, test, {"mean", "std", "mean_gap"})."""
+    data = chen_spirals(n_spirals, data_seed)
+    perm = np.random.default_rng(data_seed + 1).permutation(n_spirals)
+    n_train = int(0.8 * n_spirals)
+    parts = {
+        k: {f: v[perm[:n_train]] if k == "train" else v[perm[n_train:]] for f, v in data.items()}
+        for k in ("train", "test")
+    }
+    tr = parts["train"]
+    mean, std = tr["obs"].reshape(-1, 2).mean(0), tr["obs"].reshape(-1, 2).std(0)
+    mean_gap = float(np.diff(tr["t"], axis=1).mean())
+    d_train, d_test = (tensors(parts[k], mean, std, mean_gap) for k in ("train", "test"))
+    return d_train, d_test, {"mean": mean, "std": std, "mean_gap": mean_gap}
+
+
+def train_epoch(
+    model: Flow,
+    opt: torch.optim.Optimizer,
+    d_train: dict[str, torch.Tensor],
+    gen: torch.Generator,
+    batch_size: int,
+    clip_grad_norm: float,
+) -> float:
+    """One pass over the training spirals in a random order; returns the last mini-batch's MSE."""
+    model.train()
+    for idx in torch.randperm(len(d_train["x_obs"]), generator=gen).split(batch_size):
+        y = model(d_train["x_obs"][idx], d_train["dt_obs"][idx], d_train["dt_query"][idx])
+        loss = nn.functional.mse_loss(y, d_train["noisy"][idx])
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        if clip_grad_norm:
+            nn.utils.clip_grad_norm_(model.parameters(), clip_grad_norm)
+        opt.step()
+    return loss.item()
+
+
 def run(
     seeds: int = 3,
     epochs: int = 100,
@@ -182,17 +220,9 @@ def run(
     from tqdm import tqdm
 
     os.makedirs(out, exist_ok=True)
-    data = chen_spirals(n_spirals, data_seed)
-    perm = np.random.default_rng(data_seed + 1).permutation(n_spirals)
-    n_train = int(0.8 * n_spirals)
-    split = {
-        k: {f: v[perm[:n_train]] if k == "train" else v[perm[n_train:]] for f, v in data.items()}
-        for k in ("train", "test")
-    }
-    tr = split["train"]
-    mean, std = tr["obs"].reshape(-1, 2).mean(0), tr["obs"].reshape(-1, 2).std(0)
-    mean_gap = float(np.diff(tr["t"], axis=1).mean())
-    d_train, d_test = (tensors(split[k], mean, std, mean_gap) for k in ("train", "test"))
+    d_train, d_test, scale = split(n_spirals, data_seed)
+    n_train = len(d_train["x_obs"])
+    mean, std, mean_gap = scale["mean"], scale["std"], scale["mean_gap"]
     results = {
         "config": {
             "protocol": "paper",
@@ -222,17 +252,9 @@ def run(
             gen = torch.Generator().manual_seed(seed)
             t0 = time.perf_counter()
             for _ in range(epochs):
-                model.train()
-                for idx in torch.randperm(n_train, generator=gen).split(batch_size):
-                    y = model(d_train["x_obs"][idx], d_train["dt_obs"][idx], d_train["dt_query"][idx])
-                    loss = nn.functional.mse_loss(y, d_train["noisy"][idx])
-                    opt.zero_grad(set_to_none=True)
-                    loss.backward()
-                    if clip_grad_norm:
-                        nn.utils.clip_grad_norm_(model.parameters(), clip_grad_norm)
-                    opt.step()
+                loss = train_epoch(model, opt, d_train, gen, batch_size, clip_grad_norm)
                 bar.set_description(f"seed {seed} {key}")
-                bar.set_postfix(loss=f"{loss.item():.4f}")
+                bar.set_postfix(loss=f"{loss:.4f}")
                 bar.update(1)
             results["seconds"][key].append(time.perf_counter() - t0)
             results[key].append(errors(model, d_test, std))
