@@ -23,15 +23,7 @@ import time
 from concurrent.futures import Future
 from typing import TYPE_CHECKING
 
-from client import wire
-from client.protocol import (
-    DEFAULT_ZENOH_ENDPOINT,
-    zenoh_actions_key,
-    zenoh_info_key,
-    zenoh_obs_key,
-    zenoh_predict_key,
-    zenoh_server_token,
-)
+from client import protocol, wire
 from server import service
 from server.config import Settings
 from server.errors import ApiError
@@ -43,7 +35,7 @@ if TYPE_CHECKING:
 
 log = logging.getLogger("dpag.server")
 
-DEFAULT_LISTEN = DEFAULT_ZENOH_ENDPOINT
+DEFAULT_LISTEN = protocol.DEFAULT_ZENOH_ENDPOINT
 
 
 def make_config(settings: Settings) -> zenoh.Config:
@@ -91,9 +83,9 @@ class ZenohTransport:
 
         try:
             self.session = zenoh.open(make_config(self.settings))
-            token = zenoh_server_token(self.prefix, self.settings.server_id)
+            token = protocol.zenoh_server_token(self.prefix, self.settings.server_id)
             self._token = self.session.liveliness().declare_token(token)
-            self._subscriber = self.session.declare_subscriber(zenoh_obs_key(self.prefix, "*"), self._on_obs)
+            self._subscriber = self.session.declare_subscriber(protocol.zenoh_obs_key(self.prefix, "*"), self._on_obs)
             self.sync(self.registry.entries)
         except Exception as e:  # noqa: BLE001 - zenoh raises ZError for bad configs/endpoints
             self.error = f"{type(e).__name__}: {e}"
@@ -112,13 +104,13 @@ class ZenohTransport:
                         q.undeclare()
             for name in entries:
                 if name not in self._queryables:
+                    predict_key = protocol.zenoh_predict_key(self.prefix, name)
+                    info_key = protocol.zenoh_info_key(self.prefix, name)
                     self._queryables[name] = (
                         self.session.declare_queryable(
-                            zenoh_predict_key(self.prefix, name), lambda q, n=name: self._on_query(n, q), complete=True
+                            predict_key, lambda q, n=name: self._on_query(n, q), complete=True
                         ),
-                        self.session.declare_queryable(
-                            zenoh_info_key(self.prefix, name), lambda q, n=name: self._on_info(n, q), complete=True
-                        ),
+                        self.session.declare_queryable(info_key, lambda q, n=name: self._on_info(n, q), complete=True),
                     )
 
     def stop_intake(self) -> None:
@@ -155,7 +147,7 @@ class ZenohTransport:
 
     def _on_info(self, name: str, query) -> None:
         """The model's info map (as ``GET /v1/models/{name}``), so a Zenoh-only robot needs no HTTP."""
-        key = zenoh_info_key(self.prefix, name)
+        key = protocol.zenoh_info_key(self.prefix, name)
         try:
             query.reply(key, wire.packb(self.registry.get(name).bundle.public_info()))
         except ApiError as e:
@@ -165,7 +157,7 @@ class ZenohTransport:
 
     def _on_query(self, name: str, query) -> None:
         t0 = time.perf_counter()
-        key = zenoh_predict_key(self.prefix, name)
+        key = protocol.zenoh_predict_key(self.prefix, name)
         rid = None
         try:
             obj = self._decode(query.payload)
@@ -218,7 +210,7 @@ class ZenohTransport:
     def _on_obs(self, sample) -> None:
         t0 = time.perf_counter()
         robot = str(sample.key_expr).split("/")[-2]
-        out_key = zenoh_actions_key(self.prefix, robot)
+        out_key = protocol.zenoh_actions_key(self.prefix, robot)
         rid = None
         name = None
         try:
