@@ -184,3 +184,28 @@ def test_state_diffusion_runs_away_and_the_constant_one_does_not():
     assert torch.allclose(m.sigma(torch.zeros(2, sp.HIDDEN)), torch.tensor(np.exp(-2.0), dtype=torch.float32))
     with pytest.raises(ValueError, match="diffusion"):
         sp.Flow(vjp=True, diffusion="softplus")
+
+
+def test_train_epoch_clips_the_gradient_norm_it_steps_with():
+    from training import spiral_paper as sp
+
+    class RecordingSGD(torch.optim.SGD):
+        def __init__(self, params):
+            self.params_list = list(params)
+            super().__init__(self.params_list, lr=0.0)
+            self.norms = []
+
+        def step(self, closure=None):
+            self.norms.append(float(torch.linalg.vector_norm(torch.stack([p.grad.norm() for p in self.params_list]))))
+            return super().step(closure)
+
+    d_train, _, _ = sp.split(40, 0)
+    for clip in (0.0, 0.05):
+        torch.manual_seed(0)
+        model = sp.Flow(vjp=True)
+        opt = RecordingSGD(model.parameters())
+        sp.train_epoch(model, opt, d_train, torch.Generator().manual_seed(0), 8, clip)
+        if clip:
+            assert max(opt.norms) <= clip * (1 + 1e-4), opt.norms
+        else:
+            assert max(opt.norms) > 0.05, opt.norms  # unclipped, the same steps exceed the bound
