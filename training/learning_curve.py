@@ -10,7 +10,9 @@ For each ``RUN_DIR/checkpoints/epoch_NNNN.pt`` (oldest first) the EMA weights ar
 its ``seeds_tried`` attribute). Every checkpoint sees the same seeds. One row per checkpoint goes to
 ``OUT/<task>.csv``: epoch, gradient steps, training minutes so far, validation action MSE, success rate with its
 95% Wilson interval, average jerk, time to complete, and the task's partial-progress metrics (every other
-numeric episode metric: candies in goal, IoU and coverage, insertion depth); ``OUT/<task>.png`` plots them.
+numeric episode metric: candies in goal, IoU and coverage, insertion depth); ``OUT/<task>.png`` plots them, and
+``OUT/<task>.metrics.csv`` is the run's own ``metrics.csv`` (its whole validation curve, for
+``training.compare``).
 
 Rows already in the CSV are kept, so re-running (or ``--watch``, which polls while the run trains in the
 background) only evaluates new checkpoints.
@@ -23,6 +25,7 @@ import csv
 import json
 import math
 import re
+import shutil
 import sys
 import tempfile
 import time
@@ -276,6 +279,7 @@ def main(argv: list[str] | None = None) -> int:
             if not a.watch or any(r["epoch"] >= last_epoch for r in rows):
                 break
             time.sleep(a.poll_s)
+    shutil.copyfile(a.run_dir / "metrics.csv", a.out / f"{stem}.metrics.csv")
     if not rows:
         print(f"{a.run_dir}: no checkpoints yet")
         return 1
@@ -285,7 +289,7 @@ def main(argv: list[str] | None = None) -> int:
             f"{r['epoch']:>5} {r['step']:>7.0f} {r['train_minutes']:>8.1f} {r['val_action_mse']:>8.4f} "
             f"{r['success_rate_%']:>10.1f}  [{r['success_ci95_lo']:.0f}, {r['success_ci95_hi']:.0f}]"
         )
-    print(f"wrote {csv_path} and {png_path}")
+    print(f"wrote {csv_path}, {png_path} and {stem}.metrics.csv")
     return 0
 
 
