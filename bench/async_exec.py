@@ -22,7 +22,6 @@ Writes ``OUT/<task>_episodes.csv`` (one row per episode), ``OUT/<task>.csv`` (me
 from __future__ import annotations
 
 import argparse
-import csv
 import math
 import sys
 import time
@@ -40,6 +39,7 @@ import sim_robot  # noqa: E402
 from client import ActionChunker, PolicyClient  # noqa: E402
 from server.bundle import read_bundle  # noqa: E402
 from sim_robot.rollout import TickDelayedPolicy, run_delayed_episode, run_episode  # noqa: E402
+from training.csv_rows import write_csv_rows  # noqa: E402
 from training.learning_curve import wilson_interval  # noqa: E402
 
 METHODS = ("naive", "ensemble", "weighted", "inpaint")
@@ -85,14 +85,6 @@ def summarise(rows: list[dict]) -> list[dict]:
             }
         )
     return out
-
-
-def write_csv(rows: list[dict], path: Path) -> None:
-    with open(path, "w", newline="") as f:
-        w = csv.DictWriter(f, list(rows[0]))
-        w.writeheader()
-        for r in rows:
-            w.writerow({k: (f"{v:.5g}" if isinstance(v, float) else v) for k, v in r.items()})
 
 
 def plot(summary: list[dict], path: Path, title: str) -> None:
@@ -185,9 +177,9 @@ def main(argv=None) -> int:
                 chunker.close()
         bar.close()
     a.out.mkdir(parents=True, exist_ok=True)
-    write_csv(rows, a.out / f"{task}_episodes.csv")
+    write_csv_rows(rows, a.out / f"{task}_episodes.csv")
     summary = summarise(rows)
-    write_csv(summary, a.out / f"{task}.csv")
+    write_csv_rows(summary, a.out / f"{task}.csv")
     plot(summary, a.out / f"{task}.png", f"{task}: {b.name} v{b.version}, {a.episodes} held-out seeds from {a.seed}")
     print(f"\n{task}, {b.name} v{b.version}: {a.episodes} held-out seeds per cell ({time.perf_counter() - t0:.0f} s)")
     print(f"{'method':>12} {'delay':>6} {'success %':>10} {'95% CI':>10} {'jerk':>14} {'t done s':>12} {'holds':>6}")

@@ -10,7 +10,6 @@ spirals (all 100 points, standardised units). Without clipping the loss spikes t
 from __future__ import annotations
 
 import argparse
-import csv
 import sys
 from pathlib import Path
 
@@ -20,6 +19,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from training import spiral_paper as sp  # noqa: E402
+from training.csv_rows import write_csv_rows  # noqa: E402
 
 
 def main(argv=None) -> int:
@@ -48,10 +48,7 @@ def main(argv=None) -> int:
         print(f"{epoch:>5}" + "".join(f"{v:>14.4f}" for v in cells))
     if a.csv:
         a.csv.parent.mkdir(parents=True, exist_ok=True)
-        with open(a.csv, "w", newline="") as f:
-            w = csv.DictWriter(f, list(rows[0]))
-            w.writeheader()
-            w.writerows({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in r.items()} for r in rows)
+        write_csv_rows(rows, a.csv)
         print(f"wrote {a.csv}")
     return 0
 

@@ -18,7 +18,6 @@ It writes, into DIR:
 from __future__ import annotations
 
 import argparse
-import csv
 import re
 import sys
 from dataclasses import dataclass
@@ -26,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from training.csv_rows import write_csv_rows
 from training.evaluate.stats import epochs_to_threshold, fmt_epochs, fmt_ms, mean_std, read_val_curve
 from training.learning_curve import BASE_FIELDS, read_rows
 
@@ -108,14 +108,6 @@ def convergence_rows(runs: list[Run], val_threshold: float, success_threshold: f
             }
         )
     return out
-
-
-def write_csv(rows: list[dict], path: Path) -> None:
-    with open(path, "w", newline="") as f:
-        w = csv.DictWriter(f, list(rows[0]))
-        w.writeheader()
-        for r in rows:
-            w.writerow({k: ("" if v is None else f"{v:.6g}" if isinstance(v, float) else v) for k, v in r.items()})
 
 
 def markdown(summary: list[dict], conv: list[dict], variants: list[str], a: argparse.Namespace) -> str:
@@ -203,8 +195,8 @@ def main(argv: list[str] | None = None) -> int:
     variants = variants_in_order(runs, [v for v in a.order.split(",") if v])
     summary = summary_rows(runs, variants)
     conv = convergence_rows(runs, a.val_threshold, a.success_threshold)
-    write_csv(summary, a.directory / "summary.csv")
-    write_csv(conv, a.directory / "convergence.csv")
+    write_csv_rows(summary, a.directory / "summary.csv")
+    write_csv_rows(conv, a.directory / "convergence.csv")
     table = markdown(summary, conv, variants, a)
     (a.directory / "summary.md").write_text(table + "\n")
     plot(runs, variants, a, a.directory / "summary.png")

@@ -35,6 +35,7 @@ import numpy as np
 from tqdm import tqdm
 
 from server.launch import LocalServer
+from training.csv_rows import write_csv_rows
 from training.data import collection_attrs
 from training.evaluate.workspace import child_env, run_logged
 from training.export import export
@@ -183,11 +184,7 @@ def read_rows(path: Path) -> list[dict]:
 
 def write_rows(rows: list[dict], path: Path) -> None:
     fields = BASE_FIELDS + sorted({k for r in rows for k in r} - set(BASE_FIELDS))
-    with open(path, "w", newline="") as f:
-        w = csv.DictWriter(f, fields)
-        w.writeheader()
-        for r in sorted(rows, key=lambda r: r["epoch"]):
-            w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in r.items()})
+    write_csv_rows(sorted(rows, key=lambda r: r["epoch"]), path, fields)
 
 
 def plot(rows: list[dict], path: Path, title: str) -> None:

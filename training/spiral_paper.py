@@ -36,7 +36,6 @@ Models (the same encoder, head and drift for both, with the same initialisation 
 
 from __future__ import annotations
 
-import csv
 import json
 import math
 import os
@@ -46,6 +45,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from training.csv_rows import write_csv_rows
 from training.spiral import mean_std, vjp_term
 
 HIDDEN, LAYERS = 128, 2
@@ -269,11 +269,7 @@ def run(
 def write_csv(results: dict, path: str) -> None:
     """One row per model and seed: every held-out MSE (standardised and in the generator's units)."""
     rows = [{"model": key, "seed": seed, **r} for key in ("base", "vjp") for seed, r in enumerate(results[key])]
-    with open(path, "w", newline="") as f:
-        w = csv.DictWriter(f, list(rows[0]))
-        w.writeheader()
-        for r in rows:
-            w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in r.items()})
+    write_csv_rows(rows, path)
 
 
 def format_table(results: dict) -> str:
