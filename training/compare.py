@@ -159,7 +159,7 @@ def plot(runs: list[Run], variants: list[str], a: argparse.Namespace, path: Path
             color=color,
             marker="o",
             capsize=3,
-            label=f"{v} ({len(group)} seeds)",
+            label=f"{v} ({len(group)} training seeds)" if len(group) > 1 else f"{v} (1 training seed)",
         )
         for r in group:
             ax_s.plot(epochs, [r.checkpoints[e]["success_rate_%"] for e in epochs], color=color, alpha=0.25, lw=0.8)
@@ -170,7 +170,7 @@ def plot(runs: list[Run], variants: list[str], a: argparse.Namespace, path: Path
         ax_v.fill_between(val_epochs, np.maximum(m.mean(0) - sd, 1e-6), m.mean(0) + sd, color=color, alpha=0.2)
     ax_s.axhline(a.success_threshold, color="gray", ls="--", lw=1)
     ax_v.axhline(a.val_threshold, color="gray", ls="--", lw=1)
-    ax_s.set_ylim(-2, 102), ax_s.set_ylabel("success % (held-out seeds), mean ± std over training seeds")
+    ax_s.set_ylim(-2, 102), ax_s.set_ylabel("held-out success %, mean ± std")
     ax_v.set_yscale("log"), ax_v.set_ylabel("validation action MSE (normalised)")
     for ax in (ax_s, ax_v):
         ax.set_xlabel("epoch"), ax.grid(alpha=0.3), ax.legend(fontsize=7)
