@@ -39,8 +39,8 @@ import sim_robot  # noqa: E402
 from client import ActionChunker, PolicyClient  # noqa: E402
 from server.bundle import read_bundle  # noqa: E402
 from sim_robot.rollout import TickDelayedPolicy, run_delayed_episode, run_episode  # noqa: E402
-from training.csv_rows import write_csv_rows  # noqa: E402
 from training.learning_curve import wilson_interval  # noqa: E402
+from training.outputs import pyplot, write_csv_rows  # noqa: E402
 
 METHODS = ("naive", "ensemble", "weighted", "inpaint")
 
@@ -88,10 +88,7 @@ def summarise(rows: list[dict]) -> list[dict]:
 
 
 def plot(summary: list[dict], path: Path, title: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     fig, axes = plt.subplots(1, 3, figsize=(15, 4))
     sync = [r for r in summary if r["method"] == "synchronous"]

@@ -19,7 +19,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from training import spiral_paper as sp  # noqa: E402
-from training.csv_rows import write_csv_rows  # noqa: E402
+from training.outputs import write_csv_rows  # noqa: E402
 
 
 def main(argv=None) -> int:

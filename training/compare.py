@@ -25,9 +25,9 @@ from pathlib import Path
 
 import numpy as np
 
-from training.csv_rows import write_csv_rows
 from training.evaluate.stats import epochs_to_threshold, fmt_epochs, fmt_ms, mean_std, read_val_curve
 from training.learning_curve import BASE_FIELDS, read_rows
+from training.outputs import pyplot, write_csv_rows
 
 RUN_CSV = re.compile(r"(?P<variant>.+)_s(?P<seed>\d+)\.csv")
 SUMMARY_METRICS = ("success_rate_%", "val_action_mse", "avg_jerk", "time_to_complete")
@@ -141,10 +141,7 @@ def markdown(summary: list[dict], conv: list[dict], variants: list[str], a: argp
 
 
 def plot(runs: list[Run], variants: list[str], a: argparse.Namespace, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     epochs = common_epochs(runs)
     fig, (ax_s, ax_v) = plt.subplots(1, 2, figsize=(10, 3.8))

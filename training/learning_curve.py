@@ -35,10 +35,10 @@ import numpy as np
 from tqdm import tqdm
 
 from server.launch import LocalServer
-from training.csv_rows import write_csv_rows
 from training.data import collection_attrs
 from training.evaluate.workspace import child_env, run_logged
 from training.export import export
+from training.outputs import pyplot, write_csv_rows
 
 STANDARD_METRICS = ("success", "avg_jerk", "time_to_complete", "episode_time", "steps")
 BASE_FIELDS = [
@@ -188,10 +188,7 @@ def write_rows(rows: list[dict], path: Path) -> None:
 
 
 def plot(rows: list[dict], path: Path, title: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     rows = sorted(rows, key=lambda r: r["epoch"])
     x = [r["train_minutes"] for r in rows]

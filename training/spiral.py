@@ -59,6 +59,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from training.outputs import pyplot
+
 if TYPE_CHECKING:
     from tqdm import tqdm
 
@@ -236,10 +238,7 @@ def save_figure(
     path: str, data: dict[str, np.ndarray], panels: list[tuple[str, np.ndarray, np.ndarray, float]]
 ) -> None:
     """panels: (title, predictions (S, P-1, 2), latents (S, P-1, D), held-out MSE) for the plotted spirals."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     colours = plt.get_cmap("tab10").colors
     fig, axes = plt.subplots(2, len(panels), figsize=(6 * len(panels), 11), squeeze=False)

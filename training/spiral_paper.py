@@ -45,7 +45,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from training.csv_rows import write_csv_rows
+from training.outputs import write_csv_rows
 from training.spiral import mean_std, vjp_term
 
 HIDDEN, LAYERS = 128, 2

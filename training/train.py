@@ -31,6 +31,7 @@ from tqdm import tqdm
 from training import data as data_lib
 from training.config import ALGOS, LOWDIM_ENCODERS, PRESETS, REDUCTIONS, PolicyConfig, TrainConfig
 from training.model import EMA, DiffusionPolicy
+from training.outputs import pyplot
 
 METRIC_FIELDS = [
     "epoch",
@@ -99,10 +100,7 @@ def validation_mse(
 
 
 def plot_losses(csv_path: Path, png_path: Path, title: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     rows = list(csv.DictReader(open(csv_path)))
     if not rows:

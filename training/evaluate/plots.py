@@ -7,23 +7,14 @@ from pathlib import Path
 import numpy as np
 
 from training.evaluate.stats import METHODS, RunResult
-
+from training.outputs import pyplot
 
 # ---------------------------------------------------------------------------------------------- plots
-def _plt():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
 COLORS = {"dp": "tab:blue", "dpag": "tab:orange"}
 
 
 def plot_success_jerk(rows: list[dict], path: Path) -> None:
-    plt = _plt()
+    plt = pyplot()
     tasks = list(dict.fromkeys(r["task"] for r in rows if r["variant"] in METHODS))
     by = {(r["task"], r["variant"]): r for r in rows}
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
@@ -57,7 +48,7 @@ def plot_val_mse(
     title: str = "validation action MSE vs epoch",
     tasks: list[str] | None = None,
 ) -> None:
-    plt = _plt()
+    plt = pyplot()
     tasks = tasks or list(dict.fromkeys(r.task for r in results if r.variant in variants))
     fig, axes = plt.subplots(1, max(1, len(tasks)), figsize=(max(6.0, 4.2 * len(tasks)), 3.6), squeeze=False)
     cmap = plt.get_cmap("tab20")
@@ -84,7 +75,7 @@ def plot_val_mse(
 
 
 def plot_trajectories(results: list[RunResult], path: Path, n_episodes: int = 3) -> None:
-    plt = _plt()
+    plt = pyplot()
     tasks = list(dict.fromkeys(r.task for r in results if r.variant in METHODS))
     fig, axes = plt.subplots(max(1, len(tasks)), 2, figsize=(8, 3.6 * max(1, len(tasks))), squeeze=False)
     for row, task in zip(axes, tasks):
@@ -114,7 +105,7 @@ def plot_trajectories(results: list[RunResult], path: Path, n_episodes: int = 3)
 
 
 def plot_ablation(rows: list[dict], path: Path) -> None:
-    plt = _plt()
+    plt = pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(12, 4))
     names = [r["variant"] for r in rows]
     x = np.arange(len(rows))
