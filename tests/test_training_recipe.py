@@ -1,4 +1,4 @@
-"""The recipe knobs: identity low-dim conditioning, the widened normaliser, the sampler's eps scale (in torch and
+"""The recipe knobs: identity low-dim conditioning, observation noise in training, the widened normaliser, the sampler's eps scale (in torch and
 baked into the exported graph), recipe files as CLI defaults, and the device choice."""
 
 from __future__ import annotations
@@ -34,6 +34,32 @@ def test_identity_lowdim_encoder_conditions_on_the_normalised_values():
     assert torch.isfinite(loss) and "loss_cont" in terms
     with pytest.raises(ValueError, match="lowdim_encoder"):
         PolicyConfig(obs_spec=SPEC, action_dim=2, lowdim_encoder="cnn")
+
+
+def test_obs_noise_perturbs_only_its_key_and_only_in_training():
+    torch.manual_seed(0)
+    pol = DiffusionPolicy(
+        PolicyConfig(
+            obs_spec=SPEC, action_dim=2, down_dims=(16, 32, 64), lowdim_encoder="identity", obs_noise={"agent_pos": 0.5}
+        )
+    )
+    pol.set_normalizer({k: {"scale": [1.0, 1.0], "offset": [0.0, 0.0]} for k in ("action", *SPEC)})
+    obs = {k: torch.zeros(4000, 2, 2) for k in SPEC}
+    noisy = pol.obs_encoder.train()(obs)  # per step: agent_pos (2), goal (2)
+    assert torch.all(noisy[..., 2:] == 0)
+    assert abs(float(noisy[..., :2].std()) - 0.5) < 0.02 and abs(float(noisy[..., :2].mean())) < 0.02
+    assert abs(float(torch.corrcoef(noisy[:, :, 0].T)[0, 1])) < 0.1  # each observation step drawn afresh
+    assert torch.all(pol.obs_encoder.eval()(obs) == 0)  # inference (and so the exported graph) sees it clean
+    with pytest.raises(ValueError, match="obs_noise key 'ball'"):
+        PolicyConfig(obs_spec=SPEC, action_dim=2, obs_noise={"ball": 0.1})
+    with pytest.raises(ValueError, match="finite std"):
+        PolicyConfig(obs_spec=SPEC, action_dim=2, obs_noise={"goal": -1.0})
+    a = train_cli.parse_args(["--data", "x.zarr", "--out", "o", "--obs-noise", "agent_pos=0.004", "goal=0"])
+    assert train_cli.build_configs(a, SPEC, 2)[0].obs_noise == {"agent_pos": 0.004, "goal": 0.0}
+    with pytest.raises(SystemExit, match="expected KEY=NUMBER, got 'agent_pos'"):
+        train_cli.build_configs(
+            train_cli.parse_args(["--data", "x", "--out", "o", "--obs-noise", "agent_pos"]), SPEC, 2
+        )
 
 
 def test_min_range_widens_only_narrow_dimensions_about_their_centre():

@@ -34,6 +34,11 @@ class PolicyConfig:
     # a low-dim dimension whose demonstrated range is narrower than this (in its own units) is normalised as if
     # it spanned this range; 0 is Diffusion Policy's limits normaliser (any range >= 1e-4 becomes [-1, 1])
     obs_min_range: float = 0.0
+    # low-dim key -> std (in the key's own units) of Gaussian noise added to each of its observation steps in
+    # training only: a proprioception key that predicts the next action by itself (the copycat shortcut of
+    # behaviour cloning from observation histories) is made too noisy to copy, so the action must be read
+    # from the keys that set it (candy_push: the pusher's own position against the candies')
+    obs_noise: dict = field(default_factory=dict)
     lowdim_hidden: int = 256  # MLP hidden width for the concatenated low-dimensional keys
     lowdim_feature_dim: int = 64  # MLP output width per observation step
     image_feature_dim: int = 64  # ResNet-18 + spatial-softmax output width per image key and step
@@ -90,6 +95,12 @@ class PolicyConfig:
                 f"n_action_steps={self.n_action_steps} must be in [1, horizon - n_obs_steps + 1]"
                 f" = [1, {self.horizon - self.n_obs_steps + 1}]"
             )
+        for k, std in self.obs_noise.items():
+            if k not in self.obs_spec or self.obs_spec[k]["image"]:
+                known = sorted(q for q, s in self.obs_spec.items() if not s["image"])
+                raise ValueError(f"obs_noise key {k!r} is not a low-dim observation key; they are {known}")
+            if not (std >= 0 and math.isfinite(std)):
+                raise ValueError(f"obs_noise[{k!r}] must be a finite std >= 0, got {std}")
         if self.horizon % (2 ** (len(self.down_dims) - 1)):
             raise ValueError(f"horizon={self.horizon} must be divisible by 2**(len(down_dims)-1)")
         for name in ("sample_eps_scale", "target_scale"):

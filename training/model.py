@@ -185,7 +185,8 @@ class ObsEncoder(nn.Module):
         feats = []
         if self.mlp is not None:
             x = torch.cat(
-                [self.normalizer.normalize(k, obs[k].reshape(b, t, -1).float()) for k in cfg.lowdim_keys], dim=-1
+                [self.normalizer.normalize(k, self._lowdim(obs, k).reshape(b, t, -1)) for k in cfg.lowdim_keys],
+                dim=-1,
             )
             feats.append(self.mlp(x))
         for k in cfg.image_keys:
@@ -194,6 +195,11 @@ class ObsEncoder(nn.Module):
                 img = crop(img, cfg.crop_shape, random=self.training)
             feats.append(self.cnns[k](img).reshape(b, t, -1))
         return torch.cat(feats, dim=-1)
+
+    def _lowdim(self, obs: dict[str, torch.Tensor], key: str) -> torch.Tensor:
+        x = obs[key].float()
+        std = self.cfg.obs_noise.get(key, 0.0)
+        return x + std * torch.randn_like(x) if self.training and std > 0 else x
 
 
 # ----------------------------------------------------------------------------------------------------------

@@ -174,6 +174,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         default=None,
         help="low-dim keys through an MLP (default) or as they are (identity)",
     )
+    p.add_argument(
+        "--obs-noise",
+        nargs="+",
+        default=None,
+        metavar="KEY=STD",
+        help="Gaussian noise (std in the key's units) on a low-dim key's observations, in training only",
+    )
     p.add_argument("--crop", type=int, nargs=2, default=None, help="image crop H W (default 84 84)")
     p.add_argument("--val-steps", type=int, default=10, help="denoising steps for validation sampling (DDIM)")
     p.add_argument("--task", default=None, help="task name recorded in the bundle's training summary")
@@ -200,6 +207,20 @@ def recipe_flags(name_or_path: str) -> dict:
         known = sorted(q.stem for q in RECIPES.glob("*.json"))
         raise SystemExit(f"no recipe {name_or_path!r}: known recipes are {known} (or give a .json path)")
     return {k.replace("-", "_"): v for k, v in json.loads(path.read_text())["flags"].items()}
+
+
+def parse_key_values(items: list[str], flag: str) -> dict[str, float]:
+    """``["ee_pos=0.005", ...]`` -> ``{"ee_pos": 0.005, ...}``."""
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        try:
+            out[key] = float(value)
+        except ValueError:
+            sep = ""
+        if not sep or not key:
+            raise SystemExit(f"{flag}: expected KEY=NUMBER, got {item!r}")
+    return out
 
 
 def build_configs(args: argparse.Namespace, obs_spec: dict, action_dim: int) -> tuple[PolicyConfig, TrainConfig]:
@@ -229,6 +250,8 @@ def build_configs(args: argparse.Namespace, obs_spec: dict, action_dim: int) -> 
     }
     if args.crop is not None:
         overrides["crop_shape"] = tuple(args.crop)
+    if args.obs_noise is not None:
+        overrides["obs_noise"] = parse_key_values(args.obs_noise, "--obs-noise")
     pcfg = PolicyConfig(obs_spec=obs_spec, action_dim=action_dim, algo=args.algo, preset=args.preset, **overrides)
     tdefaults = {}
     if any(s["image"] for s in obs_spec.values()):

@@ -1,0 +1,157 @@
+"""What a policy's action follows (prints, asserts nothing): the gain of a bundle's first executed row to each
+low-dim observation key, beside the expert's own gain, on the states of held-out expert episodes.
+
+    python bench/sensitivity.py BUNDLE_DIR --task candy_push [--when pushing] [--episodes 4] [--csv OUT]
+
+At every ``--every``-th tick of ``--episodes`` expert episodes (seeds 2000...), each coordinate of each low-dim key
+is shifted by ``--delta`` in every observation frame the policy sees (an object that is elsewhere, not a glitch),
+and the first executed row's change over ``--delta`` is one column of the policy's Jacobian. The expert's Jacobian
+is measured the same way on a copy of the expert (its state machine and random stream included), fed the shifted
+newest observation. Per key, the Frobenius norms of both are reported (median and p90 over states), and the
+policy's error ||J_policy - J_expert|| against ||J_expert||.
+
+A policy that copies its own proprioception (behaviour cloning's copycat shortcut) shows a large gain to that key
+where the expert's is small, and a small gain to the key the expert acts on. ``--when ATTR`` keeps the states
+where the expert's attribute ATTR is truthy (candy_push: ``pushing``, the pusher on a candy).
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import csv
+import sys
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+import sim_robot  # noqa: E402
+from client.protocol import executed_rows  # noqa: E402
+from server.bundle import read_bundle  # noqa: E402
+from server.runtime import OrtPolicy  # noqa: E402
+from sim_robot.rollout import Episode  # noqa: E402
+from training.outputs import write_csv_rows  # noqa: E402
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("bundle")
+    ap.add_argument("--task", required=True)
+    ap.add_argument("--episodes", type=int, default=4, help="expert episodes, seeds 2000...")
+    ap.add_argument("--every", type=int, default=3, help="measure every k-th tick")
+    ap.add_argument("--delta", type=float, default=0.005, help="shift per coordinate, in the key's units")
+    ap.add_argument("--samples", type=int, default=8, help="noise seeds averaged per prediction")
+    ap.add_argument("--when", metavar="ATTR", help="only states where the expert's attribute ATTR is truthy")
+    ap.add_argument(
+        "--coords",
+        nargs="+",
+        default=[],
+        metavar="KEY=I,J",
+        help="shift only these coordinates of KEY (candy_push: ee_pos=0,1, as the demonstrations span 4 mm of its z)",
+    )
+    ap.add_argument("--label", help="the rows' name in --csv (default: the bundle's directory name)")
+    ap.add_argument("--csv", help="add one row per key to this CSV (replacing this bundle's rows for --when)")
+    a = ap.parse_args()
+    b = read_bundle(a.bundle)
+    policy = OrtPolicy(b, intra_op_threads=1)
+    keys = sorted(k for k, s in b.obs_spec.items() if not s["image"])
+    coords = {k: list(range(int(np.prod(b.obs_spec[k]["shape"])))) for k in keys}
+    for item in a.coords:
+        key, _, idx = item.partition("=")
+        if key not in coords:
+            raise SystemExit(f"--coords {item!r}: {key!r} is not a low-dim key of the bundle ({keys})")
+        coords[key] = [int(i) for i in idx.split(",")]
+    jac = {k: {"policy": [], "expert": []} for k in keys}
+    env = sim_robot.make(a.task)
+    for seed in range(2000, 2000 + a.episodes):
+        expert = env.make_expert(seed)
+        ep = Episode(env, seed=seed, n_obs_steps=b.n_obs_steps)
+        tick = 0
+        while not ep.done:
+            before = copy.deepcopy(expert)
+            action = np.asarray(expert.act(ep.obs), dtype=float)
+            if tick % a.every == 0 and (a.when is None or getattr(expert, a.when)):
+                for k in keys:
+                    jac[k]["policy"].append(policy_jacobian(policy, ep.obs_stack(), k, coords[k], a.delta, a.samples))
+                    jac[k]["expert"].append(expert_jacobian(before, ep.obs, k, coords[k], a.delta, action))
+            tick += 1
+            if ep.tick(action):
+                break
+    env.close()
+    n = len(jac[keys[0]]["policy"])
+    if n == 0:
+        raise SystemExit(f"no state matched --when {a.when!r}")
+    print(f"bundle {b.name}/{b.version}, task {a.task}, {n} states" + (f" where expert.{a.when}" if a.when else ""))
+    print(f"  {'key':10s} {'|J| expert':>11s} {'|J| policy':>11s} {'followed':>9s} {'unexpected':>11s}   (medians)")
+    rows = []
+    for k in keys:
+        je, jp = np.asarray(jac[k]["expert"]), np.asarray(jac[k]["policy"])
+        ne, npol = np.linalg.norm(je, axis=(1, 2)), np.linalg.norm(jp, axis=(1, 2))
+        # followed: the share of the expert's response that the policy reproduces (1: all of it, 0: none), on the
+        # states where the expert responds; unexpected: what the policy responds beyond that
+        responds = ne > 0.1
+        followed = np.einsum("nij,nij->n", jp, je)[responds] / ne[responds] ** 2
+        unexpected = np.linalg.norm(
+            jp - np.where(responds, np.einsum("nij,nij->n", jp, je) / np.maximum(ne, 1e-9) ** 2, 0)[:, None, None] * je,
+            axis=(1, 2),
+        )
+        row = {
+            "bundle": a.label or Path(a.bundle).name,
+            "task": a.task,
+            "when": a.when or "",
+            "states": n,
+            "key": k + ("" if len(coords[k]) == int(np.prod(b.obs_spec[k]["shape"])) else str(coords[k])),
+            "expert_gain": float(np.median(ne)),
+            "policy_gain": float(np.median(npol)),
+            "followed": float(np.median(followed)) if responds.any() else None,
+            "unexpected_gain": float(np.median(unexpected)),
+        }
+        rows.append(row)
+        fol = "-" if row["followed"] is None else f"{row['followed']:.2f}"
+        print(
+            f"  {row['key']:10s} {row['expert_gain']:11.2f} {row['policy_gain']:11.2f} {fol:>9s} {row['unexpected_gain']:11.2f}"
+        )
+    if a.csv:
+        kept = []
+        if Path(a.csv).exists():  # a rerun of the same bundle and filter replaces its rows
+            with open(a.csv, newline="") as f:
+                kept = [
+                    r for r in csv.DictReader(f) if (r["bundle"], r["when"]) != (rows[0]["bundle"], rows[0]["when"])
+                ]
+        write_csv_rows(kept + rows, a.csv)
+
+
+def policy_jacobian(
+    policy: OrtPolicy, stack: dict[str, np.ndarray], key: str, coords: list[int], delta: float, samples: int
+) -> np.ndarray:
+    """d(first executed row) / d(key[coords]), (action_dim, len(coords)), every observation frame shifted alike;
+    the same noise seeds for the base and every shift, averaged over ``samples`` of them."""
+    b = policy.bundle
+    variants = [stack]
+    for j in coords:
+        shifted = {k: v.astype(np.float32, copy=True) for k, v in stack.items()}
+        shifted[key].reshape(len(shifted[key]), -1)[:, j] += delta
+        variants.append(shifted)
+    obs = {k: np.repeat(np.stack([v[k] for v in variants]), samples, axis=0) for k in stack}
+    seeds = list(range(samples)) * len(variants)
+    chunks = policy.predict(obs, policy.noise(seeds, b.default_steps), b.default_steps)
+    first = np.array([executed_rows(c, b.n_obs_steps, b.n_action_steps)[0] for c in chunks])
+    first = first.reshape(len(variants), samples, -1).mean(axis=1)
+    return ((first[1:] - first[0]) / delta).T
+
+
+def expert_jacobian(expert, obs: dict, key: str, coords: list[int], delta: float, action: np.ndarray) -> np.ndarray:
+    """The same Jacobian for the expert, each shift acted on by a fresh copy of its state before this tick."""
+    cols = []
+    for j in coords:
+        shifted = {k: np.array(v, dtype=float, copy=True) for k, v in obs.items()}
+        shifted[key].reshape(-1)[j] += delta
+        cols.append((np.asarray(copy.deepcopy(expert).act(shifted), dtype=float) - action) / delta)
+    return np.array(cols).T
+
+
+if __name__ == "__main__":
+    main()
