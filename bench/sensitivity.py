@@ -88,32 +88,14 @@ def main() -> None:
     print(f"  {'key':10s} {'|J| expert':>11s} {'|J| policy':>11s} {'followed':>9s} {'unexpected':>11s}   (medians)")
     rows = []
     for k in keys:
-        je, jp = np.asarray(jac[k]["expert"]), np.asarray(jac[k]["policy"])
-        ne, npol = np.linalg.norm(je, axis=(1, 2)), np.linalg.norm(jp, axis=(1, 2))
-        # followed: the share of the expert's response that the policy reproduces (1: all of it, 0: none), on the
-        # states where the expert responds; unexpected: what the policy responds beyond that
-        responds = ne > 0.1
-        followed = np.einsum("nij,nij->n", jp, je)[responds] / ne[responds] ** 2
-        unexpected = np.linalg.norm(
-            jp - np.where(responds, np.einsum("nij,nij->n", jp, je) / np.maximum(ne, 1e-9) ** 2, 0)[:, None, None] * je,
-            axis=(1, 2),
-        )
-        row = {
-            "bundle": a.label or Path(a.bundle).name,
-            "task": a.task,
-            "when": a.when or "",
-            "states": n,
-            "key": k + ("" if len(coords[k]) == int(np.prod(b.obs_spec[k]["shape"])) else str(coords[k])),
-            "expert_gain": float(np.median(ne)),
-            "policy_gain": float(np.median(npol)),
-            "followed": float(np.median(followed)) if responds.any() else None,
-            "unexpected_gain": float(np.median(unexpected)),
-        }
+        row = {"bundle": a.label or Path(a.bundle).name, "task": a.task, "when": a.when or "", "states": n}
+        whole = len(coords[k]) == int(np.prod(b.obs_spec[k]["shape"]))
+        row["key"] = k if whole else f"{k}{coords[k]}"
+        row.update(summarise(np.asarray(jac[k]["expert"]), np.asarray(jac[k]["policy"])))
         rows.append(row)
         fol = "-" if row["followed"] is None else f"{row['followed']:.2f}"
-        print(
-            f"  {row['key']:10s} {row['expert_gain']:11.2f} {row['policy_gain']:11.2f} {fol:>9s} {row['unexpected_gain']:11.2f}"
-        )
+        print(f"  {row['key']:10s} {row['expert_gain']:11.2f} {row['policy_gain']:11.2f} {fol:>9s} ", end="")
+        print(f"{row['unexpected_gain']:11.2f}")
     if a.csv:
         kept = []
         if Path(a.csv).exists():  # a rerun of the same bundle and filter replaces its rows
@@ -122,6 +104,22 @@ def main() -> None:
                     r for r in csv.DictReader(f) if (r["bundle"], r["when"]) != (rows[0]["bundle"], rows[0]["when"])
                 ]
         write_csv_rows(kept + rows, a.csv)
+
+
+def summarise(je: np.ndarray, jp: np.ndarray) -> dict:
+    """Medians over states of the expert's and the policy's Jacobians (n, action_dim, coords): their norms; the share
+    of the expert's response the policy reproduces (its projection on J_expert: 1 all of it, 0 none), on the states
+    where the expert responds; and what the policy responds beyond that projection."""
+    ne, npol = np.linalg.norm(je, axis=(1, 2)), np.linalg.norm(jp, axis=(1, 2))
+    responds = ne > 0.1
+    share = np.where(responds, np.einsum("nij,nij->n", jp, je) / np.maximum(ne, 1e-9) ** 2, 0.0)
+    beyond = np.linalg.norm(jp - share[:, None, None] * je, axis=(1, 2))
+    return {
+        "expert_gain": float(np.median(ne)),
+        "policy_gain": float(np.median(npol)),
+        "followed": float(np.median(share[responds])) if responds.any() else None,
+        "unexpected_gain": float(np.median(beyond)),
+    }
 
 
 def policy_jacobian(
