@@ -13,7 +13,7 @@ import torch
 from training import diffusion
 from training import train as train_cli
 from training.config import PolicyConfig
-from training.export import export, load_policy
+from training.export import export, export_onnx, load_policy
 from training.model import DiffusionPolicy, limits_stats
 
 SPEC = {
@@ -61,6 +61,16 @@ def test_obs_noise_perturbs_only_its_key_and_only_in_training():
         train_cli.build_configs(
             train_cli.parse_args(["--data", "x", "--out", "o", "--obs-noise", "agent_pos"]), SPEC, 2
         )
+
+
+def test_export_leaves_a_policy_with_training_only_noise_in_eval_mode(tmp_path):
+    torch.manual_seed(0)
+    pol = DiffusionPolicy(
+        PolicyConfig(obs_spec=SPEC, action_dim=2, down_dims=(16, 32, 64), obs_noise={"agent_pos": 0.5})
+    )
+    pol.set_normalizer({k: {"scale": [1.0, 1.0], "offset": [0.0, 0.0]} for k in ("action", *SPEC)})
+    export_onnx(pol.eval(), tmp_path)  # torch.onnx.export restores the wrapper's mode, a fresh module's is training
+    assert not any(m.training for m in pol.modules())  # else the parity check that follows compares noisy torch
 
 
 def test_min_range_widens_only_narrow_dimensions_about_their_centre():

@@ -78,7 +78,7 @@ def export_onnx(policy: DiffusionPolicy, out: Path) -> None:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         torch.onnx.export(
-            ObsEncoderGraph(policy, keys),
+            ObsEncoderGraph(policy, keys).eval(),  # a fresh module is in training mode, and export restores it
             tuple(obs[k] for k in keys),
             str(out / bundle_lib.OBS_ENCODER),
             input_names=keys,
@@ -88,7 +88,7 @@ def export_onnx(policy: DiffusionPolicy, out: Path) -> None:
             dynamic_axes={**{k: batch for k in keys}, "global_cond": batch},
         )
         torch.onnx.export(
-            NoisePredGraph(policy),
+            NoisePredGraph(policy).eval(),
             (sample, timestep, cond),
             str(out / bundle_lib.NOISE_PRED),
             input_names=["sample", "timestep", "global_cond"],
