@@ -39,6 +39,10 @@ class PolicyConfig:
     # behaviour cloning from observation histories) is made too noisy to copy, so the action must be read
     # from the keys that set it (candy_push: the pusher's own position against the candies')
     obs_noise: dict = field(default_factory=dict)
+    # low-dim key -> [reference key, m]: also condition on each consecutive group of m of the key's coordinates minus
+    # the reference's first m, computed inside the exported graph (candy_push: every candy's x, y relative to the
+    # pusher's, so that "where is the candy from the pusher" is an input, not a difference the network must learn)
+    obs_relative: dict = field(default_factory=dict)
     lowdim_hidden: int = 256  # MLP hidden width for the concatenated low-dimensional keys
     lowdim_feature_dim: int = 64  # MLP output width per observation step
     image_feature_dim: int = 64  # ResNet-18 + spatial-softmax output width per image key and step
@@ -101,6 +105,17 @@ class PolicyConfig:
                 raise ValueError(f"obs_noise key {k!r} is not a low-dim observation key; they are {known}")
             if not (std >= 0 and math.isfinite(std)):
                 raise ValueError(f"obs_noise[{k!r}] must be a finite std >= 0, got {std}")
+        for k, (ref, m) in self.obs_relative.items():
+            lowdim = {q: int(math.prod(s["shape"])) for q, s in self.obs_spec.items() if not s["image"]}
+            if k not in lowdim or ref not in lowdim:
+                raise ValueError(
+                    f"obs_relative {k!r} -> {ref!r}: both must be low-dim observation keys ({sorted(lowdim)})"
+                )
+            if not (isinstance(m, int) and 1 <= m <= lowdim[ref] and lowdim[k] % m == 0):
+                raise ValueError(
+                    f"obs_relative {k!r} -> {ref!r}: m={m!r} must divide {k}'s {lowdim[k]} coordinates and be at most"
+                    f" {ref}'s {lowdim[ref]}"
+                )
         if self.horizon % (2 ** (len(self.down_dims) - 1)):
             raise ValueError(f"horizon={self.horizon} must be divisible by 2**(len(down_dims)-1)")
         for name in ("sample_eps_scale", "target_scale"):
@@ -128,6 +143,11 @@ class PolicyConfig:
     @property
     def lowdim_keys(self) -> list[str]:
         return sorted(k for k, s in self.obs_spec.items() if not s["image"])
+
+    @property
+    def relative_features(self) -> dict[str, tuple[str, str, int]]:
+        """Derived low-dim feature name -> (key, reference key, m), see ``obs_relative``."""
+        return {f"{k}_minus_{ref}": (k, ref, m) for k, (ref, m) in sorted(self.obs_relative.items())}
 
     @property
     def reference(self) -> bool:

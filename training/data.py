@@ -13,7 +13,7 @@ import torch
 import zarr
 from numpy.typing import ArrayLike
 
-from training.model import limits_stats
+from training.model import limits_stats, relative_to
 
 
 def read_replay_buffer(path: str, keys: list[str] | None = None) -> tuple[dict[str, np.ndarray], np.ndarray]:
@@ -116,11 +116,18 @@ class SequenceDataset(torch.utils.data.Dataset):
         return {"obs": {k: v[0] for k, v in b["obs"].items()}, "action": b["action"][0]}
 
 
-def normalizer_stats(data: dict[str, np.ndarray], obs_spec: dict, obs_min_range: float = 0.0) -> dict:
-    """Limits statistics for the action and every low-dim key, computed on the training data (a low-dim
-    dimension narrower than ``obs_min_range`` is widened to it, see ``limits_stats``)."""
+def normalizer_stats(
+    data: dict[str, np.ndarray], obs_spec: dict, obs_min_range: float = 0.0, relative_features: dict | None = None
+) -> dict:
+    """Limits statistics for the action, every low-dim key and every derived relative feature
+    (``PolicyConfig.relative_features``), computed on the training data (a low-dim dimension narrower than
+    ``obs_min_range`` is widened to it, see ``limits_stats``)."""
+    relative_features = relative_features or {}
     stats = {"action": limits_stats(data["action"])}
     for k, s in obs_spec.items():
         if not s["image"]:
             stats[k] = limits_stats(data[k].reshape(len(data[k]), -1), min_range=obs_min_range)
+    for name, (k, ref, m) in relative_features.items():
+        flat = {q: data[q].reshape(len(data[q]), -1).astype(np.float64) for q in (k, ref)}
+        stats[name] = limits_stats(relative_to(flat[k], flat[ref], m), min_range=obs_min_range)
     return stats

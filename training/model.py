@@ -39,6 +39,11 @@ def limits_stats(x: np.ndarray, range_eps: float = 1e-4, min_range: float = 0.0)
     return {"scale": scale.astype(np.float32).tolist(), "offset": offset.astype(np.float32).tolist()}
 
 
+def relative_to(x, ref, m: int):
+    """Each consecutive group of m coordinates of x minus ref's first m; numpy arrays or tensors (..., dim)."""
+    return (x.reshape(*x.shape[:-1], -1, m) - ref[..., None, :m]).reshape(x.shape)
+
+
 class Normalizer(nn.Module):
     """Affine normalisation for the action and each low-dim key; parameters are buffers in the state dict."""
 
@@ -159,6 +164,7 @@ class ObsEncoder(nn.Module):
         self.cfg = cfg
         spec = cfg.obs_spec
         lowdim = {k: int(np.prod(spec[k]["shape"])) for k in cfg.lowdim_keys}
+        lowdim.update({name: lowdim[k] for name, (k, _, _) in cfg.relative_features.items()})
         self.normalizer = Normalizer(lowdim)
         self.feature_dim = 0
         self.mlp = None
@@ -184,10 +190,10 @@ class ObsEncoder(nn.Module):
         b, t = next(iter(obs.values())).shape[:2]
         feats = []
         if self.mlp is not None:
-            x = torch.cat(
-                [self.normalizer.normalize(k, self._lowdim(obs, k).reshape(b, t, -1)) for k in cfg.lowdim_keys],
-                dim=-1,
-            )
+            raw = {k: self._lowdim(obs, k).reshape(b, t, -1) for k in cfg.lowdim_keys}
+            for name, (k, ref, m) in cfg.relative_features.items():
+                raw[name] = relative_to(raw[k], raw[ref], m)
+            x = torch.cat([self.normalizer.normalize(k, v) for k, v in raw.items()], dim=-1)
             feats.append(self.mlp(x))
         for k in cfg.image_keys:
             img = obs[k].reshape(b * t, *obs[k].shape[2:]).permute(0, 3, 1, 2).float() / 127.5 - 1.0
@@ -328,7 +334,9 @@ class DiffusionPolicy(nn.Module):
         self.obs_encoder.normalizer.set_stats(stats)
 
     def normalizer_stats(self) -> dict:
-        return {"action": self.action_normalizer.stats()["action"], "obs": self.obs_encoder.normalizer.stats()}
+        """The bundle's ``normalizer``: the action's and each observation key's (derived features stay in the graph)."""
+        obs = {k: v for k, v in self.obs_encoder.normalizer.stats().items() if k in self.cfg.obs_spec}
+        return {"action": self.action_normalizer.stats()["action"], "obs": obs}
 
     def forward(self, batch: dict) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """Training loss on a batch {"obs": {key: (B, To, ...)}, "action": (B, horizon, A)}; returns (loss, terms)."""

@@ -181,6 +181,13 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         metavar="KEY=STD",
         help="Gaussian noise (std in the key's units) on a low-dim key's observations, in training only",
     )
+    p.add_argument(
+        "--obs-relative",
+        nargs="+",
+        default=None,
+        metavar="KEY=REF:M",
+        help="also condition on KEY's groups of M coordinates minus REF's first M (candies=ee_pos:2)",
+    )
     p.add_argument("--crop", type=int, nargs=2, default=None, help="image crop H W (default 84 84)")
     p.add_argument("--val-steps", type=int, default=10, help="denoising steps for validation sampling (DDIM)")
     p.add_argument("--task", default=None, help="task name recorded in the bundle's training summary")
@@ -223,6 +230,18 @@ def parse_key_values(items: list[str], flag: str) -> dict[str, float]:
     return out
 
 
+def parse_relative(items: list[str]) -> dict[str, list]:
+    """``["candies=ee_pos:2"]`` -> ``{"candies": ["ee_pos", 2]}``."""
+    out = {}
+    for item in items:
+        key, _, rest = item.partition("=")
+        ref, _, m = rest.partition(":")
+        if not (key and ref and m.isdigit()):
+            raise SystemExit(f"--obs-relative: expected KEY=REF:M, got {item!r}")
+        out[key] = [ref, int(m)]
+    return out
+
+
 def build_configs(args: argparse.Namespace, obs_spec: dict, action_dim: int) -> tuple[PolicyConfig, TrainConfig]:
     overrides = {
         k: getattr(args, k)
@@ -250,6 +269,8 @@ def build_configs(args: argparse.Namespace, obs_spec: dict, action_dim: int) -> 
     }
     if args.crop is not None:
         overrides["crop_shape"] = tuple(args.crop)
+    if args.obs_relative is not None:
+        overrides["obs_relative"] = parse_relative(args.obs_relative)
     if args.obs_noise is not None:
         overrides["obs_noise"] = parse_key_values(args.obs_noise, "--obs-noise")
     pcfg = PolicyConfig(obs_spec=obs_spec, action_dim=action_dim, algo=args.algo, preset=args.preset, **overrides)
@@ -305,7 +326,7 @@ def main(argv: list[str] | None = None) -> int:
 
     torch.manual_seed(tcfg.seed)
     policy = DiffusionPolicy(pcfg).to(device)
-    policy.set_normalizer(data_lib.normalizer_stats(data, pcfg.obs_spec, pcfg.obs_min_range))
+    policy.set_normalizer(data_lib.normalizer_stats(data, pcfg.obs_spec, pcfg.obs_min_range, pcfg.relative_features))
     ema = EMA(policy, tcfg.ema_power, tcfg.ema_max_decay)
     model = torch.nn.parallel.DistributedDataParallel(policy) if world > 1 else policy
     opt = torch.optim.AdamW(
