@@ -1,4 +1,5 @@
-"""The recipe knobs: identity low-dim conditioning, observation noise in training, the widened normaliser, the
+"""The recipe knobs: identity low-dim conditioning, observation noise in training, relative features, the widened
+normaliser, the
 sampler's eps scale (in torch and baked into the exported graph), recipe files as CLI defaults, and the device
 choice."""
 
@@ -13,6 +14,7 @@ import torch
 from training import diffusion
 from training import train as train_cli
 from training.config import PolicyConfig
+from training.data import normalizer_stats
 from training.export import export, export_onnx, load_policy
 from training.model import DiffusionPolicy, limits_stats
 
@@ -60,6 +62,45 @@ def test_obs_noise_perturbs_only_its_key_and_only_in_training():
     with pytest.raises(SystemExit, match="expected KEY=NUMBER, got 'agent_pos'"):
         train_cli.build_configs(
             train_cli.parse_args(["--data", "x", "--out", "o", "--obs-noise", "agent_pos"]), SPEC, 2
+        )
+
+
+def test_relative_features_condition_on_a_key_minus_its_reference():
+    spec = {
+        "candies": {"shape": [4], "dtype": "float32", "image": False},
+        "ee_pos": {"shape": [3], "dtype": "float32", "image": False},
+    }
+    cfg = PolicyConfig(
+        obs_spec=spec,
+        action_dim=2,
+        down_dims=(16, 32, 64),
+        lowdim_encoder="identity",
+        obs_relative={"candies": ["ee_pos", 2]},
+    )
+    data = {
+        "candies": np.array([[1.0, 2.0, 3.0, 4.0], [3.0, 2.0, 5.0, 0.0]], np.float32),
+        "ee_pos": np.array([[1.0, 1.0, 9.0], [2.0, 0.0, 9.0]], np.float32),
+        "action": np.zeros((2, 2), np.float32),
+    }
+    stats = normalizer_stats(data, spec, relative_features=cfg.relative_features)
+    # relative: [[0, 1, 2, 3], [1, 2, 3, 0]] -> ranges [0, 1], [1, 2], [2, 3], [0, 3]
+    np.testing.assert_allclose(stats["candies_minus_ee_pos"]["scale"], [2, 2, 2, 2 / 3], rtol=1e-6)
+    pol = DiffusionPolicy(cfg)
+    pol.set_normalizer(stats)
+    cond = pol.eval().global_cond({k: torch.from_numpy(data[k][None]) for k in spec})  # 2 steps: the 2 rows
+    rel = np.array([[0.0, 1.0, 2.0, 3.0], [1.0, 2.0, 3.0, 0.0]])
+    want_rel = rel * np.array([2, 2, 2, 2 / 3]) + np.array(stats["candies_minus_ee_pos"]["offset"])
+    np.testing.assert_allclose(cond.numpy().reshape(2, -1)[:, -4:], want_rel, atol=1e-5)  # after candies, ee_pos
+    assert set(pol.normalizer_stats()["obs"]) == {"candies", "ee_pos"}  # the bundle names observation keys only
+    with pytest.raises(ValueError, match="m=3 must divide candies's 4"):
+        PolicyConfig(obs_spec=spec, action_dim=2, obs_relative={"candies": ["ee_pos", 3]})
+    with pytest.raises(ValueError, match="both must be low-dim observation keys"):
+        PolicyConfig(obs_spec=spec, action_dim=2, obs_relative={"candies": ["ball", 2]})
+    a = train_cli.parse_args(["--data", "x", "--out", "o", "--obs-relative", "candies=ee_pos:2"])
+    assert train_cli.build_configs(a, spec, 2)[0].obs_relative == {"candies": ["ee_pos", 2]}
+    with pytest.raises(SystemExit, match="expected KEY=REF:M"):
+        train_cli.build_configs(
+            train_cli.parse_args(["--data", "x", "--out", "o", "--obs-relative", "candies"]), spec, 2
         )
 
 
