@@ -1,7 +1,6 @@
 """The recipe knobs: identity low-dim conditioning, observation noise in training, relative features, the widened
-normaliser, the
-sampler's eps scale (in torch and baked into the exported graph), recipe files as CLI defaults, and the device
-choice."""
+normaliser, the sampler's eps scale (in torch and baked into the exported graph), recipe files as CLI defaults, and
+the device choice."""
 
 from __future__ import annotations
 
