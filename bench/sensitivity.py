@@ -2,6 +2,7 @@
 low-dim observation key, beside the expert's own gain, on the states of held-out expert episodes.
 
     python bench/sensitivity.py BUNDLE_DIR --task candy_push [--when pushing] [--episodes 4] [--csv OUT]
+    python bench/sensitivity.py --regression DEMOS.zarr --task candy_push ...   (a plain regression, no diffusion)
 
 At every ``--every``-th tick of ``--episodes`` expert episodes (seeds 2000...), each coordinate of each low-dim key
 is shifted by ``--delta`` in every observation frame the policy sees (an object that is elsewhere, not a glitch),
@@ -13,6 +14,10 @@ policy's error ||J_policy - J_expert|| against ||J_expert||.
 A policy that copies its own proprioception (behaviour cloning's copycat shortcut) shows a large gain to that key
 where the expert's is small, and a small gain to the key the expert acts on. ``--when ATTR`` keeps the states
 where the expert's attribute ATTR is truthy (candy_push: ``pushing``, the pusher on a candy).
+
+``--regression DEMOS``: instead of a bundle, measure a plain MLP (3 x 512, Mish) fitted by least squares to the
+expert's action from the same observation window of DEMOS, for ``--regression-epochs``: whether a shortcut belongs
+to the diffusion policy or to what the demonstrations teach any regression.
 """
 
 from __future__ import annotations
@@ -38,7 +43,10 @@ from training.outputs import write_csv_rows  # noqa: E402
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("bundle")
+    ap.add_argument("bundle", nargs="?", help="a bundle directory (or give --regression)")
+    ap.add_argument("--regression", metavar="DEMOS", help="measure a plain MLP regression fitted to these demos")
+    ap.add_argument("--regression-epochs", type=int, default=100)
+    ap.add_argument("--regression-obs-steps", type=int, default=2, help="the regression's observation window")
     ap.add_argument("--task", required=True)
     ap.add_argument("--episodes", type=int, default=4, help="expert episodes, seeds 2000...")
     ap.add_argument("--every", type=int, default=3, help="measure every k-th tick")
@@ -55,27 +63,35 @@ def main() -> None:
     ap.add_argument("--label", help="the rows' name in --csv (default: the bundle's directory name)")
     ap.add_argument("--csv", help="add one row per key to this CSV (replacing this bundle's rows for --when)")
     a = ap.parse_args()
-    b = read_bundle(a.bundle)
-    policy = OrtPolicy(b, intra_op_threads=1)
-    keys = sorted(k for k, s in b.obs_spec.items() if not s["image"])
-    coords = {k: list(range(int(np.prod(b.obs_spec[k]["shape"])))) for k in keys}
+    if (a.bundle is None) == (a.regression is None):
+        raise SystemExit("give a bundle directory or --regression DEMOS, not both")
+    if a.bundle:
+        b = read_bundle(a.bundle)
+        obs_spec, n_obs_steps, name = b.obs_spec, b.n_obs_steps, f"bundle {b.name}/{b.version}"
+        first_row = bundle_first_row(OrtPolicy(b, intra_op_threads=1), a.samples)
+    else:
+        obs_spec, n_obs_steps = sim_robot.make(a.task).obs_spec, a.regression_obs_steps
+        first_row, fit = regression_first_row(a.regression, obs_spec, n_obs_steps, a.regression_epochs)
+        name = f"MLP regression on {Path(a.regression).name} ({a.regression_epochs} epochs, {fit})"
+    keys = sorted(k for k, s in obs_spec.items() if not s["image"])
+    coords = {k: list(range(int(np.prod(obs_spec[k]["shape"])))) for k in keys}
     for item in a.coords:
         key, _, idx = item.partition("=")
         if key not in coords:
-            raise SystemExit(f"--coords {item!r}: {key!r} is not a low-dim key of the bundle ({keys})")
+            raise SystemExit(f"--coords {item!r}: {key!r} is not a low-dim key ({keys})")
         coords[key] = [int(i) for i in idx.split(",")]
     jac = {k: {"policy": [], "expert": []} for k in keys}
     env = sim_robot.make(a.task)
     for seed in range(2000, 2000 + a.episodes):
         expert = env.make_expert(seed)
-        ep = Episode(env, seed=seed, n_obs_steps=b.n_obs_steps)
+        ep = Episode(env, seed=seed, n_obs_steps=n_obs_steps)
         tick = 0
         while not ep.done:
             before = copy.deepcopy(expert)
             action = np.asarray(expert.act(ep.obs), dtype=float)
             if tick % a.every == 0 and (a.when is None or getattr(expert, a.when)):
                 for k in keys:
-                    jac[k]["policy"].append(policy_jacobian(policy, ep.obs_stack(), k, coords[k], a.delta, a.samples))
+                    jac[k]["policy"].append(policy_jacobian(first_row, ep.obs_stack(), k, coords[k], a.delta))
                     jac[k]["expert"].append(expert_jacobian(before, ep.obs, k, coords[k], a.delta, action))
             tick += 1
             if ep.tick(action):
@@ -84,12 +100,17 @@ def main() -> None:
     n = len(jac[keys[0]]["policy"])
     if n == 0:
         raise SystemExit(f"no state matched --when {a.when!r}")
-    print(f"bundle {b.name}/{b.version}, task {a.task}, {n} states" + (f" where expert.{a.when}" if a.when else ""))
+    print(f"{name}, task {a.task}, {n} states" + (f" where expert.{a.when}" if a.when else ""))
     print(f"  {'key':10s} {'|J| expert':>11s} {'|J| policy':>11s} {'followed':>9s} {'unexpected':>11s}   (medians)")
     rows = []
     for k in keys:
-        row = {"bundle": a.label or Path(a.bundle).name, "task": a.task, "when": a.when or "", "states": n}
-        whole = len(coords[k]) == int(np.prod(b.obs_spec[k]["shape"]))
+        row = {
+            "bundle": a.label or Path(a.bundle or a.regression).name,
+            "task": a.task,
+            "when": a.when or "",
+            "states": n,
+        }
+        whole = len(coords[k]) == int(np.prod(obs_spec[k]["shape"]))
         row["key"] = k if whole else f"{k}{coords[k]}"
         row.update(summarise(np.asarray(jac[k]["expert"]), np.asarray(jac[k]["policy"])))
         rows.append(row)
@@ -122,23 +143,83 @@ def summarise(je: np.ndarray, jp: np.ndarray) -> dict:
     }
 
 
-def policy_jacobian(
-    policy: OrtPolicy, stack: dict[str, np.ndarray], key: str, coords: list[int], delta: float, samples: int
-) -> np.ndarray:
-    """d(first executed row) / d(key[coords]), (action_dim, len(coords)), every observation frame shifted alike;
-    the same noise seeds for the base and every shift, averaged over ``samples`` of them."""
+def bundle_first_row(policy: OrtPolicy, samples: int):
+    """(N, T, ...) observation stacks -> (N, action_dim) first executed rows, each the mean over ``samples`` noise
+    seeds, the same seeds for every stack (so that a shift's effect is not sampling noise)."""
     b = policy.bundle
+
+    def first_row(obs: dict[str, np.ndarray]) -> np.ndarray:
+        n = len(next(iter(obs.values())))
+        stacked = {k: np.repeat(v, samples, axis=0) for k, v in obs.items()}
+        chunks = policy.predict(stacked, policy.noise(list(range(samples)) * n, b.default_steps), b.default_steps)
+        rows = np.array([executed_rows(c, b.n_obs_steps, b.n_action_steps)[0] for c in chunks])
+        return rows.reshape(n, samples, -1).mean(axis=1)
+
+    return first_row
+
+
+def regression_first_row(demos: str, obs_spec: dict, n_obs_steps: int, epochs: int):
+    """A plain MLP fitted to the expert's action at each tick from the window of the last ``n_obs_steps``
+    observations (clipped at the episode start, as a rollout pads), every low-dim key normalised to [-1, 1]."""
+    import torch
+
+    from training.data import read_replay_buffer
+    from training.model import limits_stats
+
+    keys = sorted(k for k, s in obs_spec.items() if not s["image"])
+    data, ends = read_replay_buffer(demos, keys)
+    starts = np.r_[0, ends[:-1]]
+    ticks = np.arange(len(data["action"]))
+    first = np.repeat(starts, np.diff(np.r_[0, ends]))
+    window = np.maximum(ticks[:, None] - np.arange(n_obs_steps - 1, -1, -1), first[:, None])
+    x = np.concatenate([data[k].reshape(len(ticks), -1)[window].reshape(len(ticks), -1) for k in keys], axis=1)
+    xs, ys = limits_stats(x), limits_stats(data["action"])
+    xt = torch.tensor(x * np.asarray(xs["scale"]) + np.asarray(xs["offset"]), dtype=torch.float32)
+    yt = torch.tensor(data["action"] * np.asarray(ys["scale"]) + np.asarray(ys["offset"]), dtype=torch.float32)
+    torch.manual_seed(0)
+    width = 512
+    net = torch.nn.Sequential(
+        torch.nn.Linear(x.shape[1], width),
+        torch.nn.Mish(),
+        torch.nn.Linear(width, width),
+        torch.nn.Mish(),
+        torch.nn.Linear(width, width),
+        torch.nn.Mish(),
+        torch.nn.Linear(width, yt.shape[1]),
+    )
+    opt = torch.optim.AdamW(net.parameters(), lr=1e-3)
+    steps = epochs * -(-len(xt) // 256)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
+    for _ in range(epochs):
+        for idx in torch.randperm(len(xt)).split(256):
+            loss = torch.nn.functional.mse_loss(net(xt[idx]), yt[idx])
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            sched.step()
+    with torch.no_grad():
+        err = (net(xt) - yt) / torch.tensor(ys["scale"])
+    fit = f"training RMSE {float(err.square().mean().sqrt()) * 1e3:.2f} mm"
+
+    def first_row(obs: dict[str, np.ndarray]) -> np.ndarray:
+        n = len(next(iter(obs.values())))
+        flat = np.concatenate([obs[k].reshape(n, -1) for k in keys], axis=1)
+        with torch.no_grad():
+            y = net(torch.tensor(flat * np.asarray(xs["scale"]) + np.asarray(xs["offset"]), dtype=torch.float32))
+        return ((y.numpy() - np.asarray(ys["offset"])) / np.asarray(ys["scale"])).astype(np.float64)
+
+    return first_row, fit
+
+
+def policy_jacobian(first_row, stack: dict[str, np.ndarray], key: str, coords: list[int], delta: float) -> np.ndarray:
+    """d(first executed row) / d(key[coords]), (action_dim, len(coords)), every observation frame shifted alike."""
     variants = [stack]
     for j in coords:
         shifted = {k: v.astype(np.float32, copy=True) for k, v in stack.items()}
         shifted[key].reshape(len(shifted[key]), -1)[:, j] += delta
         variants.append(shifted)
-    obs = {k: np.repeat(np.stack([v[k] for v in variants]), samples, axis=0) for k in stack}
-    seeds = list(range(samples)) * len(variants)
-    chunks = policy.predict(obs, policy.noise(seeds, b.default_steps), b.default_steps)
-    first = np.array([executed_rows(c, b.n_obs_steps, b.n_action_steps)[0] for c in chunks])
-    first = first.reshape(len(variants), samples, -1).mean(axis=1)
-    return ((first[1:] - first[0]) / delta).T
+    rows = first_row({k: np.stack([v[k] for v in variants]) for k in stack})
+    return ((rows[1:] - rows[0]) / delta).T
 
 
 def expert_jacobian(expert, obs: dict, key: str, coords: list[int], delta: float, action: np.ndarray) -> np.ndarray:
