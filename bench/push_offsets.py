@@ -43,9 +43,9 @@ def main() -> None:
             action = np.asarray(expert.act(ep.obs), dtype=float)
             if expert.pushing:
                 pusher = np.asarray(ep.obs["ee_pos"], dtype=float)[:2]
-                candy = np.asarray(ep.obs["candies"], dtype=float).reshape(-1, 2)[expert.active]
-                d = expert._spot(candy) - candy
-                across = np.array([-d[1], d[0]]) / np.linalg.norm(d)
+                active, d = expert.push_axis(ep.obs)
+                candy = np.asarray(ep.obs["candies"], dtype=float).reshape(-1, 2)[active]
+                across = np.array([-d[1], d[0]])
                 offsets.append(float(np.dot(candy - pusher, across)))
                 corrections.append(float(np.dot(action - pusher, across)))
             if ep.tick(action if perturb is None else perturb(action)):

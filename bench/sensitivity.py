@@ -13,7 +13,10 @@ policy's error ||J_policy - J_expert|| against ||J_expert||.
 
 A policy that copies its own proprioception (behaviour cloning's copycat shortcut) shows a large gain to that key
 where the expert's is small, and a small gain to the key the expert acts on. ``--when ATTR`` keeps the states
-where the expert's attribute ATTR is truthy (candy_push: ``pushing``, the pusher on a candy).
+where the expert's attribute ATTR is truthy (candy_push: ``pushing``, the pusher on a candy). ``--lateral`` (with
+``--when pushing``) adds the gain across the push line, the one component of the push a demonstration can
+teach: along it, the pusher touches the candy in every demonstration, so "follow the candy" and "follow
+yourself" give the same labels there, and a norm over both directions counts that ambiguity as copying.
 
 ``--regression DEMOS``: instead of a bundle, measure a plain MLP (3 x 512, Mish) fitted by least squares to the
 expert's action from the same observation window of DEMOS, for ``--regression-epochs``: whether a shortcut belongs
@@ -60,6 +63,11 @@ def main() -> None:
         metavar="KEY=I,J",
         help="shift only these coordinates of KEY (candy_push: ee_pos=0,1, as the demonstrations span 4 mm of its z)",
     )
+    ap.add_argument(
+        "--lateral",
+        action="store_true",
+        help="also the gains across the push line (candy_push: the expert's push_axis; the candy being pushed)",
+    )
     ap.add_argument("--label", help="the rows' name in --csv (default: the bundle's directory name)")
     ap.add_argument("--csv", help="add one row per key to this CSV (replacing this bundle's rows for --when)")
     a = ap.parse_args()
@@ -81,6 +89,7 @@ def main() -> None:
             raise SystemExit(f"--coords {item!r}: {key!r} is not a low-dim key ({keys})")
         coords[key] = [int(i) for i in idx.split(",")]
     jac = {k: {"policy": [], "expert": []} for k in keys}
+    axes = []
     env = sim_robot.make(a.task)
     for seed in range(2000, 2000 + a.episodes):
         expert = env.make_expert(seed)
@@ -93,6 +102,8 @@ def main() -> None:
                 for k in keys:
                     jac[k]["policy"].append(policy_jacobian(first_row, ep.obs_stack(), k, coords[k], a.delta))
                     jac[k]["expert"].append(expert_jacobian(before, ep.obs, k, coords[k], a.delta, action))
+                if a.lateral:
+                    axes.append(expert.push_axis(ep.obs))
             tick += 1
             if ep.tick(action):
                 break
@@ -101,7 +112,8 @@ def main() -> None:
     if n == 0:
         raise SystemExit(f"no state matched --when {a.when!r}")
     print(f"{name}, task {a.task}, {n} states" + (f" where expert.{a.when}" if a.when else ""))
-    print(f"  {'key':10s} {'|J| expert':>11s} {'|J| policy':>11s} {'followed':>9s} {'unexpected':>11s}   (medians)")
+    head = f"  {'key':10s} {'|J| expert':>11s} {'|J| policy':>11s} {'followed':>9s} {'unexpected':>11s}"
+    print(head + (f" {'across: expert':>15s} {'policy':>7s}" if a.lateral else "") + "   (medians)")
     rows = []
     for k in keys:
         row = {
@@ -113,10 +125,14 @@ def main() -> None:
         whole = len(coords[k]) == int(np.prod(obs_spec[k]["shape"]))
         row["key"] = k if whole else f"{k}{coords[k]}"
         row.update(summarise(np.asarray(jac[k]["expert"]), np.asarray(jac[k]["policy"])))
+        if a.lateral:
+            for who in ("expert", "policy"):
+                row[f"{who}_across"] = float(np.median(across_gains(np.asarray(jac[k][who]), axes)))
         rows.append(row)
         fol = "-" if row["followed"] is None else f"{row['followed']:.2f}"
         print(f"  {row['key']:10s} {row['expert_gain']:11.2f} {row['policy_gain']:11.2f} {fol:>9s} ", end="")
-        print(f"{row['unexpected_gain']:11.2f}")
+        across = f" {row['expert_across']:15.2f} {row['policy_across']:7.2f}" if a.lateral else ""
+        print(f"{row['unexpected_gain']:11.2f}{across}")
     if a.csv:
         kept = []
         if Path(a.csv).exists():  # a rerun of the same bundle and filter replaces its rows
@@ -141,6 +157,19 @@ def summarise(je: np.ndarray, jp: np.ndarray) -> dict:
         "followed": float(np.median(share[responds])) if responds.any() else None,
         "unexpected_gain": float(np.median(beyond)),
     }
+
+
+def across_gains(j: np.ndarray, axes: list[tuple[int, np.ndarray]]) -> np.ndarray:
+    """Per state, how far the action moves across the push line when the key moves across it by one unit: n^T J n
+    with n the unit normal of the push direction, J the 2 x 2 block of the key's coordinates (n, action_dim, 2 or
+    2 x objects: then the block of the object being pushed). Along the line the pusher touches the candy in every
+    demonstration, so only this component says whether a policy steers by the candy (1) or by itself (0)."""
+    gains = []
+    for jac, (active, d) in zip(j, axes):
+        n = np.array([-d[1], d[0]])
+        block = jac if jac.shape[1] == 2 else jac[:, 2 * active : 2 * active + 2]
+        gains.append(float(n @ block @ n))
+    return np.array(gains)
 
 
 def bundle_first_row(policy: OrtPolicy, samples: int):

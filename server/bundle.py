@@ -106,7 +106,9 @@ class BundleMeta:
     num_train_timesteps: int
     default_steps: int
     max_steps: int
-    normalizer: Mapping[str, Any]  # {"action": {"scale", "offset"}, "obs": {low-dim key: {"scale", "offset"}}}
+    # {"action": {"scale", "offset"}, "obs": {low-dim key: {"scale", "offset"}}, and optionally
+    # "action_relative": {"to": low-dim key, "scale", "offset": horizon * action_dim, row-major}}
+    normalizer: Mapping[str, Any]
     clip_sample: bool = True
     clip_sample_range: float = 1.0
     training: Mapping[str, Any] = field(default_factory=dict)  # free-form summary: task, epochs, losses, ...
@@ -193,6 +195,17 @@ def validate_meta(meta: Mapping, *, require_files: bool = True) -> None:
     act = _field(norm, "action", "normalizer")
     _floats(_field(act, "scale", "normalizer.action"), a, "normalizer.action.scale", nonzero=True)
     _floats(_field(act, "offset", "normalizer.action"), a, "normalizer.action.offset")
+    rel = norm.get("action_relative")
+    if rel is not None:
+        to = _field(rel, "to", "normalizer.action_relative")
+        if to not in spec or spec[to]["image"] or math.prod(spec[to]["shape"]) < a:
+            raise BundleError(
+                f"normalizer.action_relative.to must name a low-dim key of obs_spec with at least action_dim={a}"
+                f" coordinates, got {to!r}"
+            )
+        where = "normalizer.action_relative"
+        _floats(_field(rel, "scale", where), h * a, f"{where}.scale (horizon x action_dim)", nonzero=True)
+        _floats(_field(rel, "offset", where), h * a, f"{where}.offset (horizon x action_dim)")
     obs_norm = norm.get("obs", {})
     if not isinstance(obs_norm, Mapping):
         raise BundleError("field normalizer.obs must be an object")
@@ -286,6 +299,18 @@ class Bundle:
         """(scale, offset) of the action normaliser as float64 arrays (parsed once, not per request)."""
         act = self.meta["normalizer"]["action"]
         return np.asarray(act["scale"], dtype=np.float64), np.asarray(act["offset"], dtype=np.float64)
+
+    @functools.cached_property
+    def action_decoding(self) -> tuple[np.ndarray, np.ndarray, str | None]:
+        """How the network's normalised chunk becomes robot units: (scale, offset) broadcastable to (horizon,
+        action_dim) and the key whose newest observation's first action_dim coordinates are then added (None: the
+        chunk is absolute), from normalizer.action_relative when the bundle has it, else normalizer.action."""
+        rel = self.meta["normalizer"].get("action_relative")
+        if rel is None:
+            return (*self.action_limits, None)
+        shape = (self.horizon, self.action_dim)
+        scale, offset = (np.asarray(rel[k], dtype=np.float64).reshape(shape) for k in ("scale", "offset"))
+        return scale, offset, rel["to"]
 
     def public_info(self) -> dict:
         """What GET /v1/models/{name} shows: model.json without the file hashes, plus the request shapes."""

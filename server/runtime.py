@@ -63,7 +63,9 @@ class OrtPolicy:
         self.ac = sampler.alphas_cumprod(sch["num_train_timesteps"])
         self.clip_sample = sch["clip_sample"]
         self.clip_range = float(sch["clip_sample_range"])
-        self.scale, self.offset = (a.astype(np.float32) for a in b.action_limits)
+        scale, offset, self.action_reference = b.action_decoding
+        shape = (b.horizon, b.action_dim)
+        self.scale, self.offset = (np.broadcast_to(a.astype(np.float32), shape) for a in (scale, offset))
         self._dtypes = {k: np.dtype(s["dtype"]) for k, s in b.obs_spec.items()}
 
     def _check_io(self) -> None:
@@ -101,16 +103,28 @@ class OrtPolicy:
     def _run_eps(self, x: np.ndarray, t: np.ndarray, cond: np.ndarray) -> np.ndarray:
         return self._eps.run(["eps"], {"sample": x, "timestep": t, "global_cond": cond})[0]
 
-    def inpainting(self, prefixes: list[np.ndarray | None]) -> tuple[np.ndarray, np.ndarray]:
+    def reference(self, obs: Mapping[str, np.ndarray]) -> np.ndarray | float:
+        """What the chunk rows are relative to, (B, 1, action_dim) from the newest observation, or 0 for a bundle
+        whose chunks are absolute."""
+        if self.action_reference is None:
+            return 0.0
+        ref = np.asarray(obs[self.action_reference], dtype=np.float32)
+        return ref.reshape(*ref.shape[:2], -1)[:, -1:, : self.bundle.action_dim]
+
+    def inpainting(
+        self, prefixes: list[np.ndarray | None], reference: np.ndarray | float = 0.0
+    ) -> tuple[np.ndarray, np.ndarray]:
         """(known, mask) for :func:`server.sampler.sample` from per-row prefixes (d, action_dim) in env units
-        (None or d = 0: nothing fixed): known float32 (B, H, A) normalised, mask bool (B, H, 1)."""
+        (None or d = 0: nothing fixed) and :meth:`reference`: known float32 (B, H, A) normalised, mask bool
+        (B, H, 1)."""
         b = self.bundle
         known = np.zeros((len(prefixes), b.horizon, b.action_dim), np.float32)
         mask = np.zeros((len(prefixes), b.horizon, 1), bool)
+        ref = np.broadcast_to(np.asarray(reference, np.float32), (len(prefixes), 1, b.action_dim))
         for i, p in enumerate(prefixes):
             if p is not None and len(p):
                 rows = prefix_rows(b.n_obs_steps, len(p))
-                known[i, rows] = p * self.scale + self.offset
+                known[i, rows] = (p - ref[i]) * self.scale[rows] + self.offset[rows]
                 mask[i, rows] = True
         return known, mask
 
@@ -138,11 +152,12 @@ class OrtPolicy:
         def eps_fn(x: np.ndarray, t: np.ndarray) -> np.ndarray:
             return self._run_eps(x, t, cond)
 
-        known, mask = self.inpainting(prefixes) if prefixes is not None else (None, None)
+        reference = self.reference(obs)
+        known, mask = self.inpainting(prefixes, reference) if prefixes is not None else (None, None)
         x = sampler.sample(eps_fn, noise, num_steps, self.ac, self.clip_sample, self.clip_range, known, mask)
         if normalized:
             return x
-        actions = ((x - self.offset) / self.scale).astype(np.float32, copy=False)
+        actions = ((x - self.offset) / self.scale + reference).astype(np.float32, copy=False)
         for i, p in enumerate(prefixes or ()):
             if p is not None and len(p):  # exactly the robot's values, not their normalised round trip
                 actions[i, prefix_rows(self.bundle.n_obs_steps, len(p))] = p

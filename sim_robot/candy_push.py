@@ -209,6 +209,12 @@ class CandyPushExpert:
         self.wp_ticks = 0
         self.approach_ticks = 0
 
+    def push_axis(self, obs: dict) -> tuple[int, np.ndarray]:
+        """The candy being worked on and the unit direction it is pushed in (towards its spot in the goal)."""
+        c = np.asarray(obs["candies"], dtype=float).reshape(-1, 2)[self.active]
+        d = self._spot(c) - c
+        return self.active, d / max(np.linalg.norm(d), 1e-9)
+
     def _spot(self, c: np.ndarray) -> np.ndarray:
         return np.array([np.clip(c[0], GOAL_CENTER[0] - 0.03, GOAL_CENTER[0] + 0.03), GOAL_CENTER[1] - 0.015])
 

@@ -16,6 +16,7 @@ PRESETS = ("paper", "reference")
 ALGOS = ("dp", "dpag")
 LOWDIM_ENCODERS = ("mlp", "identity")
 REDUCTIONS = ("sum", "mean")
+RELATIVE_ORDERS = ("index", "nearest")
 
 
 @dataclass
@@ -43,6 +44,18 @@ class PolicyConfig:
     # the reference's first m, computed inside the exported graph (candy_push: every candy's x, y relative to the
     # pusher's, so that "where is the candy from the pusher" is an input, not a difference the network must learn)
     obs_relative: dict = field(default_factory=dict)
+    # how each relative feature's groups are ordered: "index" (as the key lists them) or "nearest" (by distance to
+    # the reference in the newest frame, nearest first; the same order in every frame: candy_push's "the candy at
+    # the pusher" becomes one fixed input instead of a choice among three the network must learn)
+    obs_relative_order: str = "index"
+    # > 0: relative features are normalised as value / obs_relative_range (a few cm of offset is then O(1), which
+    # the limits normaliser over the whole workspace makes ~0.01); 0: the limits normaliser, as other keys
+    obs_relative_range: float = 0.0
+    # a low-dim key (or ""): the action rows are learned relative to the first action_dim coordinates of its
+    # newest observation, each row with its own limits normaliser (the network outputs "from where I am now",
+    # so the first rows' few mm of correction span the normaliser's range instead of ~1% of the workspace);
+    # chunks leave the exported policy in absolute units as before (the bundle's normalizer.action_relative)
+    action_relative_to: str = ""
     lowdim_hidden: int = 256  # MLP hidden width for the concatenated low-dimensional keys
     lowdim_feature_dim: int = 64  # MLP output width per observation step
     image_feature_dim: int = 64  # ResNet-18 + spatial-softmax output width per image key and step
@@ -115,6 +128,17 @@ class PolicyConfig:
                 raise ValueError(
                     f"obs_relative {k!r} -> {ref!r}: m={m!r} must divide {k}'s {lowdim[k]} coordinates and be at most"
                     f" {ref}'s {lowdim[ref]}"
+                )
+        if self.obs_relative_order not in RELATIVE_ORDERS:
+            raise ValueError(f"obs_relative_order must be one of {RELATIVE_ORDERS}, got {self.obs_relative_order!r}")
+        if not (self.obs_relative_range >= 0 and math.isfinite(self.obs_relative_range)):
+            raise ValueError(f"obs_relative_range must be a finite number >= 0, got {self.obs_relative_range}")
+        if self.action_relative_to:
+            lowdim = {q: int(math.prod(s["shape"])) for q, s in self.obs_spec.items() if not s["image"]}
+            if lowdim.get(self.action_relative_to, 0) < self.action_dim:
+                raise ValueError(
+                    f"action_relative_to {self.action_relative_to!r} must be a low-dim observation key with at least"
+                    f" action_dim={self.action_dim} coordinates; low-dim keys: {lowdim}"
                 )
         if self.horizon % (2 ** (len(self.down_dims) - 1)):
             raise ValueError(f"horizon={self.horizon} must be divisible by 2**(len(down_dims)-1)")

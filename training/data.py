@@ -117,10 +117,16 @@ class SequenceDataset(torch.utils.data.Dataset):
 
 
 def normalizer_stats(
-    data: dict[str, np.ndarray], obs_spec: dict, obs_min_range: float = 0.0, relative_features: dict | None = None
+    data: dict[str, np.ndarray],
+    obs_spec: dict,
+    obs_min_range: float = 0.0,
+    relative_features: dict | None = None,
+    relative_order: str = "index",
+    relative_range: float = 0.0,
 ) -> dict:
     """Limits statistics for the action, every low-dim key and every derived relative feature
-    (``PolicyConfig.relative_features``), computed on the training data (a low-dim dimension narrower than
+    (``PolicyConfig.relative_features``, ordered by ``relative_order``; with ``relative_range`` > 0 a fixed
+    scale of 1 / relative_range instead), computed on the training data (a low-dim dimension narrower than
     ``obs_min_range`` is widened to it, see ``limits_stats``)."""
     relative_features = relative_features or {}
     stats = {"action": limits_stats(data["action"])}
@@ -128,6 +134,21 @@ def normalizer_stats(
         if not s["image"]:
             stats[k] = limits_stats(data[k].reshape(len(data[k]), -1), min_range=obs_min_range)
     for name, (k, ref, m) in relative_features.items():
-        flat = {q: data[q].reshape(len(data[q]), -1).astype(np.float64) for q in (k, ref)}
-        stats[name] = limits_stats(relative_to(flat[k], flat[ref], m), min_range=obs_min_range)
+        dim = int(np.prod(obs_spec[k]["shape"]))
+        if relative_range > 0:
+            stats[name] = {"scale": [1.0 / relative_range] * dim, "offset": [0.0] * dim}
+            continue
+        flat = {q: torch.from_numpy(data[q].reshape(len(data[q]), 1, -1).astype(np.float64)) for q in (k, ref)}
+        rel = relative_to(flat[k], flat[ref], m, relative_order)[:, 0].numpy()
+        stats[name] = limits_stats(rel, min_range=obs_min_range)
     return stats
+
+
+def action_relative_stats(windows: SequenceDataset, ref_key: str, action_dim: int) -> dict:
+    """Per-row limits statistics (horizon * action_dim) of every training window's action chunk minus the first
+    ``action_dim`` coordinates of ``ref_key``'s newest observation (``PolicyConfig.action_relative_to``)."""
+    idx = np.arange(len(windows))
+    newest = windows._steps(idx, windows.n_obs_steps)[:, -1]
+    ref = windows.data[ref_key][newest].reshape(len(idx), -1)[:, None, :action_dim].astype(np.float64)
+    rel = windows.data["action"][windows._steps(idx, windows.horizon)] - ref
+    return limits_stats(rel.reshape(len(idx), -1))

@@ -39,9 +39,14 @@ def limits_stats(x: np.ndarray, range_eps: float = 1e-4, min_range: float = 0.0)
     return {"scale": scale.astype(np.float32).tolist(), "offset": offset.astype(np.float32).tolist()}
 
 
-def relative_to(x, ref, m: int):
-    """Each consecutive group of m coordinates of x minus ref's first m; numpy arrays or tensors (..., dim)."""
-    return (x.reshape(*x.shape[:-1], -1, m) - ref[..., None, :m]).reshape(x.shape)
+def relative_to(x: torch.Tensor, ref: torch.Tensor, m: int, order: str = "index") -> torch.Tensor:
+    """Each consecutive group of m coordinates of x (B, T, dim) minus ref's first m; ``order`` "nearest" sorts the
+    groups by their distance in the newest frame (nearest first) and keeps that order in every frame."""
+    groups = x.reshape(*x.shape[:-1], -1, m) - ref[..., None, :m]
+    if order == "nearest":
+        rank = torch.argsort(groups[:, -1].square().sum(-1), dim=-1)  # (B, groups)
+        groups = torch.gather(groups, 2, rank[:, None, :, None].expand_as(groups))
+    return groups.reshape(x.shape)
 
 
 class Normalizer(nn.Module):
@@ -192,7 +197,7 @@ class ObsEncoder(nn.Module):
         if self.mlp is not None:
             raw = {k: self._lowdim(obs, k).reshape(b, t, -1) for k in cfg.lowdim_keys}
             for name, (k, ref, m) in cfg.relative_features.items():
-                raw[name] = relative_to(raw[k], raw[ref], m)
+                raw[name] = relative_to(raw[k], raw[ref], m, cfg.obs_relative_order)
             x = torch.cat([self.normalizer.normalize(k, v) for k, v in raw.items()], dim=-1)
             feats.append(self.mlp(x))
         for k in cfg.image_keys:
@@ -320,6 +325,10 @@ class DiffusionPolicy(nn.Module):
         feat = self.obs_encoder.feature_dim
         self.unet = ConditionalUnet1D(cfg.action_dim, feat * cfg.n_obs_steps, cfg)
         self.action_normalizer = Normalizer({"action": cfg.action_dim})
+        # per-row statistics of the actions relative to the reference (cfg.action_relative_to), (H * A,)
+        self.relative_normalizer = (
+            Normalizer({"action": cfg.horizon * cfg.action_dim}) if cfg.action_relative_to else None
+        )
         self.register_buffer(
             "alphas_cumprod",
             torch.tensor(diffusion.alphas_cumprod(cfg.num_train_timesteps, cfg.beta_schedule), dtype=torch.float32),
@@ -329,19 +338,46 @@ class DiffusionPolicy(nn.Module):
         self.mu_head = nn.Linear(feat, feat) if cfg.algo == "dpag" and not cfg.reference else None
 
     def set_normalizer(self, stats: dict) -> None:
-        """stats: {"action": {...}, <low-dim key>: {...}} as made by `limits_stats`."""
+        """stats: {"action": {...}, <low-dim key>: {...}} as made by `limits_stats`, and with
+        ``cfg.action_relative_to`` "action_relative": {...} (`training.data.action_relative_stats`)."""
         self.action_normalizer.set_stats({"action": stats["action"]})
         self.obs_encoder.normalizer.set_stats(stats)
+        if self.relative_normalizer is not None:
+            self.relative_normalizer.set_stats({"action": stats["action_relative"]})
 
     def normalizer_stats(self) -> dict:
-        """The bundle's ``normalizer``: the action's and each observation key's (derived features stay in the graph)."""
+        """The bundle's ``normalizer``: the action's and each observation key's (derived features stay in the
+        graph), and for relative actions their reference key and per-row statistics."""
         obs = {k: v for k, v in self.obs_encoder.normalizer.stats().items() if k in self.cfg.obs_spec}
-        return {"action": self.action_normalizer.stats()["action"], "obs": obs}
+        out = {"action": self.action_normalizer.stats()["action"], "obs": obs}
+        if self.relative_normalizer is not None:
+            out["action_relative"] = {"to": self.cfg.action_relative_to, **self.relative_normalizer.stats()["action"]}
+        return out
+
+    def _action_reference(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+        """(B, 1, A): the first A coordinates of the reference key's newest observation."""
+        ref = obs[self.cfg.action_relative_to]
+        return ref.reshape(*ref.shape[:2], -1)[:, -1:, : self.cfg.action_dim].float()
+
+    def encode_action(self, action: torch.Tensor, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+        """Robot-unit action chunks (B, H, A) -> the network's normalised units (relative to the reference when
+        ``cfg.action_relative_to`` is set)."""
+        if self.relative_normalizer is None:
+            return self.action_normalizer.normalize("action", action)
+        rel = (action - self._action_reference(obs)).flatten(1)
+        return self.relative_normalizer.normalize("action", rel).reshape(action.shape)
+
+    def decode_action(self, x: torch.Tensor, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+        """The inverse of :meth:`encode_action`."""
+        if self.relative_normalizer is None:
+            return self.action_normalizer.unnormalize("action", x)
+        rel = self.relative_normalizer.unnormalize("action", x.flatten(1)).reshape(x.shape)
+        return rel + self._action_reference(obs)
 
     def forward(self, batch: dict) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """Training loss on a batch {"obs": {key: (B, To, ...)}, "action": (B, horizon, A)}; returns (loss, terms)."""
         cfg = self.cfg
-        a0 = self.action_normalizer.normalize("action", batch["action"])
+        a0 = self.encode_action(batch["action"], batch["obs"])
         h = self.obs_encoder(batch["obs"])  # static features (B, To, F)
         if cfg.algo == "dpag" and not h.requires_grad:
             h = h.requires_grad_()  # identity low-dim features: the VJP still needs d eps / d h
@@ -404,7 +440,7 @@ class DiffusionPolicy(nn.Module):
         scale = cfg.sample_eps_scale
         eps = (lambda x, t: self.unet(x, t, cond)) if scale == 1.0 else (lambda x, t: scale * self.unet(x, t, cond))
         x = diffusion.sample(eps, noise, num_steps, ac, cfg.clip_sample_range, known, mask)
-        return x if normalized else self.action_normalizer.unnormalize("action", x)
+        return x if normalized else self.decode_action(x, obs)
 
 
 class EMA:

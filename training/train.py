@@ -94,7 +94,7 @@ def validation_mse(
         n = 1 if steps < cfg.num_train_timesteps else cfg.num_train_timesteps
         noise = torch.randn(len(chunk), n, cfg.horizon, cfg.action_dim, generator=gen).to(device)
         pred = policy.predict_action(b["obs"], noise=noise, num_steps=steps, normalized=True)
-        target = policy.action_normalizer.normalize("action", b["action"])
+        target = policy.encode_action(b["action"], b["obs"])
         errs.append(((pred - target) ** 2).mean(dim=(1, 2)))
     return float(torch.cat(errs).mean())
 
@@ -188,6 +188,26 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         metavar="KEY=REF:M",
         help="also condition on KEY's groups of M coordinates minus REF's first M (candies=ee_pos:2)",
     )
+    p.add_argument(
+        "--obs-relative-order",
+        choices=("index", "nearest"),
+        default=None,
+        help="order of each relative feature's groups: as listed, or nearest to the reference first",
+    )
+    p.add_argument(
+        "--obs-relative-range",
+        type=float,
+        default=None,
+        metavar="R",
+        help="normalise relative features as value / R (0: the limits normaliser)",
+    )
+    p.add_argument(
+        "--action-relative-to",
+        default=None,
+        metavar="KEY",
+        help="learn the action rows relative to this low-dim key's newest observation (its first action_dim "
+        "coordinates), each row normalised on its own",
+    )
     p.add_argument("--crop", type=int, nargs=2, default=None, help="image crop H W (default 84 84)")
     p.add_argument("--val-steps", type=int, default=10, help="denoising steps for validation sampling (DDIM)")
     p.add_argument("--task", default=None, help="task name recorded in the bundle's training summary")
@@ -264,6 +284,9 @@ def build_configs(args: argparse.Namespace, obs_spec: dict, action_dim: int) -> 
             "dp_reduction",
             "kl_reduction",
             "kl_stop_prior_grad",
+            "obs_relative_order",
+            "obs_relative_range",
+            "action_relative_to",
         )
         if getattr(args, k) is not None
     }
@@ -326,7 +349,17 @@ def main(argv: list[str] | None = None) -> int:
 
     torch.manual_seed(tcfg.seed)
     policy = DiffusionPolicy(pcfg).to(device)
-    policy.set_normalizer(data_lib.normalizer_stats(data, pcfg.obs_spec, pcfg.obs_min_range, pcfg.relative_features))
+    stats = data_lib.normalizer_stats(
+        data,
+        pcfg.obs_spec,
+        pcfg.obs_min_range,
+        pcfg.relative_features,
+        pcfg.obs_relative_order,
+        pcfg.obs_relative_range,
+    )
+    if pcfg.action_relative_to:
+        stats["action_relative"] = data_lib.action_relative_stats(train_set, pcfg.action_relative_to, pcfg.action_dim)
+    policy.set_normalizer(stats)
     ema = EMA(policy, tcfg.ema_power, tcfg.ema_max_decay)
     model = torch.nn.parallel.DistributedDataParallel(policy) if world > 1 else policy
     opt = torch.optim.AdamW(
