@@ -50,6 +50,7 @@ def main() -> None:
     ap.add_argument("--regression", metavar="DEMOS", help="measure a plain MLP regression fitted to these demos")
     ap.add_argument("--regression-epochs", type=int, default=100)
     ap.add_argument("--regression-obs-steps", type=int, default=2, help="the regression's observation window")
+    add_regression_options(ap)
     ap.add_argument("--task", required=True)
     ap.add_argument("--episodes", type=int, default=4, help="expert episodes, seeds 2000...")
     ap.add_argument("--every", type=int, default=3, help="measure every k-th tick")
@@ -79,7 +80,9 @@ def main() -> None:
         first_row = bundle_first_row(OrtPolicy(b, intra_op_threads=1), a.samples)
     else:
         obs_spec, n_obs_steps = sim_robot.make(a.task).obs_spec, a.regression_obs_steps
-        first_row, fit = regression_first_row(a.regression, obs_spec, n_obs_steps, a.regression_epochs)
+        first_row, fit = regression_first_row(
+            a.regression, obs_spec, n_obs_steps, a.regression_epochs, **regression_options(a)
+        )
         name = f"MLP regression on {Path(a.regression).name} ({a.regression_epochs} epochs, {fit})"
     keys = sorted(k for k, s in obs_spec.items() if not s["image"])
     coords = {k: list(range(int(np.prod(obs_spec[k]["shape"])))) for k in keys}
@@ -187,13 +190,55 @@ def bundle_first_row(policy: OrtPolicy, samples: int):
     return first_row
 
 
-def regression_first_row(demos: str, obs_spec: dict, n_obs_steps: int, epochs: int):
+def add_regression_options(ap: argparse.ArgumentParser) -> None:
+    ap.add_argument(
+        "--regression-relative",
+        metavar="KEY=REF:M",
+        help="the regression also sees KEY's groups of M minus REF's first M, nearest first, / --regression-range",
+    )
+    ap.add_argument("--regression-range", type=float, default=0.03, help="scale of --regression-relative (m)")
+    ap.add_argument(
+        "--regression-target-relative-to",
+        default="",
+        metavar="KEY",
+        help="fit the action minus KEY's newest observation (its first action_dim coordinates)",
+    )
+
+
+def regression_options(a: argparse.Namespace) -> dict:
+    relative = None
+    if a.regression_relative:
+        key, _, rest = a.regression_relative.partition("=")
+        ref, _, m = rest.partition(":")
+        if not (key and ref and m.isdigit()):
+            raise SystemExit(f"--regression-relative: expected KEY=REF:M, got {a.regression_relative!r}")
+        relative = (key, ref, int(m))
+    return {
+        "relative": relative,
+        "relative_range": a.regression_range,
+        "target_relative_to": a.regression_target_relative_to,
+    }
+
+
+def regression_first_row(
+    demos: str,
+    obs_spec: dict,
+    n_obs_steps: int,
+    epochs: int,
+    relative: tuple[str, str, int] | None = None,
+    relative_range: float = 0.03,
+    target_relative_to: str = "",
+):
     """A plain MLP fitted to the expert's action at each tick from the window of the last ``n_obs_steps``
-    observations (clipped at the episode start, as a rollout pads), every low-dim key normalised to [-1, 1]."""
+    observations (clipped at the episode start, as a rollout pads), every low-dim key normalised to [-1, 1].
+
+    The policy's representation options, for a regression: ``relative`` (key, reference, m) adds the key's groups
+    minus the reference's, nearest first (``PolicyConfig.obs_relative_order`` "nearest"), divided by
+    ``relative_range``; ``target_relative_to`` fits the action minus that key's newest first coordinates."""
     import torch
 
     from training.data import read_replay_buffer
-    from training.model import limits_stats
+    from training.model import limits_stats, relative_to
 
     keys = sorted(k for k, s in obs_spec.items() if not s["image"])
     data, ends = read_replay_buffer(demos, keys)
@@ -201,10 +246,29 @@ def regression_first_row(demos: str, obs_spec: dict, n_obs_steps: int, epochs: i
     ticks = np.arange(len(data["action"]))
     first = np.repeat(starts, np.diff(np.r_[0, ends]))
     window = np.maximum(ticks[:, None] - np.arange(n_obs_steps - 1, -1, -1), first[:, None])
-    x = np.concatenate([data[k].reshape(len(ticks), -1)[window].reshape(len(ticks), -1) for k in keys], axis=1)
-    xs, ys = limits_stats(x), limits_stats(data["action"])
-    xt = torch.tensor(x * np.asarray(xs["scale"]) + np.asarray(xs["offset"]), dtype=torch.float32)
-    yt = torch.tensor(data["action"] * np.asarray(ys["scale"]) + np.asarray(ys["offset"]), dtype=torch.float32)
+    adim = data["action"].shape[1]
+
+    def features(obs: dict[str, np.ndarray]) -> np.ndarray:  # obs: key -> (N, T, dim)
+        parts = [obs[k].reshape(len(obs[k]), -1) for k in keys]
+        if relative:
+            k, ref, m = relative
+            t = {q: torch.as_tensor(obs[q], dtype=torch.float64) for q in (k, ref)}
+            rel = relative_to(t[k], t[ref], m, "nearest").numpy() / relative_range
+            parts.append(rel.reshape(len(rel), -1))
+        return np.concatenate(parts, axis=1)
+
+    def reference(obs: dict[str, np.ndarray]) -> np.ndarray | float:
+        return obs[target_relative_to][:, -1, :adim] if target_relative_to else 0.0
+
+    window_obs = {k: data[k].reshape(len(ticks), -1)[window] for k in keys}
+    x = features(window_obs)
+    y = data["action"] - reference(window_obs)
+    n_plain = sum(window_obs[k].shape[1] * window_obs[k].shape[2] for k in keys)
+    xs, ys = limits_stats(x[:, :n_plain]), limits_stats(y)
+    x_scale = np.r_[np.asarray(xs["scale"]), np.ones(x.shape[1] - n_plain)]
+    x_offset = np.r_[np.asarray(xs["offset"]), np.zeros(x.shape[1] - n_plain)]
+    xt = torch.tensor(x * x_scale + x_offset, dtype=torch.float32)
+    yt = torch.tensor(y * np.asarray(ys["scale"]) + np.asarray(ys["offset"]), dtype=torch.float32)
     torch.manual_seed(0)
     width = 512
     net = torch.nn.Sequential(
@@ -232,10 +296,10 @@ def regression_first_row(demos: str, obs_spec: dict, n_obs_steps: int, epochs: i
 
     def first_row(obs: dict[str, np.ndarray]) -> np.ndarray:
         n = len(next(iter(obs.values())))
-        flat = np.concatenate([obs[k].reshape(n, -1) for k in keys], axis=1)
+        stack = {k: np.asarray(obs[k], dtype=np.float64).reshape(n, n_obs_steps, -1) for k in keys}
         with torch.no_grad():
-            y = net(torch.tensor(flat * np.asarray(xs["scale"]) + np.asarray(xs["offset"]), dtype=torch.float32))
-        return ((y.numpy() - np.asarray(ys["offset"])) / np.asarray(ys["scale"])).astype(np.float64)
+            out = net(torch.tensor(features(stack) * x_scale + x_offset, dtype=torch.float32)).numpy()
+        return (out - np.asarray(ys["offset"])) / np.asarray(ys["scale"]) + reference(stack)
 
     return first_row, fit
 

@@ -21,12 +21,14 @@ The model's metadata (obs spec, n_obs_steps, n_action_steps) comes from the serv
 ``--json OUT.json`` also writes the run machine-readably: ``{"model", "task", "pace", "transport", "args",
 "episodes": [per-episode row + "metrics": the env's metrics + "ee_xy": the end-effector xy at every
 control tick, reset included],
-"summary", "latency"}`` (NaN written as null).
+"summary", "latency"}`` (NaN written as null). ``--csv OUT.csv --label L`` adds the summary as one row (label,
+task, model, pace, n_action_steps, seeds, then the summary's figures), replacing an earlier row labelled L.
 """
 
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 import math
 import sys
@@ -215,7 +217,24 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="OUT.json",
         help="also write per-episode metrics, each episode's end-effector xy path, summary and latency",
     )
+    p.add_argument("--csv", default=None, metavar="OUT.csv", help="add the summary as one row of this CSV")
+    p.add_argument("--label", default=None, help="the --csv row's label (default: the model's name)")
     return p
+
+
+def write_summary_row(path: str, row: dict) -> None:
+    """Add ``row`` to the CSV at ``path``, replacing a row with the same label (columns: the union, in order)."""
+    try:
+        with open(path, newline="") as f:
+            rows = [r for r in csv.DictReader(f) if r["label"] != row["label"]]
+    except FileNotFoundError:
+        rows = []
+    rows.append(row)
+    fields = list(dict.fromkeys(k for r in rows for k in r))
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fields)
+        w.writeheader()
+        w.writerows(rows)
 
 
 class PathRecorder:
@@ -375,6 +394,19 @@ def main(argv: list[str] | None = None) -> int:
     if args.render:
         write_video(frames, args.render, env.control_hz)
         print(f"wrote {args.render} ({len(frames)} frames)")
+    if args.csv:
+        head = {
+            "label": args.label or meta.name,
+            "task": args.task,
+            "model": meta.name,
+            "pace": args.pace,
+            "n_action_steps": n_act,
+            "seeds": f"{args.seed}-{args.seed + len(rows) - 1}",
+            "successes": sum(bool(r["success"]) for r in rows),
+            "episodes": len(rows),
+        }
+        write_summary_row(args.csv, {**head, **s})
+        print(f"wrote a row of {args.csv}")
     if args.json:
         doc = {
             "model": meta.name,

@@ -161,9 +161,13 @@ def test_recipe_flags_are_defaults_that_explicit_flags_override(tmp_path):
     assert a.down_dims == [8, 16, 32] and a.lr == 3e-4 and a.epochs == 9 and a.lowdim_encoder == "identity"
     with pytest.raises(SystemExit, match="no recipe 'nope'"):
         train_cli.parse_args(["--data", "x.zarr", "--out", "o", "--recipe", "nope"])
-    for shipped in sorted(train_cli.RECIPES.glob("*.json")):  # every shipped recipe parses and builds
+    import sim_robot
+
+    for shipped in sorted(train_cli.RECIPES.glob("*.json")):  # every shipped recipe builds for its task's obs
         a = train_cli.parse_args(["--data", "x.zarr", "--out", "o", "--recipe", shipped.stem])
-        train_cli.build_configs(a, SPEC, 2)
+        env = sim_robot.make(a.task)
+        train_cli.build_configs(a, env.obs_spec, env.action_dim)
+        env.close()
 
 
 def test_device_defaults_to_cuda_when_available(monkeypatch):

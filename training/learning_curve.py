@@ -136,13 +136,16 @@ def evaluate_checkpoint(
     steps: int | None,
     eps_scale: float | None,
     work: Path,
+    n_action_steps: int | None = None,
 ) -> dict:
-    """Export, serve and run ``episodes`` sync-paced episodes; returns the per-checkpoint row (metrics part)."""
+    """Export, serve and run ``episodes`` sync-paced episodes (``n_action_steps`` rows per chunk, default: the
+    bundle's); returns the per-checkpoint row (metrics part)."""
     models = work / ckpt.stem / "models"
     export(run_dir, models / task / "1", ckpt, default_steps=steps, sample_eps_scale=eps_scale)
     log = work / ckpt.stem / "server.log"
     with LocalServer(models, log.parent, zenoh=False, env=child_env(), log_path=log) as srv:
-        eps = sync_episodes(srv.url, task, episodes, seed, work / ckpt.stem)["episodes"]
+        extra = ("--n-action-steps", str(n_action_steps)) if n_action_steps else ()
+        eps = sync_episodes(srv.url, task, episodes, seed, work / ckpt.stem, extra)["episodes"]
     wins = sum(bool(e["metrics"]["success"]) for e in eps)
     lo, hi = wilson_interval(wins, len(eps))
 
@@ -219,6 +222,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--seed", type=int, default=1000, help="first held-out episode seed")
     p.add_argument("--num-inference-steps", type=int, default=None, help="default: the run's")
     p.add_argument("--sample-eps-scale", type=float, default=None, help="sampler eps multiplier (default: the run's)")
+    p.add_argument(
+        "--n-action-steps", type=int, default=None, help="chunk rows executed per chunk (default: the bundle's)"
+    )
     p.add_argument("--name", default=None, help="CSV/PNG stem (default: the task)")
     p.add_argument("--out", type=Path, default=Path("results/learning_curves"))
     p.add_argument(
@@ -261,6 +267,7 @@ def main(argv: list[str] | None = None) -> int:
                         a.num_inference_steps,
                         a.sample_eps_scale,
                         Path(tmp),
+                        a.n_action_steps,
                     ),
                 }
                 rows.append(row)
