@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import json
 
 import pytest
@@ -26,3 +27,33 @@ def test_evaluation_seeds_overlapping_the_demonstrations_are_refused(tmp_path):
     check_held_out(run, 1000, 20)  # held out: fine
     with pytest.raises(SystemExit, match="overlap the demonstrations' seeds 0..99: pick --seed >= 100"):
         check_held_out(run, 90, 20)
+
+
+def test_n_action_steps_reaches_the_sync_run(monkeypatch, tmp_path):
+    """--n-action-steps is the rows the evaluation executes per chunk: it must reach sim_robot.run's command."""
+    from training import learning_curve as lc
+
+    seen = {}
+
+    def fake_run(cmd, log, env):
+        seen["cmd"] = cmd
+        out = cmd[cmd.index("--json") + 1]
+        (tmp_path / "eval.json").write_text(json.dumps({"episodes": []}))
+        assert out == str(tmp_path / "eval.json")
+
+    monkeypatch.setattr(lc, "run_logged", fake_run)
+    lc.sync_episodes("http://127.0.0.1:1", "candy_push", 2, 1000, tmp_path, ("--n-action-steps", "2"))
+    cmd = seen["cmd"]
+    assert cmd[cmd.index("--n-action-steps") + 1] == "2" and cmd[cmd.index("--pace") + 1] == "sync"
+
+
+def test_run_csv_rows_replace_their_label(tmp_path):
+    from sim_robot.run import write_summary_row
+
+    path = tmp_path / "runs.csv"
+    write_summary_row(str(path), {"label": "a", "success_rate_%": 10.0})
+    write_summary_row(str(path), {"label": "b", "success_rate_%": 20.0, "episodes": 20})
+    write_summary_row(str(path), {"label": "a", "success_rate_%": 30.0})
+    rows = list(csv.DictReader(open(path, newline="")))
+    assert [(r["label"], r["success_rate_%"]) for r in rows] == [("b", "20.0"), ("a", "30.0")]
+    assert rows[0]["episodes"] == "20" and rows[1]["episodes"] == ""
