@@ -126,9 +126,23 @@ def parity(policy: DiffusionPolicy, ort_policy: OrtPolicy, steps: list[int]) -> 
 
 
 def bundle_meta(
-    policy: DiffusionPolicy, config: dict, run_dir: Path, name: str, version: str, default_steps: int
+    policy: DiffusionPolicy,
+    config: dict,
+    run_dir: Path,
+    name: str,
+    version: str,
+    default_steps: int,
+    n_action_steps: int | None = None,
 ) -> bundle_lib.BundleMeta:
+    """``n_action_steps``: the rows a controller executes per chunk, when it differs from the run's (a serving
+    choice: training only used it to pad the windows at episode ends)."""
     cfg = policy.cfg
+    n_action_steps = n_action_steps or cfg.n_action_steps
+    if not 1 <= n_action_steps <= cfg.horizon - cfg.n_obs_steps + 1:
+        raise SystemExit(
+            f"--n-action-steps {n_action_steps} must be in [1, horizon - n_obs_steps + 1]"
+            f" = [1, {cfg.horizon - cfg.n_obs_steps + 1}]"
+        )
     final = {}
     metrics = run_dir / "metrics.csv"
     rows = list(csv.DictReader(open(metrics))) if metrics.exists() else []
@@ -143,7 +157,7 @@ def bundle_meta(
         action_dim=cfg.action_dim,
         horizon=cfg.horizon,
         n_obs_steps=cfg.n_obs_steps,
-        n_action_steps=cfg.n_action_steps,
+        n_action_steps=n_action_steps,
         num_train_timesteps=cfg.num_train_timesteps,
         clip_sample_range=cfg.clip_sample_range,
         default_steps=default_steps,
@@ -168,6 +182,7 @@ def export(
     default_steps: int | None = None,
     tolerance: float = 1e-4,
     sample_eps_scale: float | None = None,
+    n_action_steps: int | None = None,
 ) -> list[dict]:
     policy, config = load_policy(run_dir, checkpoint, sample_eps_scale)
     cfg = policy.cfg
@@ -177,7 +192,7 @@ def export(
     try:
         export_onnx(policy, staging)
         files = {f.name: f for f in staging.iterdir()}
-        meta = bundle_meta(policy, config, run_dir, out.parent.name or "model", out.name, default_steps)
+        meta = bundle_meta(policy, config, run_dir, out.parent.name or "model", out.name, default_steps, n_action_steps)
         bundle_lib.write_bundle(staging, meta, files)
         rows = parity(policy, bundle_lib.open_policy(staging, intra_op_threads=1), [cfg.num_train_timesteps, ddim])
         worst = max(r["max_abs_diff"] for r in rows)
@@ -215,8 +230,14 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help="sampler's eps multiplier baked into noise_pred.onnx (default: the run's, normally 1)",
     )
+    p.add_argument(
+        "--n-action-steps",
+        type=int,
+        default=None,
+        help="chunk rows a controller executes per chunk (default: the run's n_action_steps)",
+    )
     a = p.parse_args(argv)
-    rows = export(a.run_dir, a.out, a.checkpoint, a.default_steps, a.tolerance, a.sample_eps_scale)
+    rows = export(a.run_dir, a.out, a.checkpoint, a.default_steps, a.tolerance, a.sample_eps_scale, a.n_action_steps)
     print(f"{'batch':>5} {'sampler':>8} {'steps':>5} {'max |ort - torch|':>18}")
     for r in rows:
         print(f"{r['batch']:>5} {r['sampler']:>8} {r['steps']:>5} {r['max_abs_diff']:>18.2e}")
