@@ -196,8 +196,6 @@ def test_export_sets_the_bundles_rows_per_chunk(tiny_run, tmp_path):
     export(tiny_run, tmp_path / "tiny" / "1", n_action_steps=2)
     meta = json.loads((tmp_path / "tiny" / "1" / "model.json").read_text())
     assert meta["n_action_steps"] == 2 and load_policy(tiny_run)[0].cfg.n_action_steps == 8
-    with pytest.raises(
-        SystemExit, match=r"--n-action-steps 16 must be in .* = \[1, 15\]"
-    ):
+    with pytest.raises(SystemExit, match=r"--n-action-steps 16 must be in .* = \[1, 15\]"):
         export(tiny_run, tmp_path / "tiny" / "2", n_action_steps=16)
     assert not (tmp_path / "tiny" / "2").exists()
