@@ -57,3 +57,10 @@ def test_run_csv_rows_replace_their_label(tmp_path):
     rows = list(csv.DictReader(open(path, newline="")))
     assert [(r["label"], r["success_rate_%"]) for r in rows] == [("b", "20.0"), ("a", "30.0")]
     assert rows[0]["episodes"] == "20" and rows[1]["episodes"] == ""
+
+
+def test_a_directory_without_a_run_is_named(tmp_path):
+    from training import learning_curve as lc
+
+    with pytest.raises(SystemExit, match="no config.json, not a training run directory"):
+        lc.main([str(tmp_path), "--task", "candy_push"])

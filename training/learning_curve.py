@@ -240,12 +240,17 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 def main(argv: list[str] | None = None) -> int:
     a = parse_args(argv)
+    config = a.run_dir / "config.json"
+    while a.watch and not config.exists():  # started beside a training run that has not written its config yet
+        time.sleep(a.poll_s)
+    if not config.exists():
+        raise SystemExit(f"{a.run_dir}: no config.json, not a training run directory (training.train --out)")
     check_held_out(a.run_dir, a.seed, a.episodes)
     a.out.mkdir(parents=True, exist_ok=True)
     stem = a.name or a.task
     csv_path, png_path = a.out / f"{stem}.csv", a.out / f"{stem}.png"
     rows = read_rows(csv_path)
-    last_epoch = json.loads((a.run_dir / "config.json").read_text())["train"]["epochs"]
+    last_epoch = json.loads(config.read_text())["train"]["epochs"]
     title = f"{a.task}: {a.run_dir.name}" + (f", sampler eps x{a.sample_eps_scale:g}" if a.sample_eps_scale else "")
     with tempfile.TemporaryDirectory(prefix="curve-") as tmp:
         while True:
