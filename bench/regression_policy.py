@@ -12,7 +12,6 @@ close the loop, before paying for diffusion-policy training with it.
 from __future__ import annotations
 
 import argparse
-import csv
 import sys
 from pathlib import Path
 
@@ -26,8 +25,8 @@ from sensitivity import add_regression_options, regression_first_row, regression
 
 import sim_robot  # noqa: E402
 from sim_robot.rollout import Episode  # noqa: E402
+from sim_robot.run import write_summary_row  # noqa: E402
 from training.learning_curve import wilson_interval  # noqa: E402
-from training.outputs import write_csv_rows  # noqa: E402
 
 
 def main() -> None:
@@ -72,8 +71,7 @@ def main() -> None:
     print(f"MLP regression on {row['demos']} ({a.epochs} epochs, {fit}), inputs {inputs}, target {target}")
     print(f"  success {wins}/{len(rows)} = {row['success_rate_%']:.0f}% [{lo:.0f}, {hi:.0f}] on seeds {a.seed}...")
     if a.csv:
-        old = list(csv.DictReader(open(a.csv, newline=""))) if Path(a.csv).exists() else []
-        write_csv_rows([r for r in old if r["label"] != row["label"]] + [row], a.csv)
+        write_summary_row(a.csv, row)
 
 
 def finite_mean(values: list[float]) -> float:

@@ -206,13 +206,12 @@ def add_regression_options(ap: argparse.ArgumentParser) -> None:
 
 
 def regression_options(a: argparse.Namespace) -> dict:
+    from training.train import parse_relative
+
     relative = None
     if a.regression_relative:
-        key, _, rest = a.regression_relative.partition("=")
-        ref, _, m = rest.partition(":")
-        if not (key and ref and m.isdigit()):
-            raise SystemExit(f"--regression-relative: expected KEY=REF:M, got {a.regression_relative!r}")
-        relative = (key, ref, int(m))
+        ((key, (ref, m)),) = parse_relative([a.regression_relative], "--regression-relative").items()
+        relative = (key, ref, m)
     return {
         "relative": relative,
         "relative_range": a.regression_range,

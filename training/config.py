@@ -118,8 +118,8 @@ class PolicyConfig:
                 raise ValueError(f"obs_noise key {k!r} is not a low-dim observation key; they are {known}")
             if not (std >= 0 and math.isfinite(std)):
                 raise ValueError(f"obs_noise[{k!r}] must be a finite std >= 0, got {std}")
+        lowdim = {q: int(math.prod(s["shape"])) for q, s in self.obs_spec.items() if not s["image"]}
         for k, (ref, m) in self.obs_relative.items():
-            lowdim = {q: int(math.prod(s["shape"])) for q, s in self.obs_spec.items() if not s["image"]}
             if k not in lowdim or ref not in lowdim:
                 raise ValueError(
                     f"obs_relative {k!r} -> {ref!r}: both must be low-dim observation keys ({sorted(lowdim)})"
@@ -134,7 +134,6 @@ class PolicyConfig:
         if not (self.obs_relative_range >= 0 and math.isfinite(self.obs_relative_range)):
             raise ValueError(f"obs_relative_range must be a finite number >= 0, got {self.obs_relative_range}")
         if self.action_relative_to:
-            lowdim = {q: int(math.prod(s["shape"])) for q, s in self.obs_spec.items() if not s["image"]}
             if lowdim.get(self.action_relative_to, 0) < self.action_dim:
                 raise ValueError(
                     f"action_relative_to {self.action_relative_to!r} must be a low-dim observation key with at least"

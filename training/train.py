@@ -250,14 +250,14 @@ def parse_key_values(items: list[str], flag: str) -> dict[str, float]:
     return out
 
 
-def parse_relative(items: list[str]) -> dict[str, list]:
+def parse_relative(items: list[str], flag: str = "--obs-relative") -> dict[str, list]:
     """``["candies=ee_pos:2"]`` -> ``{"candies": ["ee_pos", 2]}``."""
     out = {}
     for item in items:
         key, _, rest = item.partition("=")
         ref, _, m = rest.partition(":")
         if not (key and ref and m.isdigit()):
-            raise SystemExit(f"--obs-relative: expected KEY=REF:M, got {item!r}")
+            raise SystemExit(f"{flag}: expected KEY=REF:M, got {item!r}")
         out[key] = [ref, int(m)]
     return out
 
