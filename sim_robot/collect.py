@@ -1,6 +1,6 @@
 """Collect scripted-expert demonstrations into a Diffusion Policy zarr replay buffer.
 
-    python -m sim_robot.collect --task candy_push --episodes 100 --out candy_push.zarr [--images] [--seed 0]
+    python -m sim_robot.collect --task candy_push --episodes 100 --out candy_push.zarr [--images [--image-size 96]] [--seed 0]
 
 Layout (DESIGN.md section 1): data/<obs key> and data/action, every step of every kept episode
 concatenated on axis 0 (low-dim float32 (T, D), images uint8 (T, H, W, 3)); meta/episode_ends int64,
@@ -220,7 +220,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--task", required=True, choices=sorted(TASKS))
     p.add_argument("--episodes", type=int, required=True)
     p.add_argument("--out", required=True, help="output .zarr directory (overwritten)")
-    p.add_argument("--images", action="store_true", help="also record 96x96 scene and wrist RGB")
+    p.add_argument("--images", action="store_true", help="also record the scene and wrist cameras' RGB")
+    p.add_argument("--image-size", type=int, default=96, help="camera frames are SIZE x SIZE (default 96)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument(
         "--dart-std",
@@ -246,7 +247,17 @@ def main(argv: list[str] | None = None) -> int:
         print(f"wrote {args.aggregate_with}'s episodes and {args.episodes} DAgger episodes to {args.out}")
         print(format_table({"policy (DAgger rollouts)": summary}))
         return 0
-    summary = collect(args.task, args.episodes, args.out, images=args.images, seed=args.seed, dart_std=args.dart_std)
+    if args.image_size < 16:
+        p.error(f"--image-size must be at least 16, got {args.image_size}")
+    summary = collect(
+        args.task,
+        args.episodes,
+        args.out,
+        images=args.images,
+        seed=args.seed,
+        dart_std=args.dart_std,
+        image_size=args.image_size,
+    )
     print(f"wrote {args.episodes} episodes to {args.out}")
     print(format_table({"expert": summary}))
     return 0

@@ -61,6 +61,13 @@ class PolicyConfig:
     image_feature_dim: int = 64  # ResNet-18 + spatial-softmax output width per image key and step
     spatial_softmax_keypoints: int = 32
     crop_shape: tuple[int, int] | None = (84, 84)  # random crop in training, centre crop at inference
+    # ResNet-18's channel widths (64, 128, 256, 512) times this; the blocks, strides, GroupNorm (16 channels a
+    # group) and the spatial-softmax head are unchanged. 1 is Diffusion Policy's encoder; 0.25 is the smallest
+    # (16 channels in the stem)
+    image_width: float = 1.0
+    # one ResNet for every camera (Diffusion Policy's share_rgb_model), the cameras stacked on its batch axis;
+    # False: one per camera, as Diffusion Policy's image policies train by default
+    share_image_encoder: bool = False
 
     # --- noise predictor: Diffusion Policy's ConditionalUnet1D ---
     down_dims: tuple[int, ...] = (64, 128, 256)  # Diffusion Policy's full size is (256, 512, 1024)
@@ -139,6 +146,14 @@ class PolicyConfig:
                     f"action_relative_to {self.action_relative_to!r} must be a low-dim observation key with at least"
                     f" action_dim={self.action_dim} coordinates; low-dim keys: {lowdim}"
                 )
+        if not (self.image_width > 0 and round(64 * self.image_width) >= 16 and round(64 * self.image_width) % 16 == 0):
+            raise ValueError(
+                f"image_width={self.image_width} must make ResNet-18's 64 stem channels a multiple of 16 that is at"
+                " least 16 (GroupNorm keeps 16 channels a group): 0.25, 0.5, 0.75, 1, ..."
+            )
+        image_shapes = {tuple(s["shape"]) for s in self.obs_spec.values() if s["image"]}
+        if self.share_image_encoder and len(image_shapes) > 1:
+            raise ValueError(f"share_image_encoder needs every camera at one shape, got {sorted(image_shapes)}")
         if self.horizon % (2 ** (len(self.down_dims) - 1)):
             raise ValueError(f"horizon={self.horizon} must be divisible by 2**(len(down_dims)-1)")
         for name in ("sample_eps_scale", "target_scale"):

@@ -120,13 +120,14 @@ class SpatialSoftmax(nn.Module):
 class ResNet18Encoder(nn.Module):
     """ResNet-18 with GroupNorm instead of BatchNorm and a spatial-softmax head, as Diffusion Policy uses."""
 
-    def __init__(self, in_hw: tuple[int, int], num_kp: int, feature_dim: int):
+    def __init__(self, in_hw: tuple[int, int], num_kp: int, feature_dim: int, width: float = 1.0):
         super().__init__()
+        c0 = round(64 * width)
         self.stem = nn.Sequential(
-            nn.Conv2d(3, 64, 7, 2, 3, bias=False), _group_norm(64), nn.ReLU(), nn.MaxPool2d(3, 2, 1)
+            nn.Conv2d(3, c0, 7, 2, 3, bias=False), _group_norm(c0), nn.ReLU(), nn.MaxPool2d(3, 2, 1)
         )
-        layers, cin = [], 64
-        for cout, stride in ((64, 1), (128, 2), (256, 2), (512, 2)):
+        layers, cin = [], c0
+        for cout, stride in ((c0, 1), (2 * c0, 2), (4 * c0, 2), (8 * c0, 2)):
             layers += [BasicBlock(cin, cout, stride), BasicBlock(cout, cout, 1)]
             cin = cout
         self.layers = nn.Sequential(*layers)
@@ -184,11 +185,11 @@ class ObsEncoder(nn.Module):
             self.mlp = nn.Identity()
             self.feature_dim += sum(lowdim.values())
         self.cnns = nn.ModuleDict()
-        for k in cfg.image_keys:
+        for k in cfg.image_keys[:1] if cfg.share_image_encoder else cfg.image_keys:
             h, w, _ = spec[k]["shape"]
             hw = cfg.crop_shape or (h, w)
-            self.cnns[k] = ResNet18Encoder(hw, cfg.spatial_softmax_keypoints, cfg.image_feature_dim)
-            self.feature_dim += cfg.image_feature_dim
+            self.cnns[k] = ResNet18Encoder(hw, cfg.spatial_softmax_keypoints, cfg.image_feature_dim, cfg.image_width)
+        self.feature_dim += cfg.image_feature_dim * len(cfg.image_keys)
 
     def forward(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
         cfg = self.cfg
@@ -200,12 +201,20 @@ class ObsEncoder(nn.Module):
                 raw[name] = relative_to(raw[k], raw[ref], m, cfg.obs_relative_order)
             x = torch.cat([self.normalizer.normalize(k, v) for k, v in raw.items()], dim=-1)
             feats.append(self.mlp(x))
-        for k in cfg.image_keys:
-            img = obs[k].reshape(b * t, *obs[k].shape[2:]).permute(0, 3, 1, 2).float() / 127.5 - 1.0
-            if cfg.crop_shape is not None:
-                img = crop(img, cfg.crop_shape, random=self.training)
-            feats.append(self.cnns[k](img).reshape(b, t, -1))
+        images = [self._image(obs[k]) for k in cfg.image_keys]
+        if cfg.share_image_encoder and images:
+            shared = next(iter(self.cnns.values()))(torch.cat(images))
+            feats += [f.reshape(b, t, -1) for f in shared.chunk(len(images))]
+        else:
+            feats += [self.cnns[k](img).reshape(b, t, -1) for k, img in zip(cfg.image_keys, images)]
         return torch.cat(feats, dim=-1)
+
+    def _image(self, x: torch.Tensor) -> torch.Tensor:
+        """uint8 (B, T, H, W, 3) -> (B * T, 3, h, w) in [-1, 1], cropped while still uint8 (a quarter of the bytes)."""
+        img = x.reshape(-1, *x.shape[2:]).permute(0, 3, 1, 2)
+        if self.cfg.crop_shape is not None:
+            img = crop(img, self.cfg.crop_shape, random=self.training)
+        return img.float() / 127.5 - 1.0
 
     def _lowdim(self, obs: dict[str, torch.Tensor], key: str) -> torch.Tensor:
         x = obs[key].float()

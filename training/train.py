@@ -209,6 +209,16 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         "coordinates), each row normalised on its own",
     )
     p.add_argument("--crop", type=int, nargs=2, default=None, help="image crop H W (default 84 84)")
+    p.add_argument(
+        "--image-width", type=float, default=None, help="ResNet-18 channel-width multiplier (default 1: full size)"
+    )
+    p.add_argument(
+        "--share-image-encoder",
+        action="store_true",
+        default=None,
+        help="one ResNet for every camera (default: one per camera)",
+    )
+    p.add_argument("--keypoints", type=int, default=None, help="spatial-softmax keypoints per camera (default 32)")
     p.add_argument("--val-steps", type=int, default=10, help="denoising steps for validation sampling (DDIM)")
     p.add_argument("--task", default=None, help="task name recorded in the bundle's training summary")
     p.add_argument(
@@ -292,6 +302,12 @@ def build_configs(args: argparse.Namespace, obs_spec: dict, action_dim: int) -> 
     }
     if args.crop is not None:
         overrides["crop_shape"] = tuple(args.crop)
+    if args.image_width is not None:
+        overrides["image_width"] = args.image_width
+    if args.share_image_encoder is not None:
+        overrides["share_image_encoder"] = args.share_image_encoder
+    if args.keypoints is not None:
+        overrides["spatial_softmax_keypoints"] = args.keypoints
     if args.obs_relative is not None:
         overrides["obs_relative"] = parse_relative(args.obs_relative)
     if args.obs_noise is not None:
