@@ -1,6 +1,6 @@
 """Collect scripted-expert demonstrations into a Diffusion Policy zarr replay buffer.
 
-    python -m sim_robot.collect --task candy_push --episodes 100 --out candy_push.zarr [--images [--image-size 96]] [--seed 0]
+    python -m sim_robot.collect --task candy_push --episodes 100 --out candy_push.zarr [--images] [--image-size 96]
 
 Layout (DESIGN.md section 1): data/<obs key> and data/action, every step of every kept episode
 concatenated on axis 0 (low-dim float32 (T, D), images uint8 (T, H, W, 3)); meta/episode_ends int64,
