@@ -37,11 +37,12 @@ RUN pip install --no-deps --force-reinstall "./[server]" \
 FROM base AS server
 COPY --from=server-build /opt/venv /opt/venv
 # Zenoh peer on every interface of the container (EXPOSE 7447): robots connect to tcp/<docker host>:7447.
-# Multicast scouting is off (it does not cross container networks). Mount another file and point
-# DPAG_ZENOH_CONFIG at it to change this; DPAG_ZENOH=0 turns Zenoh off.
+# The server's own built-in config with that endpoint: multicast scouting off (it does not cross container
+# networks), one message capped at twice the body limit. No authentication, so the server refuses to start
+# with it until told how peers authenticate: mount a config with usrpwd or mutual TLS and point
+# DPAG_ZENOH_CONFIG at it, or set DPAG_ZENOH_ALLOW_UNAUTHENTICATED=1 (open on purpose), or DPAG_ZENOH=0.
 RUN mkdir -p /etc/dpag \
- && printf '%s\n' '{"mode": "peer", "listen": {"endpoints": ["tcp/0.0.0.0:7447"]}, "scouting": {"multicast": {"enabled": false}}}' \
-    > /etc/dpag/zenoh.json5
+ && python -m server.zenoh_config --listen tcp/0.0.0.0:7447 --out /etc/dpag/zenoh.json5
 ENV DPAG_ZENOH=1 \
     DPAG_ZENOH_CONFIG=/etc/dpag/zenoh.json5
 USER 10001:10001

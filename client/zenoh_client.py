@@ -29,7 +29,7 @@ from typing import TYPE_CHECKING, Any
 
 from . import wire
 from .base import BasePolicyClient
-from .errors import PolicyServerError, PolicyTimeout, PolicyUnavailable, error_from_body
+from .errors import PolicyRejected, PolicyServerError, PolicyTimeout, PolicyUnavailable, error_from_body
 from .protocol import (
     DEFAULT_ZENOH_PREFIX,
     zenoh_actions_key,
@@ -44,6 +44,7 @@ if TYPE_CHECKING:
     import zenoh
 
 _POLL_S = 0.01
+_UNKNOWN = object()
 
 
 def _import_zenoh():
@@ -129,6 +130,7 @@ class ZenohPolicyClient(BasePolicyClient):
         self._publisher = None
         self._subscriber = None
         self._replies: dict[str, Any] = {}
+        self._body_limit: int | None | object = _UNKNOWN
         self.unanswered = 0  # streaming: observations that got no actions in time (dropped or superseded)
         self._waiting: set[str] = set()
         self._cv = threading.Condition()
@@ -160,6 +162,7 @@ class ZenohPolicyClient(BasePolicyClient):
             if self._session is None:
                 raise PolicyUnavailable("the Zenoh client is closed", code="closed")
             self._wait_for_server(deadline)
+            self._refuse_oversized(len(payload))
             t0 = time.perf_counter()
             try:
                 if self._querier is not None:
@@ -176,11 +179,14 @@ class ZenohPolicyClient(BasePolicyClient):
         over HTTP (the model name is needed: in streaming mode, give ``model=``)."""
         if not self.model:
             raise ValueError("info() needs the model's name: create the client with model=...")
-        key = zenoh_info_key(self.prefix, self.model)
         with self._lock:
             if self._session is None:
                 raise PolicyUnavailable("the Zenoh client is closed", code="closed")
-            replies = list(self._session.get(key, timeout=self.timeout_s))
+            return self._fetch_info()
+
+    def _fetch_info(self) -> dict:
+        key = zenoh_info_key(self.prefix, self.model)
+        replies = list(self._session.get(key, timeout=self.timeout_s))
         if not replies:
             raise PolicyUnavailable(f"no server answered {key} within {self.timeout_s:.3g} s", code="no_server")
         r = replies[0]
@@ -217,6 +223,20 @@ class ZenohPolicyClient(BasePolicyClient):
             if r.ok is not None:
                 out.append(str(r.ok.key_expr).rsplit("/", 1)[-1])
         return sorted(out)
+
+    def _refuse_oversized(self, n_bytes: int) -> None:
+        """A request over the server's body limit (from its info map, read once) is refused here, unsent: Zenoh
+        drops a message above the server's cap (twice the limit) without any answer. Without a model name, or
+        from a server whose info has no limit, nothing is checked."""
+        if self._body_limit is _UNKNOWN:
+            self._body_limit = self._fetch_info().get("max_body_bytes") if self.model else None
+        if self._body_limit is not None and n_bytes > self._body_limit:
+            raise PolicyRejected(
+                f"the request is {n_bytes} bytes, over the server's limit of {self._body_limit} bytes; not sent",
+                code="payload_too_large",
+                status=413,
+                detail={"limit": self._body_limit},
+            )
 
     def _wait_for_server(self, deadline: float) -> None:
         while not self._matching():

@@ -32,9 +32,10 @@ from starlette.types import Receive, Scope, Send
 
 from client import wire
 from client.protocol import MSGPACK, TIMEOUT_HEADER
-from server import service
+from server import service, zenoh_config
 from server.config import Settings
 from server.errors import ApiError, bad_request
+from server.malloc import return_large_blocks_to_the_os
 from server.metrics import Metrics
 from server.registry import Registry
 from server.websocket_transport import serve as serve_websocket
@@ -198,19 +199,8 @@ def _error(e: ApiError, fmt: str, rid: str | None = None) -> Response:
 
 ZENOH_OPEN_WARNING = (
     "DPAG_API_KEY protects HTTP only: Zenoh predict is open to any peer that reaches its "
-    "endpoint, because the Zenoh config sets no authentication (transport.auth.usrpwd or TLS)"
+    "endpoint, because the Zenoh config sets no authentication (transport.auth.usrpwd or mutual TLS)"
 )
-
-
-def zenoh_auth_configured(config_path: str | None) -> bool:
-    """True when the Zenoh config file sets user/password authentication or a TLS endpoint."""
-    if not config_path:
-        return False
-    try:
-        text = open(config_path, encoding="utf-8").read()
-    except OSError:
-        return False
-    return "usrpwd" in text or "tls/" in text
 
 
 async def _read_body(headers: Headers, stream: AsyncIterator[bytes], limit: int) -> bytes:
@@ -283,12 +273,17 @@ def create_app(settings: Settings | None = None) -> PolicyApp:
     metrics = Metrics()
     registry = Registry(s, metrics)
     zt = ZenohTransport(s, registry, metrics) if s.zenoh else None
-    zenoh_open_despite_key = bool(s.zenoh and s.api_key and not zenoh_auth_configured(s.zenoh_config))
+    zenoh_access = zenoh_config.access(zenoh_config.make_config(s)) if s.zenoh else None
+    zenoh_open_despite_key = bool(zenoh_access and s.api_key and zenoh_access.authentication is None)
     reload_lock = threading.Lock()
 
     @asynccontextmanager
     async def lifespan(app: PolicyApp) -> AsyncIterator[None]:
         _setup_logging(s.log_level)
+        return_large_blocks_to_the_os()
+        if zenoh_access is not None and (refused := zenoh_config.refusal(s, zenoh_access)):
+            log.error("%s", refused)
+            raise SystemExit(refused)
         await asyncio.to_thread(registry.load)
         if zt is not None:
             await asyncio.to_thread(zt.open)
@@ -377,12 +372,12 @@ def create_app(settings: Settings | None = None) -> PolicyApp:
 
     @app.get("/v1/models", summary="the bundles served", response_model=None)
     async def list_models() -> dict[str, Any]:
-        return {**registry.summary(), "models": [e.bundle.public_info() for e in registry.entries.values()]}
+        return {**registry.summary(), "models": [service.model_info(e, s) for e in registry.entries.values()]}
 
     @app.get("/v1/models/{name}", summary="one bundle's spec and metadata", response_model=None)
     async def model_info(name: str) -> dict | Response:
         try:
-            return registry.get(name).bundle.public_info()
+            return service.model_info(registry.get(name), s)
         except ApiError as e:
             return _error(e, "json")
 
@@ -417,8 +412,7 @@ def create_app(settings: Settings | None = None) -> PolicyApp:
                 if fmt == "msgpack"
                 else await asyncio.to_thread(service.decode, body, fmt, s)
             )
-            if isinstance(obj, dict) and isinstance(obj.get("request_id"), str):
-                rid = obj["request_id"]
+            rid = service.early_request_id(obj)
             entry, job, fut = service.submit(registry, name, obj, "http", deadline)
             rid = job.request_id
             res = await service.wait(fut)

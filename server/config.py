@@ -44,6 +44,8 @@ class Settings:
     inference_precision: str | None = None  # OpenVINO only: "bf16" on CPUs with AMX / AVX512-BF16 (opt-in)
     zenoh: bool = False
     zenoh_config: Path | None = None
+    # serve Zenoh on an endpoint other hosts reach without authenticating them (server.zenoh_config.refusal)
+    zenoh_allow_unauthenticated: bool = False
     zenoh_prefix: str = DEFAULT_ZENOH_PREFIX
     server_id: str = field(default_factory=lambda: f"{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:6]}")
     log_level: str = "info"
@@ -97,10 +99,17 @@ class Settings:
             if v not in ("bf16", "f32"):
                 raise ValueError(f"DPAG_INFERENCE_PRECISION={v!r} must be bf16 or f32 (OpenVINO's hint)")
             kw["inference_precision"] = v
-        if (v := get("ZENOH")) is not None:
+
+        def flag(name: str, attr: str) -> None:
+            v = get(name)
+            if v is None:
+                return
             if v.lower() not in ("0", "1", "true", "false", "yes", "no", "on", "off"):
-                raise ValueError(f"DPAG_ZENOH={v!r} must be 0/1/true/false/yes/no/on/off")
-            kw["zenoh"] = v.lower() in ("1", "true", "yes", "on")
+                raise ValueError(f"DPAG_{name}={v!r} must be 0/1/true/false/yes/no/on/off")
+            kw[attr] = v.lower() in ("1", "true", "yes", "on")
+
+        flag("ZENOH", "zenoh")
+        flag("ZENOH_ALLOW_UNAUTHENTICATED", "zenoh_allow_unauthenticated")
         if (v := get("ZENOH_CONFIG")) is not None:
             p = Path(v).expanduser()
             if not p.is_file():

@@ -30,6 +30,14 @@ class ApiError(Exception):
         return {"error": err}
 
 
+MAX_ECHO = 64  # characters of a client's own text (a name, a model) that an error message repeats
+
+
+def shown(text: str, limit: int = MAX_ECHO) -> str:
+    """A client's text as an error repeats it: whole when short, else its start and its length."""
+    return text if len(text) <= limit else f"{text[:limit]}... ({len(text)} characters)"
+
+
 def bad_request(message: str, **detail: Any) -> ApiError:
     return ApiError(400, "bad_request", message, detail or None)
 

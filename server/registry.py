@@ -19,7 +19,7 @@ from pathlib import Path
 from server.batcher import Batcher, Job
 from server.bundle import MODEL_JSON, Bundle, BundleError, read_bundle
 from server.config import Settings
-from server.errors import ApiError
+from server.errors import ApiError, shown
 from server.metrics import Metrics
 from server.runtime import OrtPolicy, make_policy
 
@@ -96,8 +96,8 @@ class Registry:
             raise ApiError(
                 404,
                 "unknown_model",
-                f"unknown model {name!r}; served: {sorted(e) or 'none'}",
-                {"model": name, "served": sorted(e)},
+                f"unknown model {shown(name)!r}; served: {sorted(e) or 'none'}",
+                {"model": shown(name), "served": sorted(e)},
             )
         return e[name]
 

@@ -24,7 +24,7 @@ from client import wire
 from client.protocol import max_prefix_len
 from server.batcher import Job, Result
 from server.config import Settings
-from server.errors import ApiError, bad_request, invalid
+from server.errors import ApiError, bad_request, invalid, shown
 from server.registry import ModelEntry, Registry
 
 REQUEST_FIELDS = ("obs", "request_id", "obs_timestamp", "seed", "num_inference_steps", "prefix_actions")
@@ -37,7 +37,7 @@ MAX_LISTED = 16  # names an error message lists before "... and N more" (error b
 
 
 def _few(names: list[str]) -> list[str]:
-    names = [n[:64] for n in names]
+    names = [shown(n) for n in names]
     return names if len(names) <= MAX_LISTED else names[:MAX_LISTED] + [f"... and {len(names) - MAX_LISTED} more"]
 
 
@@ -54,17 +54,22 @@ def check_key(headers: Mapping[str, str], key: str | None, what: str, schemes: t
         raise ApiError(401, "unauthorized", f"wrong {what} key")
 
 
+def refuse_oversized(n_bytes: int, s: Settings) -> None:
+    """413 for a body or message of ``n_bytes`` over the body limit (checked before it is copied, where possible)."""
+    if n_bytes > s.max_body_bytes:
+        raise ApiError(
+            413,
+            "payload_too_large",
+            f"body is {n_bytes} bytes, over the limit of {s.max_body_bytes} bytes",
+            {"limit": s.max_body_bytes},
+        )
+
+
 def decode(body: bytes, fmt: str, s: Settings) -> Any:
     """A request body or message (``fmt`` "msgpack" or "json") within the configured limits; 400/413 otherwise."""
     if not body:
         raise bad_request("empty body")
-    if len(body) > s.max_body_bytes:
-        raise ApiError(
-            413,
-            "payload_too_large",
-            f"body is {len(body)} bytes, over the limit of {s.max_body_bytes} bytes",
-            {"limit": s.max_body_bytes},
-        )
+    refuse_oversized(len(body), s)
     if fmt == "msgpack":
         try:
             return wire.unpackb(
@@ -166,6 +171,17 @@ def _check_in_range(key: str, arr: np.ndarray, scale: np.ndarray, offset: np.nda
         )
 
 
+def valid_request_id(rid: Any) -> bool:
+    return isinstance(rid, str) and 0 < len(rid) <= MAX_REQUEST_ID and rid.isprintable()
+
+
+def early_request_id(obj: Any) -> str | None:
+    """The id an error reply echoes when the request fails before it is validated: the request's own id when it
+    is a valid one, else none (a 100 kB id is not repeated back)."""
+    rid = obj.get("request_id") if isinstance(obj, dict) else None
+    return rid if valid_request_id(rid) else None
+
+
 def build_job(
     obj: Any, entry: ModelEntry, transport: str, deadline: float, *, extra_fields: tuple[str, ...] = ()
 ) -> Job:
@@ -179,7 +195,7 @@ def build_job(
     rid = obj.get("request_id")
     if rid is None:
         rid = secrets.token_hex(16)
-    elif not isinstance(rid, str) or not 0 < len(rid) <= MAX_REQUEST_ID or not rid.isprintable():
+    elif not valid_request_id(rid):
         what = (
             _describe(rid)
             if not isinstance(rid, str)
@@ -316,6 +332,12 @@ def submit(
         if fut is not None:
             return entry, job, fut
     raise ApiError(503, "not_ready", "the model set is being reloaded; try again", retry_after_s=1)
+
+
+def model_info(entry: ModelEntry, s: Settings) -> dict:
+    """A served model's info map on every transport (``GET /v1/models/{name}``, the WebSocket's first message,
+    Zenoh's info key): the bundle's public metadata and the largest request body this server takes."""
+    return {**entry.bundle.public_info(), "max_body_bytes": s.max_body_bytes}
 
 
 def response(entry: ModelEntry, request_id: str, obs_timestamp: float | None, res: Result, t_received: float) -> dict:

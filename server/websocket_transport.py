@@ -46,7 +46,7 @@ async def serve(ws: WebSocket, name: str | None, registry: Registry, metrics: Me
         await ws.send_denial_response(JSONResponse(e.body(), status_code=e.status))
         return
     await ws.accept()
-    await ws.send_bytes(wire.packb(entry.bundle.public_info()))
+    await ws.send_bytes(wire.packb(service.model_info(entry, s)))
     while True:
         try:
             msg = await ws.receive()
@@ -65,8 +65,7 @@ async def serve(ws: WebSocket, name: str | None, registry: Registry, metrics: Me
             obj = service.decode(data, "msgpack", s)
             if isinstance(obj, dict) and "obs" not in obj:
                 obj = {"obs": obj}  # openpi-client sends the bare observation dict
-            if isinstance(obj, dict) and isinstance(obj.get("request_id"), str):
-                rid = obj["request_id"]
+            rid = service.early_request_id(obj)
             deadline = time.monotonic() + s.request_timeout_ms / 1000.0
             entry, job, fut = service.submit(registry, name, obj, TRANSPORT, deadline)
             model_label, rid = entry.name, job.request_id

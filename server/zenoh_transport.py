@@ -11,12 +11,11 @@
 
 The session's mode, endpoints, TLS, user/password and access control come from the standard Zenoh
 JSON5 config file named by ``DPAG_ZENOH_CONFIG``; without one the session is a peer listening on
-``tcp/127.0.0.1:7447`` with multicast scouting off.
+``tcp/127.0.0.1:7447`` with multicast scouting off (``server.zenoh_config``).
 """
 
 from __future__ import annotations
 
-import json
 import logging
 import threading
 import time
@@ -29,33 +28,12 @@ from server.config import Settings
 from server.errors import ApiError
 from server.metrics import Metrics
 from server.registry import ModelEntry, Registry
+from server.zenoh_config import make_config
 
 if TYPE_CHECKING:
-    import zenoh
+    pass
 
 log = logging.getLogger("dpag.server")
-
-DEFAULT_LISTEN = protocol.DEFAULT_ZENOH_ENDPOINT
-
-
-def make_config(settings: Settings) -> zenoh.Config:
-    import zenoh
-
-    if settings.zenoh_config is not None:
-        return zenoh.Config.from_file(str(settings.zenoh_config))
-    cfg = zenoh.Config()
-    cfg.insert_json5("mode", json.dumps("peer"))
-    cfg.insert_json5("listen/endpoints", json.dumps([DEFAULT_LISTEN]))
-    cfg.insert_json5("scouting/multicast/enabled", "false")
-    # the link refuses to reassemble a message above this, so a huge query never reaches Python (the body
-    # limit below it still answers 413 for a moderately oversized one)
-    cfg.insert_json5("transport/link/rx/max_message_size", str(zenoh_message_cap(settings)))
-    return cfg
-
-
-def zenoh_message_cap(settings: Settings) -> int:
-    """Transport-level cap on one Zenoh message: twice the body limit."""
-    return 2 * settings.max_body_bytes
 
 
 class ZenohTransport:
@@ -140,7 +118,10 @@ class ZenohTransport:
 
     # ------------------------------------------------------------------ handlers (zenoh threads)
     def _decode(self, payload) -> object:
-        return service.decode(payload.to_bytes() if payload is not None else b"", "msgpack", self.settings)
+        if payload is None:
+            return service.decode(b"", "msgpack", self.settings)
+        service.refuse_oversized(len(payload), self.settings)  # before copying it out of Zenoh's buffers
+        return service.decode(payload.to_bytes(), "msgpack", self.settings)
 
     def _deadline(self) -> float:
         return time.monotonic() + self.settings.request_timeout_ms / 1000.0
@@ -149,7 +130,7 @@ class ZenohTransport:
         """The model's info map (as ``GET /v1/models/{name}``), so a Zenoh-only robot needs no HTTP."""
         key = protocol.zenoh_info_key(self.prefix, name)
         try:
-            query.reply(key, wire.packb(self.registry.get(name).bundle.public_info()))
+            query.reply(key, wire.packb(service.model_info(self.registry.get(name), self.settings)))
         except ApiError as e:
             query.reply_err(wire.packb(e.body()))
         except Exception:  # noqa: BLE001 - the session may be closing
@@ -161,8 +142,7 @@ class ZenohTransport:
         rid = None
         try:
             obj = self._decode(query.payload)
-            if isinstance(obj, dict) and isinstance(obj.get("request_id"), str):
-                rid = obj["request_id"]
+            rid = service.early_request_id(obj)
             entry, job, fut = service.submit(self.registry, name, obj, "zenoh", self._deadline())
         except ApiError as e:
             self._finish_err(query, e, name, rid, t0)
@@ -200,7 +180,12 @@ class ZenohTransport:
             log.debug("zenoh error reply lost: %s", ex)
         finally:
             _drop(query)
-        self._record(name if name in self.registry.entries else "_unknown", e.status, t0, rid, e.message)
+        self._record(self._label(name), e.status, t0, rid, e.message)
+
+    def _label(self, name: str | None) -> str:
+        """The metrics' model label for a request that failed before it reached a model: a served model's name,
+        else "_unknown" (a peer's own text would grow the label set without bound)."""
+        return name if name in self.registry.entries else "_unknown"
 
     def _record(self, model: str, status: int | str, t0: float, rid: str | None, msg: str = "") -> None:
         dt = time.perf_counter() - t0
@@ -215,8 +200,8 @@ class ZenohTransport:
         name = None
         try:
             obj = self._decode(sample.payload)
+            rid = service.early_request_id(obj)
             if isinstance(obj, dict):
-                rid = obj.get("request_id") if isinstance(obj.get("request_id"), str) else None
                 name = obj.pop("model", None)
                 if name is not None and not isinstance(name, str):
                     raise ApiError(
@@ -225,7 +210,7 @@ class ZenohTransport:
             entry, job, fut = service.submit(self.registry, name, obj, "zenoh", self._deadline())
         except ApiError as e:
             self._publish(out_key, e.body(rid))
-            self._record(name or "_default", e.status, t0, rid, e.message)
+            self._record(self._label(name), e.status, t0, rid, e.message)
             return
         except Exception as e:  # noqa: BLE001 - a bug must still answer in the error shape
             log.exception("zenoh observation on %s failed", sample.key_expr)

@@ -53,11 +53,14 @@ spec_values = {
     "agent_pos": st.one_of(hnp.arrays("float32", (2, 2)), hnp.arrays(dtypes, (2, 2)), leaves),
     "image": st.one_of(hnp.arrays("uint8", (2, 8, 8, 3)), hnp.arrays(dtypes, (2, 8, 8, 3)), leaves),
 }
+# ids and names long enough that an error echoing them whole would break the 8 KB bound on error bodies
+long_texts = st.integers(129, 100_000).flatmap(lambda n: st.sampled_from(["x", "€", "\x00"]).map(lambda c: c * n))
+request_ids = st.one_of(st.text(max_size=200), st.integers(), long_texts)
 prefixes = st.one_of(hnp.arrays("float32", hnp.array_shapes(min_dims=2, max_dims=2, max_side=10)), leaves)
 near_valid = st.fixed_dictionaries(
     {"obs": st.fixed_dictionaries(spec_values)},
     optional={
-        "request_id": st.text(max_size=140),
+        "request_id": request_ids,
         "seed": st.integers(-5, 2**65),
         "num_inference_steps": st.integers(-2, 120),
         "obs_timestamp": st.floats(),
@@ -69,12 +72,12 @@ requests = st.one_of(
     st.fixed_dictionaries(
         {"obs": st.one_of(obs_maps, leaves)},
         optional={
-            "request_id": st.one_of(st.text(max_size=200), st.integers()),
+            "request_id": request_ids,
             "seed": scalars,
             "num_inference_steps": scalars,
             "obs_timestamp": scalars,
             "prefix_actions": leaves,
-            "model": scalars,
+            "model": st.one_of(scalars, long_texts),
             "extra": scalars,
         },
     ),

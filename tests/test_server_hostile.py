@@ -4,6 +4,7 @@ connection, an accepted nonsense header, NaN actions with status 200, or an open
 from __future__ import annotations
 
 import math
+import time
 import urllib.parse
 
 import httpx
@@ -214,12 +215,20 @@ def test_an_edited_manifest_is_refused_and_its_digest_is_served(models_dir, bund
         read_bundle(bundle.path)
 
 
-def test_built_in_zenoh_config_caps_the_message_size_at_the_transport(models_dir):
-    from server.zenoh_transport import make_config, zenoh_message_cap
+def test_zenoh_config_caps_the_message_size_at_the_transport(models_dir, tmp_path):
+    from server_harness import zenoh_config
+
+    from server.zenoh_config import make_config, message_cap
 
     s = settings(models_dir, zenoh=True, max_body_bytes=1 << 20)
     cap = int(make_config(s).get_json("transport/link/rx/max_message_size"))
-    assert cap == zenoh_message_cap(s) == 2 << 20
+    assert cap == message_cap(s) == 2 << 20
+    # a config file's cap is lowered to the server's, never raised
+    for file_cap, served in ((None, 2 << 20), (1 << 30, 2 << 20), (1 << 20, 1 << 20)):
+        extra = {} if file_cap is None else {"transport": {"link": {"rx": {"max_message_size": file_cap}}}}
+        cfg = zenoh_config(tmp_path / "z.json5", listen=["tcp/127.0.0.1:7447"], extra=extra)
+        got = make_config(settings(models_dir, zenoh=True, zenoh_config=cfg, max_body_bytes=1 << 20))
+        assert int(got.get_json("transport/link/rx/max_message_size")) == served, file_cap
 
 
 @pytest.mark.parametrize("fmt", ["msgpack", "json"])
@@ -296,3 +305,70 @@ def test_rss_stays_flat_over_reloads_under_zenoh_load(tmp_path):
         live = sum(r() is not None for r in retired)
     assert live <= 1, f"{live} of 30 retired models still alive"
     assert end < 1.10 * start, f"RSS {start:.0f} MB -> {end:.0f} MB over 30 reloads"
+
+
+def test_a_long_request_id_or_model_name_is_never_echoed_whole(models_dir, bundle, tmp_path):
+    """A 422 for a 100,000-character request_id once repeated it whole (100 kB); every transport now answers
+    within the fuzz test's 8 KB, and the metrics' model label never takes a peer's text."""
+    import json as _json
+
+    import zenoh
+    from server_harness import query_once_declared, zenoh_config
+    from websockets.sync.client import connect
+
+    from server.launch import free_port
+
+    port = free_port()
+    cfg = zenoh_config(tmp_path / "s.json5", listen=[f"tcp/127.0.0.1:{port}"])
+    ccfg = zenoh_config(tmp_path / "c.json5", connect=[f"tcp/127.0.0.1:{port}"])
+    long_id, long_name = "x" * 100_000, "m" * 100_000
+    payload = wire.packb({"obs": obs_for(bundle), "request_id": long_id})
+    with (
+        ServerThread(settings(models_dir, zenoh=True, zenoh_config=str(cfg), zenoh_prefix="echo")) as s,
+        zenoh.open(zenoh.Config.from_file(str(ccfg))) as z,
+    ):
+        r = httpx.post(s.url + "/v1/predict", content=payload, headers=MP, timeout=30)
+        assert r.status_code == 422 and len(r.content) < 8192 and len(r.headers.get("x-request-id", "")) <= 128
+        with connect(s.url.replace("http", "ws") + "/", max_size=None) as ws:
+            ws.recv()  # the model info
+            ws.send(payload)
+            reply = ws.recv()
+        assert "request_id" in _json.loads(reply)["error"]["message"] and len(reply) < 8192
+        kind, body = query_once_declared(z, f"echo/models/{bundle.name}/predict", payload)
+        assert kind == "err" and body["error"]["detail"]["status"] == 422 and len(wire.packb(body)) < 8192
+        got = []
+        sub = z.declare_subscriber("echo/robots/r1/actions", lambda sample: got.append(sample.payload.to_bytes()))
+        for extra in ({"request_id": long_id}, {"model": long_name}):
+            z.put("echo/robots/r1/obs", wire.packb({"obs": obs_for(bundle), **extra}))
+        deadline = time.monotonic() + 10
+        while len(got) < 2 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        sub.undeclare()
+        assert len(got) == 2 and all(len(g) < 8192 for g in got), [len(g) for g in got]
+        assert wire.unpackb(got[1])["error"]["code"] == "unknown_model"
+        metrics = httpx.get(s.url + "/metrics", timeout=30).text
+    assert "mmm" not in metrics and 'model="_unknown"' in metrics
+
+
+@pytest.mark.slow
+def test_server_memory_levels_off_under_a_repeated_hostile_zenoh_corpus():
+    """The same hostile corpus (devkit.zenoh_hostile) five times against one server: RSS once went
+    127 -> 221 -> 245 -> 248 MB; the last repeat must add under 2% of what the first added."""
+    from client.protocol import ModelInfo
+    from devkit.servers import default_bundle_dir, serving
+    from devkit.zenoh_hostile import HostilePeer, repeats
+
+    info = ModelInfo.from_info(read_bundle(default_bundle_dir()).public_info())
+    with serving(default_bundle_dir()) as srv:
+        peer = HostilePeer(srv.zenoh_endpoint, "dpag", info.name)
+        try:
+            rows = list(repeats(peer, info, srv.proc.pid, 5))
+        finally:
+            peer.close()
+    rss = [r[1] for r in rows]
+    first, last = rss[1] - rss[0], rss[-1] - rss[-2]
+    assert all(r[2].silent == 0 for r in rows[1:]), "every payload under the cap gets an answer"
+    shown = f"RSS per repeat {[round(x, 1) for x in rss]} MB"
+    assert last < 0.02 * first, f"{shown}: the last added {last:.1f} MB"
+    # the landed code's second repeat alone added 19-27% of the first (fragmented arenas)
+    assert rss[-1] - rss[1] < 0.15 * first, f"{shown}: repeats 2-5 added {rss[-1] - rss[1]:.1f} MB"

@@ -267,3 +267,29 @@ def test_zenoh_that_cannot_open_leaves_http_up_but_not_ready(models_dir, bundle,
             assert "Address already in use" in r.json()["error"]["message"]
             assert c.get("/healthz").status_code == 200
             assert c.post("/v1/predict", content=wire.packb({"obs": obs_for(bundle)}), headers=MP).status_code == 200
+
+
+def test_zenoh_client_refuses_a_request_over_the_server_limit_promptly_and_unsent(models_dir, bundle, tmp_path):
+    """Above the server's Zenoh message cap a payload gets no answer at all (the link drops it); the client
+    reads the server's body limit from the model's info and answers 413 itself, without sending."""
+    import numpy as np
+
+    from client import PolicyRejected, ZenohPolicyClient
+
+    port = free_port()
+    cfg = zenoh_config(tmp_path / "server.json5", listen=[f"tcp/127.0.0.1:{port}"])
+    big = {**obs_for(bundle), "big": np.zeros(48_000_000, np.uint8)}
+    with ServerThread(zsettings(models_dir, cfg, max_body_bytes=1 << 20)) as srv:
+        assert httpx.get(f"{srv.url}/v1/models/{bundle.name}").json()["max_body_bytes"] == 1 << 20
+        for mode in ({}, {"robot_id": "r-big"}):
+            c = ZenohPolicyClient(
+                bundle.name, prefix="dpagtest", connect=[f"tcp/127.0.0.1:{port}"], timeout_s=10, **mode
+            )
+            t0 = time.monotonic()
+            with pytest.raises(PolicyRejected) as e:
+                c.predict(big)
+            assert e.value.status == 413 and e.value.code == "payload_too_large" and time.monotonic() - t0 < 2.0
+            assert c.predict(obs_for(bundle)).shape == (bundle.horizon, bundle.action_dim)
+            c.close()
+        metrics = httpx.get(srv.url + "/metrics").text
+    assert 'status="413"' not in metrics  # refused at the robot, never sent
