@@ -1,6 +1,7 @@
 """Training-step time, measured side by side (interleaved) in one run.
 
     python bench/train_step.py [--steps 20] [--threads N] [--only NAME] [--data X.zarr]
+    python bench/train_step.py --only none --image --steps 3 [--image-data X_rgb.zarr]
 
 1. DP-AG over DP (below), for each preset: ``paper`` (double backward through the U-Net: its VJP keeps a
    second-order graph) and ``reference`` (the released code's detached VJP, no second-order graph).
@@ -8,6 +9,10 @@
    EMA), before and after the throughput work: per-sample collation + a per-parameter EMA loop + foreach AdamW
    (before) against batched window indexing + a foreach EMA + fused AdamW (after), and the recipes' batch sizes
    and U-Net widths in ms/step and samples/s.
+
+3. ``--image``: the image DP step, from Diffusion Policy's encoder at its size (96x96 renders cropped to 84x84,
+   full-width ResNet-18, one per camera) to the CPU recipe, one reduction at a time; ``--image-data`` times the
+   data path (zarr read, window indexing, crop and normalise) against it.
 
 Two configurations: the low-dim default (candy_push-like keys, batch 256, U-Net (64, 128, 256)) and an image
 configuration (one 96x96 camera cropped to 84x84 + agent_pos, ResNet-18-GN encoder, batch 64). The paper
@@ -130,6 +135,106 @@ def dataset_steps(path: str, steps: int, warmup: int) -> None:
         print(f"{name:<28} {m * 1e3:>9.1f} {batch / m:>10.0f} {base / m:>9.2f}x")
 
 
+# the image configuration, reduced one choice at a time (two cameras + ee_pos + ft, DP, the recipes' U-Net, batch 64):
+# name -> (render size, PolicyConfig overrides, channels-last); the first is Diffusion Policy's encoder at its size
+IMAGE_VARIANTS = {
+    "DP encoder: 96px crop 84, width 1, 2 encoders": (96, {"crop_shape": (84, 84)}, False),
+    "render 64px, crop 56": (64, {"crop_shape": (56, 56)}, False),
+    "+ width 0.5": (64, {"crop_shape": (56, 56), "image_width": 0.5}, False),
+    "+ width 0.25": (64, {"crop_shape": (56, 56), "image_width": 0.25}, False),
+    "+ width 0.25, channels-last": (64, {"crop_shape": (56, 56), "image_width": 0.25}, True),
+    "+ width 0.25, 16 keypoints": (
+        64,
+        {"crop_shape": (56, 56), "image_width": 0.25, "spatial_softmax_keypoints": 16},
+        False,
+    ),
+    "+ width 0.25, one shared encoder (recipe)": (
+        64,
+        {"crop_shape": (56, 56), "image_width": 0.25, "share_image_encoder": True},
+        False,
+    ),
+    "96px crop 84, width 0.25, shared": (
+        96,
+        {"crop_shape": (84, 84), "image_width": 0.25, "share_image_encoder": True},
+        False,
+    ),
+}
+
+
+def camera_spec(size: int) -> dict:
+    return {
+        "ee_pos": {"shape": [3], "dtype": "float32", "image": False},
+        "ft": {"shape": [6], "dtype": "float32", "image": False},
+        "scene_image": {"shape": [size, size, 3], "dtype": "uint8", "image": True},
+        "wrist_image": {"shape": [size, size, 3], "dtype": "uint8", "image": True},
+    }
+
+
+def image_steps(steps: int, warmup: int, only: str | None) -> None:
+    """Whole DP steps (forward, backward, AdamW) of each image variant, interleaved, at batch 64."""
+    runs = {}
+    for name, (size, kw, channels_last) in IMAGE_VARIANTS.items():
+        if only and only not in name:
+            continue
+        torch.manual_seed(0)
+        cfg = PolicyConfig(obs_spec=camera_spec(size), action_dim=3, algo="dp", down_dims=(32, 64, 128), **kw)
+        pol = DiffusionPolicy(cfg).train()
+        if channels_last:
+            pol = pol.to(memory_format=torch.channels_last)
+        batch = make_batch(cfg.obs_spec, 64, cfg)
+        batch["action"] = torch.randn(64, cfg.horizon, 3)
+        runs[name] = (pol, torch.optim.AdamW(pol.parameters(), lr=1e-4, fused=True), batch, [])
+    for i in range(warmup + steps):
+        for pol, opt, batch, times in runs.values():
+            t0 = time.perf_counter()
+            loss, _ = pol(batch)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            if i >= warmup:
+                times.append(time.perf_counter() - t0)
+    base = statistics.median(next(iter(runs.values()))[3])
+    print(f"\nimage DP step, batch 64, two cameras + ee_pos + ft, U-Net (32, 64, 128), {steps} timed steps each")
+    print(f"{'variant':<46} {'ms/step':>9} {'params M':>9} {'speed-up':>9}")
+    for name, (pol, _, _, times) in runs.items():
+        m = statistics.median(times)
+        n = sum(p.numel() for p in pol.parameters()) / 1e6
+        print(f"{name:<46} {m * 1e3:>9.0f} {n:>9.2f} {base / m:>8.2f}x")
+
+
+def image_data_path(path: str, batches: int) -> None:
+    """Where an image step's input time goes: the zarr read (once per run), window indexing, crop + normalise."""
+    from training import data as data_lib
+    from training.model import ObsEncoder
+
+    t0 = time.perf_counter()
+    data, ends = data_lib.read_replay_buffer(path)
+    read_s = time.perf_counter() - t0
+    spec = data_lib.infer_obs_spec(data)
+    ds = data_lib.SequenceDataset(data, ends, np.arange(len(ends)), list(spec), 16, 2, 8)
+    size = next(s["shape"][0] for s in spec.values() if s["image"])
+    cfg = PolicyConfig(obs_spec=spec, action_dim=int(data["action"].shape[-1]), algo="dp", crop_shape=(size - 8,) * 2)
+    enc = ObsEncoder(cfg).train()
+    rng = np.random.default_rng(0)
+    index_ms, crop_ms = [], []
+    for _ in range(batches):
+        t0 = time.perf_counter()
+        b = ds.batch(rng.integers(0, len(ds), 64))
+        t1 = time.perf_counter()
+        for k in cfg.image_keys:
+            enc._image(b["obs"][k])
+        t2 = time.perf_counter()
+        index_ms.append((t1 - t0) * 1e3)
+        crop_ms.append((t2 - t1) * 1e3)
+    mb = sum(v.nbytes for v in data.values()) / 2**20
+    print(f"\ndata path on {path}: {len(ds)} windows, {mb:.0f} MB in memory")
+    print(
+        f"  zarr read + decompress, once per run: {read_s:.2f} s (no frame is decoded twice: the run holds the arrays)"
+    )
+    print(f"  window indexing per batch of 64: {statistics.median(index_ms):.2f} ms")
+    print(f"  crop (uint8) + normalise per batch of 64, all cameras: {statistics.median(crop_ms):.2f} ms")
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--steps", type=int, default=20, help="timed steps per algorithm and configuration")
@@ -139,6 +244,9 @@ def main() -> None:
         "--only", choices=list(CONFIGS) + ["none"], default=None, help="one DP-AG/DP configuration ('none': skip them)"
     )
     p.add_argument("--data", default=None, help="a zarr dataset: also time whole DP steps before/after")
+    p.add_argument("--image", action="store_true", help="the image configurations, reduced one choice at a time")
+    p.add_argument("--image-only", default=None, help="only image variants whose name contains this")
+    p.add_argument("--image-data", default=None, help="an image zarr dataset: profile the data path")
     a = p.parse_args()
     torch.set_num_threads(a.threads)
     print(f"torch {torch.__version__}, {a.threads} threads, {a.steps} timed steps each (interleaved DP / DP-AG)")
@@ -172,6 +280,10 @@ def main() -> None:
             print(f"{name:<34}{cells} {ms['dpag paper'] / ms['dp']:>10.2f}x {ms['dpag reference'] / ms['dp']:>14.2f}x")
     if a.data:
         dataset_steps(a.data, a.steps, a.warmup)
+    if a.image:
+        image_steps(a.steps, a.warmup, a.image_only)
+    if a.image_data:
+        image_data_path(a.image_data, 20)
 
 
 if __name__ == "__main__":

@@ -169,6 +169,30 @@ def test_limits_normaliser_maps_range_to_unit_interval():
 # ---------------------------------------------------------------------------------------------- models
 
 
+DIAGNOSTICS = {"info_nce_floor", "vjp_step_to_feature", "eps_tilde_gap"}
+
+
+def test_info_nce_floor_is_its_value_with_aligned_positives_and_orthogonal_negatives():
+    from training import losses
+
+    eps = torch.eye(8).reshape(8, 2, 4)  # 8 orthogonal predictions, each its own evolved one
+    for exclude in (True, False):
+        floor = losses.info_nce_floor(8, 0.8, exclude_positive=exclude)
+        assert losses.info_nce(eps, eps.clone(), 0.8, exclude_positive=exclude).item() == pytest.approx(floor, rel=1e-6)
+    assert losses.info_nce_floor(64, 0.8, True) == pytest.approx(math.log(63) - 1.25)
+
+
+def test_dpag_diagnostics_measure_the_vjp_step_and_the_evolved_gap():
+    batch = random_batch()
+    torch.manual_seed(0)
+    _, off = DiffusionPolicy(tiny_cfg(algo="dpag", preset="reference", gamma=0.0))(batch)
+    assert off["vjp_step_to_feature"].item() == 0.0 and off["eps_tilde_gap"].item() == 0.0  # z~ = h exactly
+    torch.manual_seed(0)
+    _, on = DiffusionPolicy(tiny_cfg(algo="dpag", preset="reference", gamma=4.0))(batch)
+    assert on["vjp_step_to_feature"].item() > 0 and on["eps_tilde_gap"].item() > 0
+    assert not any(t.requires_grad for k, t in on.items() if k in DIAGNOSTICS)
+
+
 def test_dpag_with_gamma_zero_and_extra_losses_off_is_dp_exactly():
     torch.manual_seed(3)
     dp = DiffusionPolicy(tiny_cfg(algo="dp"))
@@ -182,7 +206,7 @@ def test_dpag_with_gamma_zero_and_extra_losses_off_is_dp_exactly():
     torch.manual_seed(11)
     loss_ag, terms = ag(batch)
     assert loss_ag.item() == loss_dp.item()
-    assert set(terms) == {"loss_dp", "loss_cont", "loss_kl", "loss_lh"}
+    assert set(terms) == {"loss_dp", "loss_cont", "loss_kl", "loss_lh"} | DIAGNOSTICS
     loss_dp.backward(), loss_ag.backward()
     for (name, p), q in zip(dp.named_parameters(), ag.parameters()):
         torch.testing.assert_close(p.grad, q.grad, atol=0, rtol=0, msg=name)

@@ -165,8 +165,11 @@ def test_recipe_flags_are_defaults_that_explicit_flags_override(tmp_path):
 
     for shipped in sorted(train_cli.RECIPES.glob("*.json")):  # every shipped recipe builds for its task's obs
         a = train_cli.parse_args(["--data", "x.zarr", "--out", "o", "--recipe", shipped.stem])
-        env = sim_robot.make(a.task)
-        train_cli.build_configs(a, env.obs_spec, env.action_dim)
+        keys = a.obs_keys.split(",") if a.obs_keys else None
+        env = sim_robot.make(a.task, images=True)
+        spec = {k: s for k, s in env.obs_spec.items() if keys is None or k in keys}
+        assert keys is None or sorted(keys) == sorted(spec), (shipped.stem, keys, sorted(env.obs_spec))
+        train_cli.build_configs(a, spec, env.action_dim)
         env.close()
 
 

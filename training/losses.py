@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn.functional as F
 
@@ -27,6 +29,15 @@ def info_nce(eps: torch.Tensor, eps_tilde: torch.Tensor, tau: float, exclude_pos
         raise ValueError("the paper's InfoNCE needs a mini-batch of at least 2 (its denominator is j != i)")
     eye = torch.eye(len(logits), dtype=torch.bool, device=logits.device)
     return (torch.logsumexp(logits.masked_fill(eye, float("-inf")), dim=1) - logits.diagonal()).mean()
+
+
+def info_nce_floor(batch: int, tau: float, exclude_positive: bool) -> float:
+    """:func:`info_nce` when every positive pair is aligned (cosine 1) and every negative orthogonal (cosine 0):
+    log(B - 1) - 1/tau for the paper's form, log(e^(1/tau) + B - 1) - 1/tau for the released one. Random
+    high-dimensional predictions are about orthogonal, so the term has little gradient left once it is here."""
+    if exclude_positive:
+        return math.log(batch - 1) - 1.0 / tau
+    return math.log(math.exp(1.0 / tau) + batch - 1) - 1.0 / tau
 
 
 def kl_to_prior(mu: torch.Tensor, logvar: torch.Tensor, prior_mean: torch.Tensor | None, reduce: str) -> torch.Tensor:

@@ -44,6 +44,11 @@ METRIC_FIELDS = [
     "loss_lh",
     "val_action_mse",
     "seconds",
+    # DP-AG only, not in the loss: InfoNCE's value with aligned positives and orthogonal negatives (losses.
+    # info_nce_floor), ||gamma sigma VJP|| / ||h|| and ||eps~ - eps_k|| / ||eps_k||, batch means
+    "info_nce_floor",
+    "vjp_step_to_feature",
+    "eps_tilde_gap",
 ]
 
 
