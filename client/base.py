@@ -7,11 +7,14 @@ from typing import Any, Self
 
 import numpy as np
 
+from . import jpeg
 from .protocol import ModelInfo, accept_response, build_request
 
 
 class BasePolicyClient:
     model: str | None
+    #: JPEG-encode image keys before sending (``client.jpeg``): a quality for every uint8 (T, H, W, 3) key, or per key
+    jpeg_quality: int | dict[str, int] | None = None
 
     def predict(
         self,
@@ -27,7 +30,7 @@ class BasePolicyClient:
 
         ``prefix_actions`` (d, action_dim): actions the robot will still execute; the answer continues them."""
         req = build_request(
-            obs,
+            obs if self.jpeg_quality is None else jpeg.compress(obs, self.jpeg_quality),
             seed=seed,
             num_inference_steps=num_inference_steps,
             obs_timestamp=obs_timestamp,

@@ -50,7 +50,9 @@ class PolicyClient(BasePolicyClient):
         max_retries: int = 3,
         backoff_s: tuple[float, float] = (0.05, 0.5),
         stats_window: int = 1000,
+        jpeg_quality: int | dict[str, int] | None = None,
     ):
+        self.jpeg_quality = jpeg_quality
         parts = urlsplit(url)
         if parts.scheme not in ("http", "https") or not parts.hostname:
             raise ValueError(f"url must look like http://host:port, got {url!r}")

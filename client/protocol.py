@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from . import jpeg
 from .errors import PolicyServerError, error_from_body
 from .stats import Timing
 
@@ -124,7 +125,7 @@ def build_request(
     if not isinstance(obs, dict) or not obs:
         raise TypeError(f"obs must be a non-empty dict {{key: array (n_obs_steps, *shape)}}, got {type(obs).__name__}")
     req: dict[str, Any] = {
-        "obs": {str(k): np.ascontiguousarray(v) for k, v in obs.items()},
+        "obs": {str(k): v if jpeg.is_jpeg(v) else np.ascontiguousarray(v) for k, v in obs.items()},
         "request_id": request_id or uuid.uuid4().hex,
     }
     if seed is not None:

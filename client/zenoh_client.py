@@ -101,7 +101,9 @@ class ZenohPolicyClient(BasePolicyClient):
         session=None,
         timeout_s: float = 5.0,
         stats_window: int = 1000,
+        jpeg_quality: int | dict[str, int] | None = None,
     ):
+        self.jpeg_quality = jpeg_quality
         if not timeout_s > 0:
             raise ValueError(f"timeout_s must be > 0, got {timeout_s}")
         if robot_id is None and not model:

@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from client import wire
+from client import jpeg, wire
 from client.protocol import max_prefix_len
 from server.batcher import Job, Result
 from server.config import Settings
@@ -101,6 +101,16 @@ def _as_int(v: Any) -> int | None:
     if isinstance(v, (int, np.integer)):
         return int(v)
     return None
+
+
+def _from_jpeg(key: str, value: Any, shape: tuple[int, ...]) -> Any:
+    """An image key sent as JPEG frames (``client.jpeg``), decoded to the raw array; any other value unchanged."""
+    if not jpeg.is_jpeg(value):
+        return value
+    try:
+        return jpeg.decode(value, shape)
+    except ValueError as e:
+        raise invalid(f"obs[{key!r}]: {e}", key=key, expected={"dtype": "uint8", "shape": list(shape)}) from None
 
 
 def _to_array(key: str, value: Any, dtype: np.dtype, want: tuple[int, ...]) -> np.ndarray:
@@ -222,7 +232,15 @@ def build_job(
             unexpected=extra,
             expected=sorted(spec),
         )
-    arrays = {k: _to_array(k, obs[k], np.dtype(s["dtype"]), (b.n_obs_steps, *s["shape"])) for k, s in spec.items()}
+    arrays = {
+        k: _to_array(
+            k,
+            _from_jpeg(k, obs[k], (b.n_obs_steps, *s["shape"])) if s["image"] else obs[k],
+            np.dtype(s["dtype"]),
+            (b.n_obs_steps, *s["shape"]),
+        )
+        for k, s in spec.items()
+    }
     for k, (scale, offset) in b.obs_limits.items():
         _check_in_range(k, arrays[k], scale, offset)
     seed = obj.get("seed")

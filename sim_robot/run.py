@@ -202,6 +202,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--delay-ms", type=float, default=0.0, help="inject this much reply latency into every answer (wall pace)"
     )
     p.add_argument("--num-inference-steps", type=int, default=None)
+    p.add_argument(
+        "--jpeg-quality", type=int, default=None, metavar="Q", help="send camera frames as JPEG at quality Q (1-100)"
+    )
     p.add_argument("--timeout-s", type=float, default=5.0)
     p.add_argument(
         "--zenoh-connect",
@@ -262,6 +265,33 @@ class PathRecorder:
         return [float(v) for v in np.asarray(obs["ee_pos"])[:2]] if "ee_pos" in obs else []
 
 
+class ModelObservations:
+    """The env, its observations cut to the keys the model takes: a robot sends what its policy reads, and the
+    server refuses keys it does not know (an image policy on peg_in_hole reads no ``hole_est``)."""
+
+    def __init__(self, env, keys):
+        self._env = env
+        self.keys = sorted(keys)
+
+    def __getattr__(self, name):
+        return getattr(self._env, name)
+
+    @property
+    def obs_spec(self) -> dict:
+        return {k: s for k, s in self._env.obs_spec.items() if k in self.keys}
+
+    def reset(self, *a: Any, **kw: Any) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        obs, info = self._env.reset(*a, **kw)
+        return self._cut(obs), info
+
+    def step(self, action: ArrayLike) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
+        obs, *rest = self._env.step(action)
+        return (self._cut(obs), *rest)
+
+    def _cut(self, obs: dict) -> dict:
+        return {k: v for k, v in obs.items() if k in self.keys}
+
+
 def _jsonable(v):
     if isinstance(v, dict):
         return {str(k): _jsonable(x) for k, x in v.items()}
@@ -279,7 +309,10 @@ def _jsonable(v):
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.jpeg_quality is not None and not 1 <= args.jpeg_quality <= 100:
+        parser.error(f"--jpeg-quality must be in 1..100, got {args.jpeg_quality}")
     if args.episodes < 1:
         print("--episodes must be >= 1", file=sys.stderr)
         return 2
@@ -295,10 +328,17 @@ def main(argv: list[str] | None = None) -> int:
                 prefix=args.zenoh_prefix,
                 timeout_s=args.timeout_s,
                 connect=args.zenoh_connect or [DEFAULT_ZENOH_ENDPOINT],
+                jpeg_quality=args.jpeg_quality,
             )
             meta = policy.model_info()
         else:
-            http = PolicyClient(args.server, model=args.model, api_key=args.api_key, timeout_s=args.timeout_s)
+            http = PolicyClient(
+                args.server,
+                model=args.model,
+                api_key=args.api_key,
+                timeout_s=args.timeout_s,
+                jpeg_quality=args.jpeg_quality,
+            )
             meta = http.model_info()
             policy = http
             if args.transport == "zenoh":
@@ -307,6 +347,7 @@ def main(argv: list[str] | None = None) -> int:
                     prefix=args.zenoh_prefix,
                     timeout_s=args.timeout_s,
                     connect=args.zenoh_connect or [DEFAULT_ZENOH_ENDPOINT],
+                    jpeg_quality=args.jpeg_quality,
                 )
     except (PolicyError, ValueError) as e:
         print(f"cannot get the model's metadata from {args.server or 'Zenoh'}: {e}", file=sys.stderr)
@@ -328,6 +369,7 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as e:
         print(e, file=sys.stderr)
         return 1
+    env = ModelObservations(env, meta.obs_spec)
     n_act = args.n_action_steps or meta.n_action_steps
     kw = {} if args.num_inference_steps is None else {"num_inference_steps": args.num_inference_steps}
     print(

@@ -95,3 +95,15 @@ def test_image_recipe_collects_trains_and_exports_without_privileged_state(tmp_p
     flags = recipe_flags("peg_in_hole_rgb")
     assert set(flags["obs_keys"].split(",")) == set(spec)
     assert np.isfinite(float(open(run / "metrics.csv").read().splitlines()[-1].split(",")[8]))
+
+
+def test_the_robot_sends_only_the_keys_its_model_reads():
+    import sim_robot
+    from sim_robot.run import ModelObservations
+
+    env = ModelObservations(sim_robot.make("peg_in_hole"), ["ee_pos", "ft"])
+    obs, _ = env.reset(seed=1000)
+    assert sorted(obs) == sorted(env.obs_spec) == ["ee_pos", "ft"]  # no hole_est: the policy never reads it
+    obs, *_ = env.step(obs["ee_pos"])
+    assert sorted(obs) == ["ee_pos", "ft"] and env.action_dim == 3
+    env.close()
