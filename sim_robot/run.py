@@ -222,17 +222,25 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--csv", default=None, metavar="OUT.csv", help="add the summary as one row of this CSV")
     p.add_argument("--label", default=None, help="the --csv row's label (default: the model's name)")
+    p.add_argument(
+        "--episodes-csv", default=None, metavar="OUT.csv", help="add one row per episode under --label to this CSV"
+    )
     return p
 
 
 def write_summary_row(path: str, row: dict) -> None:
     """Add ``row`` to the CSV at ``path``, replacing a row with the same label (columns: the union, in order)."""
+    write_labelled_rows(path, [row])
+
+
+def write_labelled_rows(path: str, new: list[dict]) -> None:
+    """Add ``new`` (rows sharing one ``label``) to the CSV at ``path``, replacing that label's rows."""
     try:
         with open(path, newline="") as f:
-            rows = [r for r in csv.DictReader(f) if r["label"] != row["label"]]
+            rows = [r for r in csv.DictReader(f) if r["label"] != new[0]["label"]]
     except FileNotFoundError:
         rows = []
-    rows.append(row)
+    rows += new
     fields = list(dict.fromkeys(k for r in rows for k in r))
     with open(path, "w", newline="") as f:
         w = csv.DictWriter(f, fields)
@@ -449,6 +457,10 @@ def main(argv: list[str] | None = None) -> int:
         }
         write_summary_row(args.csv, {**head, **s})
         print(f"wrote a row of {args.csv}")
+    if args.episodes_csv:
+        label = args.label or meta.name
+        write_labelled_rows(args.episodes_csv, [{"label": label, "task": args.task, **r} for r in rows])
+        print(f"wrote {len(rows)} episode rows of {args.episodes_csv} (label {label})")
     if args.json:
         doc = {
             "model": meta.name,

@@ -92,3 +92,21 @@ def test_a_curve_without_its_validation_curve_is_refused(comparison):
     (comparison / "dp_s1.metrics.csv").unlink()
     with pytest.raises(SystemExit, match="dp_s1.csv has no dp_s1.metrics.csv beside it"):
         compare.load_runs(comparison)
+
+
+def test_paired_episodes_difference_interval_and_discordant_seeds(tmp_path, capsys):
+    from sim_robot.run import write_labelled_rows
+    from training import paired
+
+    path = tmp_path / "episodes.csv"
+    write_labelled_rows(str(path), [{"label": "a", "seed": s, "success": s != 3} for s in range(8)])  # 7 of 8
+    write_labelled_rows(str(path), [{"label": "b", "seed": s, "success": s < 3} for s in range(1, 9)])  # seeds 1-8
+    write_labelled_rows(str(path), [{"label": "b", "seed": s, "success": s < 4} for s in range(1, 9)])  # replaced
+    xa, xb, seeds = paired.paired_successes(path, "a", "b")
+    assert seeds == list(range(1, 8)) and xa.sum() == 6 and xb.sum() == 3  # b: seeds 1, 2, 3
+    lo, hi = paired.bootstrap_difference(xa, xb)
+    assert lo < 100 * (xb - xa).mean() < hi and -100 <= lo < -42.9 < hi <= 100
+    assert paired.bootstrap_difference(xa, xa) == (0.0, 0.0)
+    assert paired.main([str(path), "--a", "a", "--b", "b"]) == 0
+    out = capsys.readouterr().out
+    assert "-42.9 points" in out and "discordant seeds: 4 only a, 1 only b" in out

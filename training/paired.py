@@ -1,0 +1,68 @@
+"""Two labels of a per-episode CSV (``sim_robot.run --episodes-csv``), compared episode seed by episode seed.
+
+    python -m training.paired results/image/peg_in_hole_rgb_jpeg_episodes.csv --a raw --b jpeg90
+
+Prints each label's success rate with its 95% Wilson interval and the paired difference b - a in points with a
+95% interval from a bootstrap over the episode seeds both labels ran (10,000 resamples, fixed generator), and the
+discordant pairs (seeds where exactly one succeeded).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from training.learning_curve import wilson_interval
+
+
+def paired_successes(path: Path, a: str, b: str) -> tuple[np.ndarray, np.ndarray, list[int]]:
+    """Success (0/1) of labels ``a`` and ``b`` on the episode seeds both ran, in seed order."""
+    by_label: dict[str, dict[int, bool]] = {a: {}, b: {}}
+    with open(path, newline="") as f:
+        for r in csv.DictReader(f):
+            if r["label"] in by_label:
+                by_label[r["label"]][int(r["seed"])] = r["success"] == "True"
+    for label, rows in by_label.items():
+        if not rows:
+            raise SystemExit(f"{path}: no episodes labelled {label!r}")
+    seeds = sorted(set(by_label[a]) & set(by_label[b]))
+    if not seeds:
+        raise SystemExit(f"{path}: {a!r} and {b!r} share no episode seed")
+    return (np.array([by_label[a][s] for s in seeds], float), np.array([by_label[b][s] for s in seeds], float), seeds)
+
+
+def bootstrap_difference(xa: np.ndarray, xb: np.ndarray, n: int = 10_000, seed: int = 0) -> tuple[float, float]:
+    """95% percentile interval of mean(xb - xa) in points, resampling the pairs."""
+    d = xb - xa
+    idx = np.random.default_rng(seed).integers(0, len(d), (n, len(d)))
+    means = 100.0 * d[idx].mean(axis=1)
+    return float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m training.paired", description=__doc__.split("\n\n")[0])
+    p.add_argument("csv", type=Path)
+    p.add_argument("--a", required=True, help="the reference label")
+    p.add_argument("--b", required=True, help="the label compared with it")
+    args = p.parse_args(argv)
+    xa, xb, seeds = paired_successes(args.csv, args.a, args.b)
+    print(f"{len(seeds)} episode seeds run by both ({seeds[0]}-{seeds[-1]})\n")
+    print(f"{'label':<16} {'success %':>10} {'95% CI':>14}")
+    for label, x in ((args.a, xa), (args.b, xb)):
+        lo, hi = wilson_interval(int(x.sum()), len(x))
+        print(f"{label:<16} {100 * x.mean():>10.1f} {f'[{lo:.0f}, {hi:.0f}]':>14}")
+    lo, hi = bootstrap_difference(xa, xb)
+    only_a, only_b = int(((xa == 1) & (xb == 0)).sum()), int(((xa == 0) & (xb == 1)).sum())
+    print(
+        f"\n{args.b} - {args.a}: {100 * (xb - xa).mean():+.1f} points, 95% CI [{lo:+.1f}, {hi:+.1f}] (paired bootstrap)"
+    )
+    print(f"discordant seeds: {only_a} only {args.a}, {only_b} only {args.b}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
