@@ -3,7 +3,7 @@
 PY := .venv/bin/python
 STAMP := .venv/.installed-all
 
-.PHONY: demo test test-fast lint venv bench clean
+.PHONY: demo test test-fast lint client-check venv bench clean
 
 $(STAMP): pyproject.toml
 	python3 -m venv .venv
@@ -28,6 +28,10 @@ test-fast: $(STAMP)
 lint: $(STAMP)
 	.venv/bin/ruff check .
 	.venv/bin/ruff format --check .
+
+# the robot-side client alone (client/pyproject.toml): vermin for Python 3.8, its tests in fresh 3.8 and 3.13 venvs
+client-check: $(STAMP)
+	bash .ci/client_check
 
 bench: $(STAMP)
 	$(PY) bench/train_step.py

@@ -12,6 +12,7 @@ Prints bytes per request, the robot's JPEG encoding time, and round-trip p50 / p
 from __future__ import annotations
 
 import argparse
+import csv
 import statistics
 import time
 from pathlib import Path
@@ -48,7 +49,7 @@ class WebSocketPolicy:
     def __init__(self, url: str):
         from websockets.sync.client import connect
 
-        self.ws = connect(url.replace("http", "ws") + "/", compression=None, max_size=None)
+        self.ws = connect(url.replace("http", "ws") + "/", compression=None, max_size=None).__enter__()
         self.ws.recv()  # the model info
 
     def predict(self, obs: dict, quality: int | None) -> np.ndarray:
@@ -68,6 +69,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("bundle", type=Path)
     p.add_argument("--n", type=int, default=100, help="requests per transport and encoding")
     p.add_argument("--quality", type=int, nargs="+", default=[90, 50])
+    p.add_argument("--csv", default=None, help="write the table to this CSV")
     a = p.parse_args(argv)
     bundle = read_bundle(a.bundle)
     info = ModelInfo.from_info(bundle.public_info())
@@ -108,13 +110,23 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{bundle.name}/{bundle.version}: {a.n} requests per row, interleaved; frames from {info.obs_spec}")
     print(f"\n{'encoding':<10} {'bytes/request':>14} {'encode ms':>10}   " + "   ".join(
         f"{t + ' p50/p99 ms':>22}" for t in ("HTTP", "Zenoh", "WebSocket")))  # fmt: skip
+    rows = []
     for q in encodings:
-        cells = []
+        cells, row = [], {"encoding": label[q], "bytes_per_request": size[q], "encode_ms": enc_ms.get(q, 0.0)}
         for t in ("HTTP", "Zenoh", "WebSocket"):
             ms = np.asarray(rtt[(t, q)]) * 1e3
-            cells.append(f"{statistics.median(ms):>11.2f} / {np.percentile(ms, 99):>7.2f}")
+            p50, p99 = statistics.median(ms), float(np.percentile(ms, 99))
+            cells.append(f"{p50:>11.2f} / {p99:>7.2f}")
+            row.update({f"{t}_p50_ms": round(p50, 2), f"{t}_p99_ms": round(p99, 2)})
         enc = "-" if q is None else f"{enc_ms[q]:.2f}"
         print(f"{label[q]:<10} {size[q]:>14,} {enc:>10}   " + "   ".join(f"{c:>22}" for c in cells))
+        rows.append(row)
+    if a.csv:
+        with open(a.csv, "w", newline="") as f:
+            w = csv.DictWriter(f, list(rows[0]))
+            w.writeheader()
+            w.writerows(rows)
+        print(f"wrote {a.csv}")
     return 0
 
 

@@ -22,6 +22,7 @@ reports a 4.6% per-epoch overhead on Push-T images (RTX 4090). Prints, never ass
 from __future__ import annotations
 
 import argparse
+import csv
 import statistics
 import time
 
@@ -170,7 +171,7 @@ def camera_spec(size: int) -> dict:
     }
 
 
-def image_steps(steps: int, warmup: int, only: str | None) -> None:
+def image_steps(steps: int, warmup: int, only: str | None, csv_path: str | None) -> None:
     """Whole DP steps (forward, backward, AdamW) of each image variant, interleaved, at batch 64."""
     runs = {}
     for name, (size, kw, channels_last) in IMAGE_VARIANTS.items():
@@ -196,10 +197,18 @@ def image_steps(steps: int, warmup: int, only: str | None) -> None:
     base = statistics.median(next(iter(runs.values()))[3])
     print(f"\nimage DP step, batch 64, two cameras + ee_pos + ft, U-Net (32, 64, 128), {steps} timed steps each")
     print(f"{'variant':<46} {'ms/step':>9} {'params M':>9} {'speed-up':>9}")
+    rows = []
     for name, (pol, _, _, times) in runs.items():
         m = statistics.median(times)
         n = sum(p.numel() for p in pol.parameters()) / 1e6
         print(f"{name:<46} {m * 1e3:>9.0f} {n:>9.2f} {base / m:>8.2f}x")
+        rows.append({"variant": name, "ms_per_step": round(m * 1e3, 1), "params_M": round(n, 2), "speedup": base / m})
+    if csv_path:
+        with open(csv_path, "w", newline="") as f:
+            w = csv.DictWriter(f, list(rows[0]))
+            w.writeheader()
+            w.writerows(rows)
+        print(f"wrote {csv_path}")
 
 
 def image_data_path(path: str, batches: int) -> None:
@@ -247,6 +256,7 @@ def main() -> None:
     p.add_argument("--image", action="store_true", help="the image configurations, reduced one choice at a time")
     p.add_argument("--image-only", default=None, help="only image variants whose name contains this")
     p.add_argument("--image-data", default=None, help="an image zarr dataset: profile the data path")
+    p.add_argument("--csv", default=None, help="write the image table to this CSV")
     a = p.parse_args()
     torch.set_num_threads(a.threads)
     print(f"torch {torch.__version__}, {a.threads} threads, {a.steps} timed steps each (interleaved DP / DP-AG)")
@@ -281,7 +291,7 @@ def main() -> None:
     if a.data:
         dataset_steps(a.data, a.steps, a.warmup)
     if a.image:
-        image_steps(a.steps, a.warmup, a.image_only)
+        image_steps(a.steps, a.warmup, a.image_only, a.csv)
     if a.image_data:
         image_data_path(a.image_data, 20)
 

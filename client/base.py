@@ -3,12 +3,14 @@ the context manager. A transport subclass implements ``_exchange``, ``info``, ``
 
 from __future__ import annotations
 
-from typing import Any, Self
+from typing import Any, TypeVar
 
 import numpy as np
 
 from . import jpeg
 from .protocol import ModelInfo, accept_response, build_request
+
+_Client = TypeVar("_Client", bound="BasePolicyClient")
 
 
 class BasePolicyClient:
@@ -55,7 +57,7 @@ class BasePolicyClient:
     def close(self) -> None:
         raise NotImplementedError
 
-    def __enter__(self) -> Self:
+    def __enter__(self: _Client) -> _Client:
         return self
 
     def __exit__(self, *exc) -> None:

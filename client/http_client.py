@@ -186,7 +186,7 @@ class PolicyClient(BasePolicyClient):
                     conn.request(method, url_path, body=body, headers=self._headers(body is not None, left))
                     resp = conn.getresponse()
                     data = resp.read()
-                except TimeoutError as e:
+                except (TimeoutError, socket.timeout) as e:  # one class from Python 3.10 on, two before
                     self._drop()
                     err = PolicyTimeout(
                         f"no answer from {self.url}{url_path} within {self.timeout_s:.3f} s "

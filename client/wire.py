@@ -187,6 +187,8 @@ class _Decoder:
             ok = type(value) in (int, float)
         if not ok:
             raise WireError(f"npgeneric: value {value!r:.40} of type {type(value).__name__} does not fit dtype {dt}")
+        if dt.kind in "iu" and not np.iinfo(dt).min <= value <= np.iinfo(dt).max:  # NumPy < 2 would wrap it around
+            raise WireError(f"npgeneric: value {value!r:.40} does not fit dtype {dt}")
         try:
             return dt.newbyteorder("=").type(value)
         except (OverflowError, ValueError) as e:

@@ -30,6 +30,7 @@ from starlette.datastructures import Headers
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import Receive, Scope, Send
 
+import client
 from client import wire
 from client.protocol import MSGPACK, TIMEOUT_HEADER
 from server import service, zenoh_config
@@ -329,7 +330,7 @@ def create_app(settings: Settings | None = None) -> PolicyApp:
 
     app = PolicyApp(
         title="DP-AG policy server",
-        version="0.1.0",
+        version=client.__version__,
         description="Action-chunk prediction for Action-Guided Diffusion Policy bundles on onnxruntime. " + _WIRE_DOC,
         lifespan=lifespan,
     )

@@ -42,10 +42,12 @@ def main(argv: list[str] | None = None) -> int:
             server.wait_ready()
             info = PolicyClient(server.url, timeout_s=5.0)
             try:
-                models = info.info()["models"]
+                listing = info.info()
             finally:
                 info.close()
-            task = a.task or models[0].get("training", {}).get("task")
+            models = listing["models"]
+            default = next(m for m in models if m["name"] == listing["default_model"])
+            task = a.task or default.get("training", {}).get("task")
             print(
                 f"server ready at {server.url}, Zenoh at {server.zenoh_endpoint}; serving "
                 f"{', '.join(m['name'] + '/' + m['version'] for m in models)}; task {task}\n",

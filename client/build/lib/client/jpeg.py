@@ -1,0 +1,109 @@
+"""JPEG observations on the wire (DESIGN.md §4): an image key's value may be ``{"jpeg": [frame, ...]}``, one JPEG
+(bytes) per observation step, instead of the raw uint8 array; the server decodes it before the graph.
+
+    from client import jpeg
+    policy.predict(jpeg.compress(obs, quality=90))          # every image key; or quality={"scene_image": 90}
+
+The robot chooses the quality. Encoding and decoding need OpenCV (``pip install opencv-python-headless``); the rest
+of the client does not, and this module imports it only when a frame is encoded or decoded. Frames are RGB, as the
+raw arrays are.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+FIELD = "jpeg"
+
+
+def _cv2() -> Any:
+    try:
+        import cv2
+    except ImportError as e:  # pragma: no cover - depends on the install
+        raise ImportError("JPEG observations need OpenCV: pip install opencv-python-headless") from e
+    return cv2
+
+
+def is_jpeg(value: Any) -> bool:
+    return isinstance(value, dict) and set(value) == {FIELD}
+
+
+def encode(frames: np.ndarray, quality: int) -> dict:
+    """uint8 RGB frames (n_obs_steps, H, W, 3) -> ``{"jpeg": [bytes, ...]}`` at ``quality`` (1-100)."""
+    cv2 = _cv2()
+    frames = np.asarray(frames)
+    if frames.dtype != np.uint8 or frames.ndim != 4 or frames.shape[-1] != 3:
+        raise ValueError(f"expected uint8 RGB frames (n_obs_steps, H, W, 3), got {frames.dtype} {list(frames.shape)}")
+    if not 1 <= int(quality) <= 100:
+        raise ValueError(f"JPEG quality must be in 1..100, got {quality}")
+    out = []
+    for f in frames:
+        ok, buf = cv2.imencode(".jpg", cv2.cvtColor(f, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+        if not ok:
+            raise ValueError("OpenCV could not encode a frame as JPEG")
+        out.append(buf.tobytes())
+    return {FIELD: out}
+
+
+def compress(obs: dict, quality: int | dict[str, int]) -> dict:
+    """``obs`` with its image keys JPEG-encoded: ``quality`` for every uint8 (T, H, W, 3) key, or per key."""
+    per_key = quality if isinstance(quality, dict) else None
+    out = dict(obs)
+    for k, v in obs.items():
+        a = np.asarray(v) if not is_jpeg(v) else None
+        is_image = a is not None and a.dtype == np.uint8 and a.ndim == 4 and a.shape[-1] == 3
+        if per_key is None and is_image:
+            out[k] = encode(a, int(quality))
+        elif per_key is not None and k in per_key:
+            out[k] = encode(a, per_key[k])
+    if per_key is not None and (unknown := sorted(set(per_key) - set(obs))):
+        raise KeyError(f"quality names keys the observation does not have: {unknown}")
+    return out
+
+
+def frame_size(data: bytes) -> tuple[int, int] | None:
+    """(height, width) from a JPEG's start-of-frame header, without decoding it; None if there is none."""
+    if data[:2] != b"\xff\xd8":
+        return None
+    i = 2
+    while i + 4 <= len(data):
+        if data[i] != 0xFF:
+            return None
+        marker = data[i + 1]
+        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
+            i += 2
+            continue
+        length = int.from_bytes(data[i + 2 : i + 4], "big")
+        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
+            if i + 9 > len(data):
+                return None
+            return int.from_bytes(data[i + 5 : i + 7], "big"), int.from_bytes(data[i + 7 : i + 9], "big")
+        i += 2 + length
+    return None
+
+
+def decode(value: dict, shape: tuple[int, ...]) -> np.ndarray:
+    """``{"jpeg": [bytes, ...]}`` -> uint8 RGB (n_obs_steps, H, W, 3) matching ``shape``; ValueError saying what
+    does not match (checked from each header before anything is decoded)."""
+    frames = value[FIELD]
+    if not isinstance(frames, list) or not all(isinstance(f, bytes) for f in frames):
+        raise ValueError("'jpeg' must be a list of JPEG files (bytes), one per observation step")
+    if len(frames) != shape[0]:
+        raise ValueError(f"expected {shape[0]} JPEG frames (n_obs_steps), got {len(frames)}")
+    want = tuple(shape[1:3])
+    for i, f in enumerate(frames):
+        size = frame_size(f)
+        if size is None:
+            raise ValueError(f"frame {i} is not a JPEG file")
+        if size != want:
+            raise ValueError(f"frame {i} is {size[0]}x{size[1]}, the model takes {want[0]}x{want[1]}")
+    cv2 = _cv2()
+    out = np.empty(shape, np.uint8)
+    for i, f in enumerate(frames):
+        img = cv2.imdecode(np.frombuffer(f, np.uint8), cv2.IMREAD_COLOR)
+        if img is None or img.shape != (*want, 3):
+            raise ValueError(f"frame {i} does not decode to a {want[0]}x{want[1]} RGB image")
+        out[i] = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    return out

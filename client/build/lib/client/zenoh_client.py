@@ -1,0 +1,320 @@
+"""ZenohPolicyClient: the policy server over Zenoh (DESIGN §6), same interface as ``PolicyClient``.
+
+Two modes:
+
+* query (default): ``predict`` sends the msgpack request as a query to ``<prefix>/models/<model>/predict``
+  and decodes the reply (the msgpack response, or the error body as an error reply);
+* streaming (``robot_id=...``): ``predict`` publishes the request (with ``"model"`` when one is named; the
+  server's default model otherwise) on ``<prefix>/robots/<robot_id>/obs`` and waits for the message with
+  the same ``request_id`` on ``<prefix>/robots/<robot_id>/actions`` (the server drops a queued observation
+  superseded by a newer one of the same robot: its caller then times out).
+
+Nothing is resent once sent. Before sending, the client checks that a server matches the key (Zenoh's
+matching status): while none does, it waits (bounded by ``timeout_s``) and then raises
+``PolicyUnavailable`` — nothing was sent, so waiting for a server to (re)appear is safe.
+
+zenoh is imported here only (``pip install dpag[zenoh]``); ``import client`` works without it.
+Sessions are peers with multicast scouting off by default: give explicit ``connect`` endpoints
+(e.g. ``["tcp/127.0.0.1:7447"]``) or a full Zenoh ``config`` (a path to a JSON5 file or a ``zenoh.Config``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import threading
+import time
+from collections.abc import Iterable
+from typing import TYPE_CHECKING, Any
+
+from . import wire
+from .base import BasePolicyClient
+from .errors import PolicyRejected, PolicyServerError, PolicyTimeout, PolicyUnavailable, error_from_body
+from .protocol import (
+    DEFAULT_ZENOH_PREFIX,
+    zenoh_actions_key,
+    zenoh_info_key,
+    zenoh_obs_key,
+    zenoh_predict_key,
+    zenoh_server_token,
+)
+from .stats import LatencyStats, Timing
+
+if TYPE_CHECKING:
+    import zenoh
+
+_POLL_S = 0.01
+_UNKNOWN = object()
+
+
+def _import_zenoh():
+    try:
+        import zenoh
+    except ImportError as e:  # pragma: no cover - depends on the install
+        raise ImportError("ZenohPolicyClient needs eclipse-zenoh: pip install 'dpag[zenoh]'") from e
+    return zenoh
+
+
+def make_config(
+    connect: Iterable[str] | None = None,
+    listen: Iterable[str] | None = None,
+    mode: str = "peer",
+    multicast_scouting: bool = False,
+    config: str | os.PathLike[str] | zenoh.Config | None = None,
+) -> zenoh.Config:
+    """A ``zenoh.Config``: ``config`` (path or Config) if given, else mode + endpoints with scouting as asked."""
+    zenoh = _import_zenoh()
+    if config is not None:
+        cfg = config if isinstance(config, zenoh.Config) else zenoh.Config.from_file(str(config))
+    else:
+        cfg = zenoh.Config()
+        cfg.insert_json5("mode", json.dumps(mode))
+    if config is None or connect is not None:
+        cfg.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast_scouting)))
+    if connect is not None:
+        cfg.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    if listen is not None:
+        cfg.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    return cfg
+
+
+class ZenohPolicyClient(BasePolicyClient):
+    """``predict(obs) -> np.ndarray (horizon, action_dim)`` over Zenoh.
+
+    model: the served model's name (the key ``<prefix>/models/<model>/predict``; required in query mode).
+    robot_id: streaming mode over ``<prefix>/robots/<robot_id>/{obs,actions}``.
+    connect / mode / multicast_scouting / config: how the Zenoh session is opened (see ``make_config``);
+    or pass an open ``session`` to share (it is then not closed by ``close()``).
+    timeout_s: deadline of one call (waiting for a server included).
+    """
+
+    def __init__(
+        self,
+        model: str | None = None,
+        *,
+        prefix: str = DEFAULT_ZENOH_PREFIX,
+        robot_id: str | None = None,
+        connect: list[str] | None = None,
+        mode: str = "peer",
+        multicast_scouting: bool = False,
+        config=None,
+        session=None,
+        timeout_s: float = 5.0,
+        stats_window: int = 1000,
+        jpeg_quality: int | dict[str, int] | None = None,
+    ):
+        self.jpeg_quality = jpeg_quality
+        if not timeout_s > 0:
+            raise ValueError(f"timeout_s must be > 0, got {timeout_s}")
+        if robot_id is None and not model:
+            raise ValueError("ZenohPolicyClient needs model=<name> (query mode) or robot_id=<id> (streaming mode)")
+        for name, v in (("prefix", prefix), ("model", model), ("robot_id", robot_id)):
+            if v is not None and (not v or any(c in v for c in "*$?#") or (name != "prefix" and "/" in v)):
+                raise ValueError(f"{name} {v!r} is not a valid key-expression chunk")
+        self.model = model
+        self.prefix = prefix.strip("/")
+        self.robot_id = robot_id
+        self.timeout_s = float(timeout_s)
+        self.stats = LatencyStats(stats_window)
+        self.last_timing: Timing | None = None
+        self.last_response: dict | None = None
+        self._zenoh = _import_zenoh()
+        self._own_session = session is None
+        self._session = (
+            session
+            if session is not None
+            else self._zenoh.open(
+                make_config(connect=connect, mode=mode, multicast_scouting=multicast_scouting, config=config)
+            )
+        )
+        self._lock = threading.Lock()
+        self._querier = None
+        self._publisher = None
+        self._subscriber = None
+        self._replies: dict[str, Any] = {}
+        self._body_limit: int | None | object = _UNKNOWN
+        self.unanswered = 0  # streaming: observations that got no actions in time (dropped or superseded)
+        self._waiting: set[str] = set()
+        self._cv = threading.Condition()
+        try:
+            if robot_id is None:
+                self.key = zenoh_predict_key(self.prefix, model)
+                self._querier = self._session.declare_querier(self.key, timeout=self.timeout_s)
+            else:
+                self.key = zenoh_obs_key(self.prefix, robot_id)
+                self.actions_key = zenoh_actions_key(self.prefix, robot_id)
+                self._subscriber = self._session.declare_subscriber(self.actions_key, self._on_actions)
+                # observations are latest-wins: under congestion an old one is dropped rather than queued
+                # behind a newer one (a robot wants its newest state computed); each drop shows up as an
+                # unanswered request (``unanswered``). express: sent at once, not batched.
+                self._publisher = self._session.declare_publisher(
+                    self.key, congestion_control=self._zenoh.CongestionControl.DROP, express=True
+                )
+        except Exception:
+            self.close()
+            raise
+
+    # ------------------------------------------------------------------ public API
+    def _exchange(self, req: dict) -> tuple[Any, float]:
+        if self._publisher is not None and self.model:
+            req["model"] = self.model  # streaming: the server uses its default model without this field
+        payload = wire.packb(req)
+        deadline = time.monotonic() + self.timeout_s
+        with self._lock:
+            if self._session is None:
+                raise PolicyUnavailable("the Zenoh client is closed", code="closed")
+            self._wait_for_server(deadline)
+            self._refuse_oversized(len(payload))
+            t0 = time.perf_counter()
+            try:
+                if self._querier is not None:
+                    reply = self._query(payload)
+                else:
+                    reply = self._stream(payload, req["request_id"], deadline)
+            except self._zenoh.ZError as e:  # the session failed under us: typed, never a bare zenoh error
+                raise PolicyUnavailable(f"Zenoh error on {self.key}: {e}; not resent", code="connection_lost") from None
+            rtt = time.perf_counter() - t0
+        return reply, rtt
+
+    def info(self) -> dict:
+        """The model's info map from ``<prefix>/models/<model>/info``: the same map as ``GET /v1/models/{name}``
+        over HTTP (the model name is needed: in streaming mode, give ``model=``)."""
+        if not self.model:
+            raise ValueError("info() needs the model's name: create the client with model=...")
+        with self._lock:
+            if self._session is None:
+                raise PolicyUnavailable("the Zenoh client is closed", code="closed")
+            return self._fetch_info()
+
+    def _fetch_info(self) -> dict:
+        key = zenoh_info_key(self.prefix, self.model)
+        replies = list(self._session.get(key, timeout=self.timeout_s))
+        if not replies:
+            raise PolicyUnavailable(f"no server answered {key} within {self.timeout_s:.3g} s", code="no_server")
+        r = replies[0]
+        body = wire.unpackb((r.ok or r.err).payload.to_bytes())
+        if r.ok is None or not isinstance(body, dict):
+            raise error_from_body(None, body)
+        return body
+
+    def health(self) -> dict:
+        """``{"live": any server replica alive, "ready": a server matches our key, "servers": [...]}``."""
+        servers = self._servers()
+        return {"live": bool(servers), "ready": self._matching(), "servers": servers}
+
+    def close(self) -> None:
+        for ent in (self._querier, self._publisher, self._subscriber):
+            if ent is not None:
+                try:
+                    ent.undeclare()
+                except Exception:  # noqa: BLE001 - already closed with the session
+                    pass
+        self._querier = self._publisher = self._subscriber = None
+        if self._own_session and self._session is not None:
+            self._session.close()
+        self._session = None
+
+    # ------------------------------------------------------------------ internals
+    def _matching(self) -> bool:
+        ent = self._querier if self._querier is not None else self._publisher
+        return ent is not None and bool(ent.matching_status.matching)
+
+    def _servers(self) -> list[str]:
+        out = []
+        for r in self._session.liveliness().get(zenoh_server_token(self.prefix, "*"), timeout=min(self.timeout_s, 1.0)):
+            if r.ok is not None:
+                out.append(str(r.ok.key_expr).rsplit("/", 1)[-1])
+        return sorted(out)
+
+    def _refuse_oversized(self, n_bytes: int) -> None:
+        """A request over the server's body limit (from its info map, read once) is refused here, unsent: Zenoh
+        drops a message above the server's cap (twice the limit) without any answer. Without a model name, or
+        from a server whose info has no limit, nothing is checked."""
+        if self._body_limit is _UNKNOWN:
+            self._body_limit = self._fetch_info().get("max_body_bytes") if self.model else None
+        if self._body_limit is not None and n_bytes > self._body_limit:
+            raise PolicyRejected(
+                f"the request is {n_bytes} bytes, over the server's limit of {self._body_limit} bytes; not sent",
+                code="payload_too_large",
+                status=413,
+                detail={"limit": self._body_limit},
+            )
+
+    def _wait_for_server(self, deadline: float) -> None:
+        while not self._matching():
+            if time.monotonic() + _POLL_S >= deadline:
+                raise PolicyUnavailable(f"no Zenoh server answers on {self.key} (nothing was sent)", code="unreachable")
+            time.sleep(_POLL_S)
+
+    def _query(self, payload: bytes) -> Any:
+        ok = err = None
+        for r in self._querier.get(payload=payload):
+            if r.ok is not None:
+                ok = r.ok.payload.to_bytes()
+                break
+            err = r.err.payload.to_bytes()
+        if ok is not None:
+            return _unpack(ok)
+        if err is None:
+            raise PolicyUnavailable(f"no reply on {self.key}: the server went away; not resent", code="connection_lost")
+        try:
+            body = wire.unpackb(err)
+        except wire.WireError:
+            text = err.decode("utf-8", "replace")
+            if "timeout" in text.lower():
+                raise PolicyTimeout(
+                    f"no reply on {self.key} within {self.timeout_s:.3f} s; not resent", code="client_timeout"
+                ) from None
+            raise PolicyServerError(f"error reply on {self.key}: {text[:200]}", code="bad_response") from None
+        raise error_from_body(None, body)
+
+    def _stream(self, payload: bytes, request_id: str, deadline: float) -> Any:
+        with self._cv:
+            self._waiting.add(request_id)
+        try:
+            self._publisher.put(payload)
+            with self._cv:
+                while request_id not in self._replies:
+                    left = deadline - time.monotonic()
+                    if left <= 0:
+                        self.unanswered += 1
+                        raise PolicyTimeout(
+                            f"no actions on {self.actions_key} for request {request_id} within "
+                            f"{self.timeout_s:.3f} s; not resent",
+                            code="client_timeout",
+                        )
+                    self._cv.wait(left)
+                reply = self._replies.pop(request_id)
+        finally:
+            with self._cv:
+                self._waiting.discard(request_id)
+                self._replies.pop(request_id, None)
+        if isinstance(reply, dict) and "error" in reply:
+            raise error_from_body(None, reply)
+        return reply
+
+    def _on_actions(self, sample) -> None:
+        try:
+            msg = wire.unpackb(sample.payload.to_bytes())
+        except wire.WireError:
+            return  # not a message of ours: ignore (another publisher on the key)
+        if not isinstance(msg, dict):
+            return
+        rid = msg.get("request_id")
+        if rid is None and isinstance(msg.get("error"), dict):
+            rid = (
+                (msg["error"].get("detail") or {}).get("request_id")
+                if isinstance(msg["error"].get("detail"), dict)
+                else None
+            )
+        with self._cv:
+            if rid in self._waiting:
+                self._replies[rid] = msg
+                self._cv.notify_all()
+
+
+def _unpack(data: bytes) -> Any:
+    try:
+        return wire.unpackb(data)
+    except wire.WireError as e:
+        raise PolicyServerError(f"undecodable Zenoh reply: {e}", code="bad_response") from None
