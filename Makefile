@@ -34,11 +34,11 @@ client-check: $(STAMP)
 	bash .ci/client_check
 
 bench: $(STAMP)
-	$(PY) bench/train_step.py
-	$(PY) bench/sim_speed.py
-	$(PY) bench/serve_latency.py
-	$(PY) bench/robot_loop.py
-	$(PY) bench/inference.py
+	$(PY) -m bench.train_step
+	$(PY) -m bench.sim_speed
+	$(PY) -m bench.serve_latency
+	$(PY) -m bench.robot_loop
+	$(PY) -m bench.inference
 
 clean:
 	rm -rf .venv .pytest_cache

@@ -1,7 +1,7 @@
 """Asynchronous chunk execution under latency: synchronous, naive async, ACT temporal ensembling, LeRobot's
 weighted average and prefix inpainting (real-time chunking), on a trained policy in the simulator.
 
-    python bench/async_exec.py [BUNDLE_DIR] [--task peg_in_hole] [--delays 0 1 2 4] [--episodes 20] \\
+    python -m bench.async_exec [BUNDLE_DIR] [--task peg_in_hole] [--delays 0 1 2 4] [--episodes 20] \\
                                [--seed 1000] [--out results/async_exec]
 
 One ``uvicorn server.app:app`` serves the bundle (default: the embedded default). Every asynchronous method is
@@ -30,17 +30,15 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+import sim_robot
+from client import ActionChunker, PolicyClient
+from devkit.servers import default_bundle_dir, serving
+from server.bundle import read_bundle
+from sim_robot.rollout import TickDelayedPolicy, run_delayed_episode, run_episode
+from training.learning_curve import wilson_interval
+from training.outputs import pyplot, write_csv_rows
+
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-
-from common import default_bundle_dir, serving  # noqa: E402
-
-import sim_robot  # noqa: E402
-from client import ActionChunker, PolicyClient  # noqa: E402
-from server.bundle import read_bundle  # noqa: E402
-from sim_robot.rollout import TickDelayedPolicy, run_delayed_episode, run_episode  # noqa: E402
-from training.learning_curve import wilson_interval  # noqa: E402
-from training.outputs import pyplot, write_csv_rows  # noqa: E402
 
 METHODS = ("naive", "ensemble", "weighted", "inpaint")
 

@@ -1,6 +1,6 @@
 """How many robots one server carries (after xinfer's "robots per GPU"; prints, asserts nothing).
 
-    python bench/capacity.py [BUNDLE_DIR] [--robots 1 2 4 8 12 16 24] [--seconds 10] [--control-hz 10]
+    python -m bench.capacity [BUNDLE_DIR] [--robots 1 2 4 8 12 16 24] [--seconds 10] [--control-hz 10]
 
 One ``uvicorn server.app:app`` subprocess (HTTP + Zenoh on tcp/127.0.0.1, dynamic batching on) serves the
 bundle (default: the embedded default). For each N, N simulated robots run at ``--control-hz``. Each robot
@@ -21,14 +21,10 @@ from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-
-from common import default_bundle_dir, serving  # noqa: E402
-
-from client import ActionChunker, PolicyClient, ZenohPolicyClient  # noqa: E402
-from server.bundle import read_bundle  # noqa: E402
-from server.launch import LocalServer  # noqa: E402
+from client import ActionChunker, PolicyClient, ZenohPolicyClient
+from devkit.servers import default_bundle_dir, serving
+from server.bundle import read_bundle
+from server.launch import LocalServer
 
 
 def robot(make_client, bundle, hz: float, seconds: float, phase_s: float, out: dict) -> None:

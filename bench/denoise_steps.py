@@ -1,6 +1,6 @@
 """Denoising steps against closed-loop success and chunk latency, for one bundle (prints a table, writes a CSV).
 
-    python bench/denoise_steps.py [BUNDLE_DIR] [--task peg_in_hole] [--steps 4 8 16 100] [--episodes 20] \\
+    python -m bench.denoise_steps [BUNDLE_DIR] [--task peg_in_hole] [--steps 4 8 16 100] [--episodes 20] \\
                                   [--seed 1000] [--out results/denoise_steps]
 
 BUNDLE_DIR defaults to the embedded default bundle. One ``uvicorn server.app:app`` serves it (HTTP,
@@ -19,13 +19,11 @@ import sys
 import tempfile
 from pathlib import Path
 
+from devkit.servers import default_bundle_dir, serving
+from server.bundle import read_bundle
+from training.learning_curve import sync_episodes, wilson_interval
+
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-
-from common import default_bundle_dir, serving  # noqa: E402
-
-from server.bundle import read_bundle  # noqa: E402
-from training.learning_curve import sync_episodes, wilson_interval  # noqa: E402
 
 
 def main(argv=None) -> int:

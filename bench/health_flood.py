@@ -1,6 +1,6 @@
 """/healthz latency while clients flood predict with bodies that are expensive to decode (prints, asserts nothing).
 
-    python bench/health_flood.py [--seconds 15] [--clients 4]
+    python -m bench.health_flood [--seconds 15] [--clients 4]
 
 A real uvicorn server in this process serves the hand-built tiny bundle of tests/. Two floods run for
 ``--seconds`` each:
@@ -27,14 +27,9 @@ import httpx
 import msgpack
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-sys.path.insert(0, str(REPO / "tests"))
-
-from server_harness import ServerThread  # noqa: E402
-from server_tiny_bundle import make_tiny_bundle  # noqa: E402
-
-from server.config import Settings  # noqa: E402
+from devkit.server_harness import ServerThread
+from devkit.tiny_bundle import make_tiny_bundle
+from server.config import Settings
 
 BIG_MSGPACK = msgpack.packb({"obs": {f"k{i}": i for i in range(500_000)}})
 BIG_JSON = json.dumps({"obs": {"agent_pos": [[0.1, 0.1]] * 2}, "pad": ["x" * 64] * 100_000}).encode()

@@ -1,6 +1,6 @@
 """Per action chunk: PyTorch eager vs our onnxruntime bundle vs the compute floor (prints, no asserts).
 
-    python bench/inference.py [--threads 1] [--reps 3] [--cell-seconds 15] [--models small,dp]
+    python -m bench.inference [--threads 1] [--reps 3] [--cell-seconds 15] [--models small,dp]
                               [--batches 1,8] [--steps 100,10,16] [--paths torch,ort,ort-conv1d]
 
 In one run, for the small U-Net (down_dims 64,128,256) and Diffusion Policy's 64 M-parameter U-Net
@@ -39,20 +39,16 @@ import warnings
 from pathlib import Path
 
 import numpy as np
+import onnxruntime as ort
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-
-import onnxruntime as ort  # noqa: E402
-
-from server import bundle as bundle_lib  # noqa: E402
-from server.runtime import OrtPolicy  # noqa: E402
-from server.sampler import draw_noise  # noqa: E402
-from training import export as export_lib  # noqa: E402
-from training.config import PolicyConfig  # noqa: E402
-from training.model import DiffusionPolicy, limits_stats  # noqa: E402
+from server import bundle as bundle_lib
+from server.runtime import OrtPolicy
+from server.sampler import draw_noise
+from training import export as export_lib
+from training.config import PolicyConfig
+from training.model import DiffusionPolicy, limits_stats
 
 OBS_SPEC = {
     "agent_pos": {"shape": [3], "dtype": "float32", "image": False},
@@ -149,7 +145,7 @@ def timed(fn, warmup, reps: int, budget: float) -> tuple[float, int, bool]:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python bench/inference.py", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m bench.inference", description=__doc__.split("\n\n")[0])
     p.add_argument(
         "--threads",
         type=int,

@@ -1,6 +1,6 @@
 """Sustained load on a real server: N clients for T seconds over HTTP, then over Zenoh (prints, asserts nothing).
 
-    python bench/load.py [BUNDLE_DIR] [--clients 16] [--seconds 60] [--reloads 50]
+    python -m bench.load [BUNDLE_DIR] [--clients 16] [--seconds 60] [--reloads 50]
 
 One ``uvicorn server.app:app`` subprocess (HTTP + a Zenoh peer on tcp/127.0.0.1) serves the bundle (default:
 the embedded default). For each transport, ``--clients`` threads, each with its own client
@@ -23,14 +23,10 @@ from pathlib import Path
 import httpx
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-
-from common import default_bundle_dir, request_obs, serving  # noqa: E402
-
-from client import PolicyClient, PolicyError, ZenohPolicyClient  # noqa: E402
-from server.bundle import read_bundle  # noqa: E402
-from server.launch import LocalServer  # noqa: E402
+from client import PolicyClient, PolicyError, ZenohPolicyClient
+from devkit.servers import default_bundle_dir, request_obs, serving
+from server.bundle import read_bundle
+from server.launch import LocalServer
 
 
 def rss_mb(pid: int) -> float:

@@ -2,7 +2,7 @@
 on the states of held-out expert episodes, and against a shadow expert on the states the policy itself reaches.
 
     python -m sim_robot.collect --task candy_push --episodes 8 --out heldout.zarr --seed 2000
-    python bench/open_loop.py BUNDLE_DIR heldout.zarr [--every 3] [--closed-loop 5]
+    python -m bench.open_loop BUNDLE_DIR heldout.zarr [--every 3] [--closed-loop 5]
 
 Every ``--every``-th tick of every episode, the bundle (through the server's runtime, DDIM at its default steps)
 predicts a chunk from the expert's last ``n_obs_steps`` observations; its executed rows
@@ -18,20 +18,16 @@ from __future__ import annotations
 
 import argparse
 import csv
-import sys
 from pathlib import Path
 
 import numpy as np
 import zarr
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-
-import sim_robot  # noqa: E402
-from client.protocol import ModelInfo, executed_rows  # noqa: E402
-from server.bundle import read_bundle  # noqa: E402
-from server.runtime import OrtPolicy  # noqa: E402
-from sim_robot.collect import dagger_episode  # noqa: E402
+import sim_robot
+from client.protocol import ModelInfo, executed_rows
+from server.bundle import read_bundle
+from server.runtime import OrtPolicy
+from sim_robot.collect import dagger_episode
 
 
 def main() -> None:

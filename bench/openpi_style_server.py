@@ -1,7 +1,7 @@
 """The reference for serving overhead: a WebSocket policy server built the way openpi's WebsocketPolicyServer is
 (recv, unpack, infer, pack, send; nothing else: no validation, no batching, no metrics, no auth).
 
-    python bench/openpi_style_server.py BUNDLE_DIR PORT [--threads N]
+    python -m bench.openpi_style_server BUNDLE_DIR PORT [--threads N]
 
 It serves the bundle with the same ``OrtPolicy`` as our server, sends the model info on connect, and answers each
 observation dict (openpi's msgpack_numpy) with ``{"actions": ...}``. ``bench/serve_latency.py`` starts it in its
@@ -12,17 +12,13 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import sys
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
+from websockets.asyncio.server import serve
 
-from websockets.asyncio.server import serve  # noqa: E402
-
-from client import wire  # noqa: E402
-from server.bundle import read_bundle  # noqa: E402
-from server.runtime import OrtPolicy  # noqa: E402
+from client import wire
+from server.bundle import read_bundle
+from server.runtime import OrtPolicy
 
 
 def main() -> None:

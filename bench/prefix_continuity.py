@@ -1,6 +1,6 @@
 """Does an inpainted chunk continue a prefix the policy would not have chosen? (prints, asserts nothing)
 
-    python bench/prefix_continuity.py --data peg_in_hole.zarr [BUNDLE_DIR] [--trials 40] [--shift 0.01 -0.01 0]
+    python -m bench.prefix_continuity --data peg_in_hole.zarr [BUNDLE_DIR] [--trials 40] [--shift 0.01 -0.01 0]
 
 For observations from the dataset's last 10 episodes: the chunk from the observation 4 ticks earlier gives the
 actions for ticks t .. t+2. Shifted by ``--shift`` (in the action's units), they are the prefix (d = 3) of a
@@ -19,13 +19,9 @@ from pathlib import Path
 import numpy as np
 import zarr
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-
-from common import default_bundle_dir  # noqa: E402
-
-from client.protocol import executed_rows, prefix_rows  # noqa: E402
-from server.bundle import open_policy  # noqa: E402
+from client.protocol import executed_rows, prefix_rows
+from devkit.servers import default_bundle_dir
+from server.bundle import open_policy
 
 
 def main(argv=None) -> int:

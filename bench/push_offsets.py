@@ -1,6 +1,6 @@
 """How off-centre the candy_push expert's pushes get, and how much its labels correct (prints, asserts nothing).
 
-    python bench/push_offsets.py [--dart-std 0.003] [--episodes 6] [--csv results/ablations/candy_push_offsets.csv]
+    python -m bench.push_offsets [--dart-std 0.003] [--episodes 6] [--csv results/ablations/candy_push_offsets.csv]
 
 On the ticks of expert episodes (seeds 2000...; with ``--dart-std`` executed under the DART perturbation of
 `sim_robot.collect`) where the expert is pushing, the candy's lateral offset from the pusher (across the push
@@ -13,18 +13,14 @@ from __future__ import annotations
 
 import argparse
 import csv
-import sys
 from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-
-import sim_robot  # noqa: E402
-from sim_robot.collect import DartPerturbation  # noqa: E402
-from sim_robot.rollout import Episode  # noqa: E402
-from training.outputs import write_csv_rows  # noqa: E402
+import sim_robot
+from sim_robot.collect import DartPerturbation
+from sim_robot.rollout import Episode
+from training.outputs import write_csv_rows
 
 
 def main() -> None:

@@ -1,7 +1,7 @@
 """Closed-loop success of a plain MLP regression (no diffusion, no chunks) fitted to demonstrations, for a choice
 of input and target representation (prints, asserts nothing).
 
-    python bench/regression_policy.py DEMOS.zarr --task candy_push [--regression-relative candies=ee_pos:2]
+    python -m bench.regression_policy DEMOS.zarr --task candy_push [--regression-relative candies=ee_pos:2]
         [--regression-target-relative-to ee_pos] [--epochs 150] [--episodes 20] [--csv OUT] [--label L]
 
 The regression of `bench/sensitivity.py --regression` (3 x 512 Mish, least squares, 2 observations) drives the
@@ -12,21 +12,15 @@ close the loop, before paying for diffusion-policy training with it.
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-sys.path.insert(0, str(REPO / "bench"))
-
-from sensitivity import add_regression_options, regression_first_row, regression_options  # noqa: E402
-
-import sim_robot  # noqa: E402
-from sim_robot.rollout import Episode  # noqa: E402
-from sim_robot.run import write_summary_row  # noqa: E402
-from training.learning_curve import wilson_interval  # noqa: E402
+import sim_robot
+from bench.sensitivity import add_regression_options, regression_first_row, regression_options
+from sim_robot.rollout import Episode
+from sim_robot.run import write_summary_row
+from training.learning_curve import wilson_interval
 
 
 def main() -> None:

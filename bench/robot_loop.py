@@ -1,8 +1,8 @@
 """Robot control-loop benchmark (prints, asserts nothing): tick-period jitter and the fraction of ticks served
 from a fresh chunk, with prefetch on and off, over HTTP and Zenoh, optionally behind a delaying proxy.
 
-    python bench/robot_loop.py --models-dir DIR            # starts `uvicorn server.app:app` (HTTP + Zenoh) itself
-    python bench/robot_loop.py --server http://127.0.0.1:8000 --zenoh-connect tcp/127.0.0.1:7447
+    python -m bench.robot_loop --models-dir DIR            # starts `uvicorn server.app:app` (HTTP + Zenoh) itself
+    python -m bench.robot_loop --server http://127.0.0.1:8000 --zenoh-connect tcp/127.0.0.1:7447
 
 Each configuration runs a wall-clock-paced loop at --control-hz for --seconds on synthetic observations of the
 model's spec (ActionChunker + client; no simulator, so the loop's own work is only act()). --delay-ms adds a
@@ -19,15 +19,9 @@ from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-if str(REPO) not in sys.path:
-    sys.path.insert(0, str(REPO))
-sys.path.insert(0, str(REPO / "tests"))
-
-from delay_proxy import DelayProxy  # noqa: E402
-
-from client import ActionChunker, LatencyStats, PolicyClient, ZenohPolicyClient  # noqa: E402
-from server.launch import LocalServer  # noqa: E402
+from client import ActionChunker, LatencyStats, PolicyClient, ZenohPolicyClient
+from devkit.delay_proxy import DelayProxy
+from server.launch import LocalServer
 
 
 def synthetic_obs(spec: dict, rng: np.random.Generator) -> dict:

@@ -1,6 +1,6 @@
 """onnxruntime against OpenVINO on one bundle's U-Net, side by side in one run (prints, asserts nothing).
 
-    python bench/runtimes.py [BUNDLE_DIR] [--batches 1 8 16] [--calls 60]
+    python -m bench.runtimes [BUNDLE_DIR] [--batches 1 8 16] [--calls 60]
 
 Both runtimes load the same graphs (``server.runtime.OrtPolicy`` and ``OpenVinoPolicy``, 1 thread each). For each
 batch size the noise predictor is called ``--calls`` times per runtime, interleaved over 3 rounds; the better
@@ -18,13 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-
-from common import default_bundle_dir, request_obs  # noqa: E402
-
-from server.bundle import read_bundle  # noqa: E402
-from server.runtime import OpenVinoPolicy, OrtPolicy  # noqa: E402
+from devkit.servers import default_bundle_dir, request_obs
+from server.bundle import read_bundle
+from server.runtime import OpenVinoPolicy, OrtPolicy
 
 
 def main(argv=None) -> int:

@@ -1,8 +1,8 @@
 """What a policy's action follows (prints, asserts nothing): the gain of a bundle's first executed row to each
 low-dim observation key, beside the expert's own gain, on the states of held-out expert episodes.
 
-    python bench/sensitivity.py BUNDLE_DIR --task candy_push [--when pushing] [--episodes 4] [--csv OUT]
-    python bench/sensitivity.py --regression DEMOS.zarr --task candy_push ...   (a plain regression, no diffusion)
+    python -m bench.sensitivity BUNDLE_DIR --task candy_push [--when pushing] [--episodes 4] [--csv OUT]
+    python -m bench.sensitivity --regression DEMOS.zarr --task candy_push ...   (a plain regression, no diffusion)
 
 At every ``--every``-th tick of ``--episodes`` expert episodes (seeds 2000...), each coordinate of each low-dim key
 is shifted by ``--delta`` in every observation frame the policy sees (an object that is elsewhere, not a glitch),
@@ -28,20 +28,17 @@ from __future__ import annotations
 import argparse
 import copy
 import csv
-import sys
 from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-
-import sim_robot  # noqa: E402
-from client.protocol import executed_rows  # noqa: E402
-from server.bundle import read_bundle  # noqa: E402
-from server.runtime import OrtPolicy  # noqa: E402
-from sim_robot.rollout import Episode  # noqa: E402
-from training.outputs import write_csv_rows  # noqa: E402
+import sim_robot
+from client.protocol import executed_rows
+from devkit.sensitivity import across_gains, expert_jacobian, policy_jacobian, summarise
+from server.bundle import read_bundle
+from server.runtime import OrtPolicy
+from sim_robot.rollout import Episode
+from training.outputs import write_csv_rows
 
 
 def main() -> None:
@@ -144,35 +141,6 @@ def main() -> None:
                     r for r in csv.DictReader(f) if (r["bundle"], r["when"]) != (rows[0]["bundle"], rows[0]["when"])
                 ]
         write_csv_rows(kept + rows, a.csv)
-
-
-def summarise(je: np.ndarray, jp: np.ndarray) -> dict:
-    """Medians over states of the expert's and the policy's Jacobians (n, action_dim, coords): their norms; the share
-    of the expert's response the policy reproduces (its projection on J_expert: 1 all of it, 0 none), on the states
-    where the expert responds; and what the policy responds beyond that projection."""
-    ne, npol = np.linalg.norm(je, axis=(1, 2)), np.linalg.norm(jp, axis=(1, 2))
-    responds = ne > 0.1
-    share = np.where(responds, np.einsum("nij,nij->n", jp, je) / np.maximum(ne, 1e-9) ** 2, 0.0)
-    beyond = np.linalg.norm(jp - share[:, None, None] * je, axis=(1, 2))
-    return {
-        "expert_gain": float(np.median(ne)),
-        "policy_gain": float(np.median(npol)),
-        "followed": float(np.median(share[responds])) if responds.any() else None,
-        "unexpected_gain": float(np.median(beyond)),
-    }
-
-
-def across_gains(j: np.ndarray, axes: list[tuple[int, np.ndarray]]) -> np.ndarray:
-    """Per state, how far the action moves across the push line when the key moves across it by one unit: n^T J n
-    with n the unit normal of the push direction, J the 2 x 2 block of the key's coordinates (n, action_dim, 2 or
-    2 x objects: then the block of the object being pushed). Along the line the pusher touches the candy in every
-    demonstration, so only this component says whether a policy steers by the candy (1) or by itself (0)."""
-    gains = []
-    for jac, (active, d) in zip(j, axes):
-        n = np.array([-d[1], d[0]])
-        block = jac if jac.shape[1] == 2 else jac[:, 2 * active : 2 * active + 2]
-        gains.append(float(n @ block @ n))
-    return np.array(gains)
 
 
 def bundle_first_row(policy: OrtPolicy, samples: int):
@@ -301,27 +269,6 @@ def regression_first_row(
         return (out - np.asarray(ys["offset"])) / np.asarray(ys["scale"]) + reference(stack)
 
     return first_row, fit
-
-
-def policy_jacobian(first_row, stack: dict[str, np.ndarray], key: str, coords: list[int], delta: float) -> np.ndarray:
-    """d(first executed row) / d(key[coords]), (action_dim, len(coords)), every observation frame shifted alike."""
-    variants = [stack]
-    for j in coords:
-        shifted = {k: v.astype(np.float32, copy=True) for k, v in stack.items()}
-        shifted[key].reshape(len(shifted[key]), -1)[:, j] += delta
-        variants.append(shifted)
-    rows = first_row({k: np.stack([v[k] for v in variants]) for k in stack})
-    return ((rows[1:] - rows[0]) / delta).T
-
-
-def expert_jacobian(expert, obs: dict, key: str, coords: list[int], delta: float, action: np.ndarray) -> np.ndarray:
-    """The same Jacobian for the expert, each shift acted on by a fresh copy of its state before this tick."""
-    cols = []
-    for j in coords:
-        shifted = {k: np.array(v, dtype=float, copy=True) for k, v in obs.items()}
-        shifted[key].reshape(-1)[j] += delta
-        cols.append((np.asarray(copy.deepcopy(expert).act(shifted), dtype=float) - action) / delta)
-    return np.array(cols).T
 
 
 if __name__ == "__main__":

@@ -1,9 +1,9 @@
 """Per-chunk latency and throughput of the policy server, beside an openpi-style reference (prints, no asserts).
 
-    python bench/serve_latency.py [BUNDLE_DIR | --tiny] [--n 200] [--seconds 2] [--steps N] [--baseline DIR] [--csv OUT]
+    python -m bench.serve_latency [BUNDLE_DIR | --tiny] [--n 200] [--seconds 2] [--steps N] [--baseline DIR] [--csv OUT]
 
 BUNDLE_DIR defaults to the embedded default bundle (server/default_models/<name>/<version>); ``--tiny`` serves the
-hand-built bundle of tests/server_tiny_bundle.py, whose inference is nearly free.  In one run:
+hand-built bundle of devkit/tiny_bundle.py, whose inference is nearly free.  In one run:
 * latency p50/p99 at batch 1: bare onnxruntime in-process (OrtPolicy.predict with per-seed noise), over HTTP
   (msgpack, kept-alive connection), over Zenoh (a querier on tcp/127.0.0.1) and over our WebSocket against a real
   `uvicorn server.app:app` subprocess (and over HTTP on a second server on uvicorn's pure-Python h11 + asyncio,
@@ -31,15 +31,13 @@ from pathlib import Path
 
 import numpy as np
 
+from client import wire
+from devkit.servers import request_obs
+from server.bundle import read_bundle
+from server.launch import LocalServer, free_port
+from server.runtime import OrtPolicy
+
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-
-from common import request_obs  # noqa: E402
-
-from client import wire  # noqa: E402
-from server.bundle import read_bundle  # noqa: E402
-from server.launch import LocalServer, free_port  # noqa: E402
-from server.runtime import OrtPolicy  # noqa: E402
 
 # uvicorn without httptools and uvloop, as a plain `pip install uvicorn` runs it
 PURE_PYTHON_UVICORN = ("--http", "h11", "--loop", "asyncio")
@@ -158,7 +156,8 @@ def openpi_style_latency(bundle, steps, n, seconds, threads):
     proc = subprocess.Popen(
         [
             sys.executable,
-            str(REPO / "bench" / "openpi_style_server.py"),
+            "-m",
+            "bench.openpi_style_server",
             str(bundle.path),
             str(port),
             "--threads",
@@ -237,8 +236,7 @@ def main():
     )
     args = ap.parse_args()
     if args.tiny:
-        sys.path.insert(0, str(REPO / "tests"))
-        from server_tiny_bundle import make_tiny_bundle
+        from devkit.tiny_bundle import make_tiny_bundle
 
         args.bundle = make_tiny_bundle(Path(tempfile.mkdtemp(prefix="tiny-bundle-")))
     try:

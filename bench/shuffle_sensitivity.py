@@ -1,7 +1,7 @@
 """Does a trained policy's noise predictor still depend on its observation? DP, DP-AG with the paper's sum
 reading of L_DP, and DP-AG with the mean reading, trained side by side (prints, asserts nothing).
 
-    python bench/shuffle_sensitivity.py [--steps 200] [--csv results/ablations/shuffle_sensitivity.csv]
+    python -m bench.shuffle_sensitivity [--steps 200] [--csv results/ablations/shuffle_sensitivity.csv]
 
 The tiny reaching data set of the tests (8 episodes), the test's network (SENSITIVITY_NET) and seed for each,
 AdamW 1e-3, batch 32.
@@ -21,16 +21,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-sys.path.insert(0, str(REPO / "tests"))
-
-from conftest import write_reaching_zarr  # noqa: E402
-from test_dpag_fidelity import SENSITIVITY_NET, SPEC, shuffle_sensitivity  # noqa: E402
-
-from training import data as data_lib  # noqa: E402
-from training.config import PolicyConfig  # noqa: E402
-from training.model import DiffusionPolicy  # noqa: E402
+from devkit.datasets import REACHING_SPEC as SPEC
+from devkit.datasets import write_reaching_zarr
+from devkit.sensitivity import SENSITIVITY_NET, shuffle_sensitivity
+from training import data as data_lib
+from training.config import PolicyConfig
+from training.model import DiffusionPolicy
 
 VARIANTS = {
     "DP": {"algo": "dp"},

@@ -1,6 +1,6 @@
 """Simulator speed: simulated seconds per wall second per task, with and without images, and ms per frame.
 
-    python bench/sim_speed.py [--seconds 5]
+    python -m bench.sim_speed [--seconds 5]
 
 Prints a table (no asserts). Each task runs its scripted expert for --seconds of simulated time
 (physics 500 Hz, control 10 Hz); "images" renders both 96x96 cameras at every control tick.
@@ -10,14 +10,11 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 import time
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-import sim_robot  # noqa: E402
+import sim_robot
 
 
 def sim_rate(task: str, images: bool, seconds: float) -> float:

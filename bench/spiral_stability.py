@@ -1,6 +1,6 @@
 """The VJP-Guided Flow's training, epoch by epoch, with and without gradient-norm clipping (spiral, paper protocol).
 
-    python bench/spiral_stability.py [--epochs 30] [--seed 0] [--csv results/spiral/stability.csv]
+    python -m bench.spiral_stability [--epochs 30] [--seed 0] [--csv results/spiral/stability.csv]
 
 Trains the VJP flow (constant diffusion, the paper protocol's data and optimiser) once per clipping setting, on
 the same seed, and prints each epoch's last mini-batch training MSE and the held-out MSE against the clean
@@ -15,11 +15,8 @@ from pathlib import Path
 
 import torch
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-
-from training import spiral_paper as sp  # noqa: E402
-from training.outputs import write_csv_rows  # noqa: E402
+from training import spiral_paper as sp
+from training.outputs import write_csv_rows
 
 
 def main(argv=None) -> int:

@@ -1,7 +1,7 @@
 """Training-step time, measured side by side (interleaved) in one run.
 
-    python bench/train_step.py [--steps 20] [--threads N] [--only NAME] [--data X.zarr]
-    python bench/train_step.py --only none --image --steps 3 [--image-data X_rgb.zarr]
+    python -m bench.train_step [--steps 20] [--threads N] [--only NAME] [--data X.zarr]
+    python -m bench.train_step --only none --image --steps 3 [--image-data X_rgb.zarr]
 
 1. DP-AG over DP (below), for each preset: ``paper`` (double backward through the U-Net: its VJP keeps a
    second-order graph) and ``reference`` (the released code's detached VJP, no second-order graph).

@@ -8,33 +8,14 @@ import io
 import os
 from pathlib import Path
 
-import numpy as np
 import pytest
-import zarr
+
+from devkit.datasets import write_reaching_zarr
 
 REPO = Path(__file__).resolve().parents[1]
 os.environ.setdefault("MUJOCO_GL", "egl")
 # 2 cores shared by pytest, servers and trainers: one intra-op thread each avoids spin-wait oversubscription
 os.environ.setdefault("OMP_NUM_THREADS", "1")
-
-
-def write_reaching_zarr(path: Path, n_episodes: int = 8, length: int = 40, seed: int = 0) -> Path:
-    """A 2-D point that moves to a goal; obs agent_pos (2,), goal (2,); action = next position target."""
-    rng = np.random.default_rng(seed)
-    pos_all, goal_all, act_all, ends = [], [], [], []
-    for _ in range(n_episodes):
-        pos, goal = rng.uniform(-1, 1, 2), rng.uniform(-1, 1, 2)
-        for _ in range(length):
-            target = pos + 0.15 * (goal - pos)
-            pos_all.append(pos.copy()), goal_all.append(goal.copy()), act_all.append(target)
-            pos = target
-        ends.append(len(act_all))
-    root = zarr.open(str(path), mode="w")
-    root["data/agent_pos"] = np.asarray(pos_all, np.float32)
-    root["data/goal"] = np.asarray(goal_all, np.float32)
-    root["data/action"] = np.asarray(act_all, np.float32)
-    root["meta/episode_ends"] = np.asarray(ends, np.int64)
-    return path
 
 
 def run_cli(module: str, *args: str) -> None:
@@ -140,9 +121,9 @@ def ur5_bundle(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="session")
 def source_bundle(tmp_path_factory) -> Path:
-    """The hand-built ONNX bundle of tests/server_tiny_bundle.py: what the server tests serve (no training needed;
+    """The hand-built ONNX bundle of devkit/tiny_bundle.py: what the server tests serve (no training needed;
     the exported ``tiny_bundle`` is checked against torch in test_server_torch_parity.py)."""
-    from server_tiny_bundle import make_tiny_bundle
+    from devkit.tiny_bundle import make_tiny_bundle
 
     return make_tiny_bundle(tmp_path_factory.mktemp("src_models"))
 
@@ -150,7 +131,7 @@ def source_bundle(tmp_path_factory) -> Path:
 @pytest.fixture()
 def models_dir(source_bundle, tmp_path) -> Path:
     """A fresh models dir holding a copy of the source bundle (tests may add versions and reload)."""
-    from server_harness import copy_bundle
+    from devkit.server_harness import copy_bundle
 
     d = tmp_path / "models"
     copy_bundle(source_bundle, d)

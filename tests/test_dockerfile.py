@@ -373,8 +373,7 @@ def test_server_command_starts_serves_and_stops_on_sigterm(tmp_path):
     embedded = src / "server" / "default_models"
     if not sorted(embedded.glob("*/*/model.json")):
         # the lead's trained candy_push bundle is not in the repo yet: a hand-built one in its place (scratch copy only)
-        sys.path.insert(0, str(REPO / "tests"))
-        from server_tiny_bundle import make_tiny_bundle
+        from devkit.tiny_bundle import make_tiny_bundle
 
         make_tiny_bundle(embedded)
     expected = sorted(f"{p.parent.parent.name}/{p.parent.name}" for p in embedded.glob("*/*/model.json"))

@@ -6,17 +6,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from conftest import write_reaching_zarr
 
+from devkit.datasets import REACHING_SPEC, write_reaching_zarr
+from devkit.sensitivity import SENSITIVITY_NET, shuffle_sensitivity
 from training import data as data_lib
 from training import diffusion
 from training.config import PolicyConfig
 from training.model import DiffusionPolicy
 
-SPEC = {
-    "agent_pos": {"shape": [2], "dtype": "float32", "image": False},
-    "goal": {"shape": [2], "dtype": "float32", "image": False},
-}
+SPEC = REACHING_SPEC
 H, A = 16, 2
 
 
@@ -24,11 +22,6 @@ def cfg(**kw) -> PolicyConfig:
     return PolicyConfig(
         obs_spec=SPEC, action_dim=A, horizon=H, **{"down_dims": (16, 32, 64), "lowdim_hidden": 32, **kw}
     )
-
-
-# the network of the observation-dependence test and of bench/shuffle_sensitivity.py: two U-Net levels make DP-AG's
-# double backward cheaper than three, and the readings still separate
-SENSITIVITY_NET = {"down_dims": (16, 32), "lowdim_hidden": 64}
 
 
 def batch(b: int = 6, seed: int = 0) -> dict:
@@ -124,24 +117,10 @@ def test_stop_gradient_on_the_prior_mean_changes_only_the_encoder_gradient_of_th
         torch.testing.assert_close(g0, g1)
 
 
-def shuffle_sensitivity(p: DiffusionPolicy, b: dict) -> float:
-    """Relative change of eps_theta when the observations are permuted within the batch (0: ignores them)."""
-    g = torch.Generator().manual_seed(1)
-    with torch.no_grad():
-        a0 = p.action_normalizer.normalize("action", b["action"])
-        noise = torch.randn(a0.shape, generator=g)
-        k = torch.randint(0, 100, (a0.shape[0],), generator=g)
-        a_k = diffusion.add_noise(a0, noise, k, p.alphas_cumprod)
-        cond = p.global_cond(b["obs"])
-        perm = torch.randperm(len(cond), generator=g)
-        e, e_shuffled = p.unet(a_k, k, cond), p.unet(a_k, k, cond[perm])
-    return ((e - e_shuffled).pow(2).mean() / e.pow(2).mean()).sqrt().item()
-
-
 @pytest.mark.slow
 def test_trained_paper_dpag_still_depends_on_its_observation(tmp_path):
     """The mean reading of L_DP beside summed KL and InfoNCE made the U-Net ignore the observation: after these
-    200 steps its sensitivity is 0.011, the sum reading's 0.135 and DP's 0.242 (bench/shuffle_sensitivity.py)."""
+    200 steps its sensitivity is 0.011, the sum reading's 0.135 and DP's 0.242 (bench.shuffle_sensitivity)."""
     d, ends = data_lib.read_replay_buffer(str(write_reaching_zarr(tmp_path / "r.zarr", 8)))
     torch.manual_seed(0)
     p = DiffusionPolicy(cfg(**SENSITIVITY_NET))

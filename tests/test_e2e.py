@@ -35,8 +35,7 @@ REPO = Path(__file__).resolve().parents[1]
 pytestmark = [pytest.mark.e2e, pytest.mark.slow]
 
 
-from delay_proxy import DelayProxy  # noqa: E402
-
+from devkit.delay_proxy import DelayProxy  # noqa: E402
 from server.launch import LocalServer  # noqa: E402
 
 

@@ -6,9 +6,9 @@ from __future__ import annotations
 import httpx
 import numpy as np
 import pytest
-from server_harness import ServerThread, obs_for
 
 from client import PolicyClient, PolicyRejected, jpeg, wire
+from devkit.server_harness import ServerThread, obs_for
 from server.bundle import read_bundle
 from server.config import Settings
 

@@ -11,11 +11,11 @@ import httpx
 import numpy as np
 import pytest
 import torch
-from server_harness import ServerThread, free_port, obs_for, zenoh_config
 from test_server_http import metric
 
 from client import ActionChunker, ModelChanged, PolicyClient, PolicyRejected, ZenohPolicyClient, wire
 from client.protocol import max_prefix_len, prefix_rows
+from devkit.server_harness import ServerThread, free_port, obs_for, zenoh_config
 from server.bundle import read_bundle
 from server.config import Settings
 from server.runtime import OrtPolicy

@@ -1,20 +1,15 @@
-"""bench/sensitivity.py's measure: the expert's Jacobian on a real push state, and the summary that tells a policy
-that follows the expert from one that copies its own position."""
+"""The measure behind bench.sensitivity (devkit/sensitivity.py): the expert's Jacobian on a real push state, and
+the summary that tells a policy that follows the expert from one that copies its own position."""
 
 from __future__ import annotations
 
 import copy
-import importlib.util
-from pathlib import Path
 
 import numpy as np
 
 import sim_robot
+from devkit import sensitivity
 from sim_robot.rollout import Episode
-
-_spec = importlib.util.spec_from_file_location("sensitivity", Path(__file__).parents[1] / "bench" / "sensitivity.py")
-sensitivity = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(sensitivity)
 
 
 def test_the_pushing_expert_follows_its_candy_and_not_its_own_position():

@@ -8,8 +8,8 @@ import sys
 
 import numpy as np
 import pytest
-from server_tiny_bundle import make_tiny_bundle, random_obs, reference_cond, reference_eps, tiny_meta, weights
 
+from devkit.tiny_bundle import make_tiny_bundle, random_obs, reference_cond, reference_eps, tiny_meta, weights
 from server import sampler
 from server.bundle import BundleError, read_bundle, write_bundle
 from server.runtime import OrtPolicy

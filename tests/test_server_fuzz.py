@@ -22,16 +22,16 @@ import zenoh
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
-from server_harness import ServerThread, free_port, obs_for, zenoh_config
 from test_server_http import metric, reference
 
 from client import wire
+from devkit.server_harness import ServerThread, free_port, obs_for, zenoh_config
 from server.bundle import read_bundle
 from server.config import Settings
 
 MP = {"content-type": "application/msgpack"}
 FUZZ = settings(max_examples=400, deadline=None, suppress_health_check=list(HealthCheck))
-SPEC_KEYS = ["agent_pos", "image"]  # the hand-built bundle's keys (tests/server_tiny_bundle.py)
+SPEC_KEYS = ["agent_pos", "image"]  # the hand-built bundle's keys (devkit/tiny_bundle.py)
 
 dtypes = st.sampled_from(["float32", "float64", "float16", "int8", "int32", "int64", "uint8", "uint16", "bool"])
 arrays = dtypes.flatmap(lambda dt: hnp.arrays(dt, hnp.array_shapes(min_dims=0, max_dims=4, min_side=0, max_side=9)))
@@ -113,7 +113,7 @@ def jsonable(v):
 
 @pytest.fixture(scope="module")
 def fuzz_server(tmp_path_factory, source_bundle):
-    from server_harness import copy_bundle
+    from devkit.server_harness import copy_bundle
 
     models = tmp_path_factory.mktemp("fuzz") / "models"
     copy_bundle(source_bundle, models)

@@ -11,10 +11,10 @@ import httpx
 import numpy as np
 import pytest
 from conftest import REPO
-from server_harness import ServerThread, obs_for, query_once_declared
 
 from client import PolicyClient, PolicyServerError, wire
 from client.protocol import accept_response
+from devkit.server_harness import ServerThread, obs_for, query_once_declared
 from server.bundle import read_bundle
 from server.config import Settings
 
@@ -102,8 +102,7 @@ def test_api_key_alone_also_guards_admin(models_dir, bundle):
 
 
 def test_readyz_warns_when_zenoh_is_open_beside_an_api_key(models_dir, tmp_path):
-    from server_harness import zenoh_config
-
+    from devkit.server_harness import zenoh_config
     from server.launch import free_port
 
     cfg = zenoh_config(tmp_path / "z.json5", listen=[f"tcp/127.0.0.1:{free_port()}"])
@@ -166,8 +165,8 @@ def test_a_model_retired_by_reload_is_freed_without_a_gc_pass_after_zenoh_traffi
     import weakref
 
     import zenoh
-    from server_harness import zenoh_config
 
+    from devkit.server_harness import zenoh_config
     from server.launch import free_port
 
     port = free_port()
@@ -216,8 +215,7 @@ def test_an_edited_manifest_is_refused_and_its_digest_is_served(models_dir, bund
 
 
 def test_zenoh_config_caps_the_message_size_at_the_transport(models_dir, tmp_path):
-    from server_harness import zenoh_config
-
+    from devkit.server_harness import zenoh_config
     from server.zenoh_config import make_config, message_cap
 
     s = settings(models_dir, zenoh=True, max_body_bytes=1 << 20)
@@ -261,9 +259,8 @@ def test_rss_stays_flat_over_reloads_under_zenoh_load(tmp_path):
     import time
     import weakref
 
-    from server_harness import copy_bundle, free_port, zenoh_config
-
     from client import ZenohPolicyClient
+    from devkit.server_harness import copy_bundle, free_port, zenoh_config
 
     def rss_mb() -> float:
         return int(next(ln for ln in open("/proc/self/status") if ln.startswith("VmRSS")).split()[1]) / 1024
@@ -313,9 +310,9 @@ def test_a_long_request_id_or_model_name_is_never_echoed_whole(models_dir, bundl
     import json as _json
 
     import zenoh
-    from server_harness import query_once_declared, zenoh_config
     from websockets.sync.client import connect
 
+    from devkit.server_harness import query_once_declared, zenoh_config
     from server.launch import free_port
 
     port = free_port()

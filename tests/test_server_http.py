@@ -13,9 +13,9 @@ import httpx
 import msgpack
 import numpy as np
 import pytest
-from server_harness import ServerThread, copy_bundle, obs_for
 
 from client import wire
+from devkit.server_harness import ServerThread, copy_bundle, obs_for
 from server.app import predict_target
 from server.bundle import read_bundle
 from server.config import Settings

@@ -5,9 +5,9 @@ from __future__ import annotations
 import httpx
 import numpy as np
 import pytest
-from server_harness import ServerThread, obs_for
 
 from client import wire
+from devkit.server_harness import ServerThread, obs_for
 from server.bundle import read_bundle
 from server.config import Settings
 from server.runtime import OpenVinoPolicy, OrtPolicy, make_policy

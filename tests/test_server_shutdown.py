@@ -11,9 +11,9 @@ import time
 
 import httpx
 import zenoh
-from server_harness import REPO, free_port, obs_for, zenoh_config
 
 from client import wire
+from devkit.server_harness import REPO, free_port, obs_for, zenoh_config
 from server.bundle import read_bundle
 
 

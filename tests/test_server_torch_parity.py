@@ -6,9 +6,9 @@ from __future__ import annotations
 import httpx
 import numpy as np
 import torch
-from server_harness import ServerThread
 
 from client import wire
+from devkit.server_harness import ServerThread
 from server.config import Settings
 from server.sampler import draw_noise
 from training.export import example_obs

@@ -9,13 +9,13 @@ import httpx
 import msgpack
 import numpy as np
 import pytest
-from server_harness import ServerThread, obs_for
 from test_server_http import metric
 from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect
 
 from client import wire
 from client.protocol import prefix_rows
+from devkit.server_harness import ServerThread, obs_for
 from server.bundle import read_bundle
 from server.config import Settings
 

@@ -15,9 +15,9 @@ import httpx
 import numpy as np
 import pytest
 import zenoh
-from server_harness import ServerThread, free_port, obs_for, query, query_once_declared, zenoh_config
 
 from client import wire
+from devkit.server_harness import ServerThread, free_port, obs_for, query, query_once_declared, zenoh_config
 from server.bundle import read_bundle, write_bundle
 from server.config import Settings
 from server.runtime import OrtPolicy

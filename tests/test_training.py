@@ -371,8 +371,7 @@ def test_ddp_two_processes_finish_with_identical_weights(tmp_path, reaching_zarr
 @pytest.mark.slow
 @pytest.mark.parametrize("algo_args", [("--algo", "dp")], ids=["dp"])
 def test_policy_overfits_a_tiny_dataset(tmp_path, algo_args):
-    from conftest import write_reaching_zarr
-
+    from devkit.datasets import write_reaching_zarr
     from training.train import main as train_main
     from training.train import validation_mse
 
