@@ -110,3 +110,16 @@ def test_paired_episodes_difference_interval_and_discordant_seeds(tmp_path, caps
     assert paired.main([str(path), "--a", "a", "--b", "b"]) == 0
     out = capsys.readouterr().out
     assert "-42.9 points" in out and "discordant seeds: 4 only a, 1 only b" in out
+
+
+def test_paired_difference_per_training_seed_at_the_last_common_checkpoint(comparison):
+    runs = compare.load_runs(comparison)
+    (row,) = compare.paired_rows(runs, ["dp", "dpag_paper"])
+    # epoch 60: seed 0 30 - 80, seed 1 60 - 70
+    assert (row["epoch"], row["seeds"], row["differences"]) == (60, "0 1", "-50.0 -10.0")
+    assert row["mean_difference"] == -30.0
+    # t(0.975, 1 df) = 12.706; std of (-50, -10) = 28.28; half-width 12.706 * 28.28 / sqrt(2) = 254.1
+    assert row["ci95_lo"] == pytest.approx(-30 - 254.12, abs=0.1) and row["ci95_hi"] == pytest.approx(224.12, abs=0.1)
+    assert compare.paired_t_interval([4.0])[1] != compare.paired_t_interval([4.0])[1]  # NaN: one pair, no interval
+    mean, lo, hi = compare.paired_t_interval([-10.0, 5.0, -5.0])  # the README's DP-AG paper - DP on peg_in_hole
+    assert (round(mean, 1), round(lo, 1), round(hi, 1)) == (-3.3, -22.3, 15.6)

@@ -12,7 +12,10 @@ It writes, into DIR:
 - ``convergence.csv``: per variant and seed, the first epoch whose validation MSE is <= ``--val-threshold``
   and the first common checkpoint whose success is >= ``--success-threshold`` (the paper's convergence claim),
   and training minutes per epoch;
-- ``summary.md`` (both tables) and ``summary.png`` (success and validation MSE against epoch).
+- ``paired.csv``: per variant against the first (``--order``'s baseline), at the last common checkpoint, the
+  success difference for each training seed both ran (the pair shares data, schedule, sampler and seed), and their
+  mean with a 95% paired-t interval over seeds;
+- ``summary.md`` (the tables) and ``summary.png`` (success and validation MSE against epoch).
 """
 
 from __future__ import annotations
@@ -110,7 +113,49 @@ def convergence_rows(runs: list[Run], val_threshold: float, success_threshold: f
     return out
 
 
-def markdown(summary: list[dict], conv: list[dict], variants: list[str], a: argparse.Namespace) -> str:
+# two-sided 95% quantiles of Student's t for 1..10 degrees of freedom (then the normal's 1.96 is within 6%)
+T975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228)
+
+
+def paired_t_interval(diffs: list[float]) -> tuple[float, float, float]:
+    """Mean of paired differences and its 95% t interval (NaN bounds for a single pair)."""
+    d = np.asarray(diffs, float)
+    if len(d) < 2:
+        return float(d.mean()), float("nan"), float("nan")
+    half = (T975[len(d) - 2] if len(d) - 1 <= len(T975) else 1.96) * d.std(ddof=1) / np.sqrt(len(d))
+    return float(d.mean()), float(d.mean() - half), float(d.mean() + half)
+
+
+def paired_rows(runs: list[Run], variants: list[str]) -> list[dict]:
+    """Success of each variant minus the baseline's (variants[0]), per shared training seed, at the last common
+    checkpoint, and the mean with its paired-t interval."""
+    epoch = common_epochs(runs)[-1]
+    by = {(r.variant, r.seed): r.checkpoints[epoch]["success_rate_%"] for r in runs}
+    base, out = variants[0], []
+    for v in variants[1:]:
+        seeds = sorted(s for (w, s) in by if w == v and (base, s) in by)
+        diffs = [by[(v, s)] - by[(base, s)] for s in seeds]
+        if not diffs:
+            continue
+        mean, lo, hi = paired_t_interval(diffs)
+        out.append(
+            {
+                "variant": v,
+                "baseline": base,
+                "epoch": epoch,
+                "seeds": " ".join(map(str, seeds)),
+                "differences": " ".join(f"{d:+.1f}" for d in diffs),
+                "mean_difference": mean,
+                "ci95_lo": lo,
+                "ci95_hi": hi,
+            }
+        )
+    return out
+
+
+def markdown(
+    summary: list[dict], conv: list[dict], paired: list[dict], variants: list[str], a: argparse.Namespace
+) -> str:
     def cell(row: dict, key: str, digits: int) -> str:
         m, s, n = row[f"{key}_mean"], row[f"{key}_std"], row[f"{key}_n"]
         return "-" if n == 0 else f"{m:.{digits}f} ± {s:.{digits}f}"
@@ -137,6 +182,17 @@ def markdown(summary: list[dict], conv: list[dict], variants: list[str], a: argp
             f"{fmt_epochs([c['epochs_to_success_threshold'] for c in group])} | "
             f"{fmt_ms([c['minutes_per_epoch'] for c in group], 2)} |"
         )
+    if paired:
+        lines += [
+            "",
+            "| variant - baseline | epoch | training seeds | success difference per seed (points) | mean [95% CI] |",
+            "|---|---:|---|---|---|",
+        ]
+        for r in paired:
+            lines.append(
+                f"| {r['variant']} - {r['baseline']} | {r['epoch']} | {r['seeds']} | {r['differences']} | "
+                f"{r['mean_difference']:+.1f} [{r['ci95_lo']:+.1f}, {r['ci95_hi']:+.1f}] |"
+            )
     return "\n".join(lines)
 
 
@@ -192,13 +248,18 @@ def main(argv: list[str] | None = None) -> int:
     variants = variants_in_order(runs, [v for v in a.order.split(",") if v])
     summary = summary_rows(runs, variants)
     conv = convergence_rows(runs, a.val_threshold, a.success_threshold)
+    paired = paired_rows(runs, variants)
     write_csv_rows(summary, a.directory / "summary.csv")
     write_csv_rows(conv, a.directory / "convergence.csv")
-    table = markdown(summary, conv, variants, a)
+    if paired:
+        write_csv_rows(paired, a.directory / "paired.csv")
+    table = markdown(summary, conv, paired, variants, a)
     (a.directory / "summary.md").write_text(table + "\n")
     plot(runs, variants, a, a.directory / "summary.png")
     print(table)
-    print(f"wrote {a.directory}/summary.csv, convergence.csv, summary.md and summary.png")
+    print(
+        f"wrote {a.directory}/summary.csv, convergence.csv, {'paired.csv, ' if paired else ''}summary.md, summary.png"
+    )
     return 0
 
 
