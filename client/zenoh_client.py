@@ -29,7 +29,7 @@ from typing import TYPE_CHECKING, Any
 
 from . import wire
 from .base import BasePolicyClient
-from .errors import PolicyRejected, PolicyServerError, PolicyTimeout, PolicyUnavailable, error_from_body
+from .errors import PolicyError, PolicyRejected, PolicyServerError, PolicyTimeout, PolicyUnavailable, error_from_body
 from .protocol import (
     DEFAULT_ZENOH_PREFIX,
     zenoh_actions_key,
@@ -164,7 +164,7 @@ class ZenohPolicyClient(BasePolicyClient):
             if self._session is None:
                 raise PolicyUnavailable("the Zenoh client is closed", code="closed")
             self._wait_for_server(deadline)
-            self._refuse_oversized(len(payload))
+            self._refuse_oversized(len(payload), deadline)
             t0 = time.perf_counter()
             try:
                 if self._querier is not None:
@@ -186,11 +186,12 @@ class ZenohPolicyClient(BasePolicyClient):
                 raise PolicyUnavailable("the Zenoh client is closed", code="closed")
             return self._fetch_info()
 
-    def _fetch_info(self) -> dict:
+    def _fetch_info(self, timeout_s: float | None = None) -> dict:
         key = zenoh_info_key(self.prefix, self.model)
-        replies = list(self._session.get(key, timeout=self.timeout_s))
+        timeout_s = self.timeout_s if timeout_s is None else timeout_s
+        replies = list(self._session.get(key, timeout=timeout_s))
         if not replies:
-            raise PolicyUnavailable(f"no server answered {key} within {self.timeout_s:.3g} s", code="no_server")
+            raise PolicyUnavailable(f"no server answered {key} within {timeout_s:.3g} s", code="no_server")
         r = replies[0]
         body = wire.unpackb((r.ok or r.err).payload.to_bytes())
         if r.ok is None or not isinstance(body, dict):
@@ -226,12 +227,16 @@ class ZenohPolicyClient(BasePolicyClient):
                 out.append(str(r.ok.key_expr).rsplit("/", 1)[-1])
         return sorted(out)
 
-    def _refuse_oversized(self, n_bytes: int) -> None:
+    def _refuse_oversized(self, n_bytes: int, deadline: float) -> None:
         """A request over the server's body limit (from its info map, read once) is refused here, unsent: Zenoh
         drops a message above the server's cap (twice the limit) without any answer. Without a model name, or
-        from a server whose info has no limit, nothing is checked."""
+        with a server whose info has no limit or does not answer it, nothing is checked."""
         if self._body_limit is _UNKNOWN:
-            self._body_limit = self._fetch_info().get("max_body_bytes") if self.model else None
+            try:
+                left = max(deadline - time.monotonic(), 1e-3)  # the request's own deadline bounds the lookup
+                self._body_limit = self._fetch_info(left).get("max_body_bytes") if self.model else None
+            except PolicyError:  # a server without the info key: the request goes as before, unchecked
+                self._body_limit = None
         if self._body_limit is not None and n_bytes > self._body_limit:
             raise PolicyRejected(
                 f"the request is {n_bytes} bytes, over the server's limit of {self._body_limit} bytes; not sent",
