@@ -7,7 +7,7 @@ The tiny reaching data set of the tests (8 episodes), the test's network (SENSIT
 AdamW 1e-3, batch 32.
 Sensitivity = RMS change of eps_theta when the batch's observations are permuted, relative to its RMS (0: the
 network ignores the observation). The mean reading made the extra terms H x A times heavier and the U-Net learnt
-to ignore the observation (the README's preset table).
+to ignore the observation (the preset table in docs/training.md).
 """
 
 from __future__ import annotations

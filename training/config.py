@@ -2,7 +2,7 @@
 
 `PolicyConfig` fixes the architecture and the loss; it is stored as JSON beside every checkpoint and is
 enough to rebuild the model. The `preset` chooses between the paper's equations and the authors' released
-code where the two differ (see the README's preset table); every other field applies to both presets.
+code where the two differ (see the preset table in docs/training.md); every other field applies to both presets.
 """
 
 from __future__ import annotations

@@ -418,7 +418,7 @@ class DiffusionPolicy(nn.Module):
         terms["loss_cont"] = losses.info_nce(eps_k, eps_tilde, cfg.tau, exclude_positive=not ref)
         prior = None if ref else (h.detach() if cfg.kl_stop_prior_grad else h)
         terms["loss_kl"] = losses.kl_to_prior(mu, logvar, prior, reduce=cfg.kl_reduction)
-        with torch.no_grad():  # what the DP-AG terms are doing, logged beside them (README, "DP-AG's terms")
+        with torch.no_grad():  # what the DP-AG terms are doing, logged beside them (docs/training.md, "DP-AG's terms")
             terms["info_nce_floor"] = torch.tensor(losses.info_nce_floor(len(h), cfg.tau, exclude_positive=not ref))
             step = cfg.gamma * torch.exp(0.5 * logvar) * g
             terms["vjp_step_to_feature"] = (step.flatten(1).norm(dim=1) / h.flatten(1).norm(dim=1)).mean()

@@ -164,7 +164,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
             "--" + name.replace("_", "-"),
             choices=REDUCTIONS,
             default=None,
-            help="default: the preset's reading (README, preset table)",
+            help="default: the preset's reading (docs/training.md, preset table)",
         )
     p.add_argument(
         "--kl-stop-prior-grad",
