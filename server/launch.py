@@ -2,9 +2,9 @@
 benchmarks all start ``uvicorn server.app:app`` through :class:`LocalServer`.
 
 Standard library only, and it imports nothing else from ``server/``: ``sim_robot`` and ``training`` may import
-it (CONTRIBUTING.md, "Import rules") without pulling in FastAPI, onnxruntime or Zenoh. The server listens on 127.0.0.1 at
-a free port, Zenoh (when on) as a peer on ``tcp/127.0.0.1:<free port>`` with multicast scouting off; its output
-goes to a log file.
+it (CONTRIBUTING.md, "Import rules") without pulling in FastAPI, onnxruntime or Zenoh. The server listens on
+127.0.0.1 at a free port, Zenoh (when on) as a peer on ``tcp/127.0.0.1:<free port>`` with multicast scouting
+off; its output goes to a log file.
 """
 
 from __future__ import annotations

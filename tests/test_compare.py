@@ -121,5 +121,5 @@ def test_paired_difference_per_training_seed_at_the_last_common_checkpoint(compa
     # t(0.975, 1 df) = 12.706; std of (-50, -10) = 28.28; half-width 12.706 * 28.28 / sqrt(2) = 254.1
     assert row["ci95_lo"] == pytest.approx(-30 - 254.12, abs=0.1) and row["ci95_hi"] == pytest.approx(224.12, abs=0.1)
     assert compare.paired_t_interval([4.0])[1] != compare.paired_t_interval([4.0])[1]  # NaN: one pair, no interval
-    mean, lo, hi = compare.paired_t_interval([-10.0, 5.0, -5.0])  # the README's DP-AG paper - DP on peg_in_hole
+    mean, lo, hi = compare.paired_t_interval([-10.0, 5.0, -5.0])  # docs/results.md's DP-AG paper - DP on peg_in_hole
     assert (round(mean, 1), round(lo, 1), round(hi, 1)) == (-3.3, -22.3, 15.6)

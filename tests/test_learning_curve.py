@@ -12,7 +12,7 @@ from training.learning_curve import check_held_out, wilson_interval
 
 
 def test_wilson_interval_known_values():
-    lo, hi = wilson_interval(16, 20)  # 80%: the README's [58, 92]
+    lo, hi = wilson_interval(16, 20)  # 80%: docs/results.md's [58, 92]
     assert round(lo) == 58 and round(hi) == 92
     assert wilson_interval(0, 20)[0] == 0.0 and round(wilson_interval(0, 20)[1]) == 16
     assert wilson_interval(20, 20)[1] == 100.0

@@ -135,8 +135,8 @@ def test_episode_tick_api_matches_run_episode():
 @pytest.mark.slow
 @pytest.mark.parametrize("task", TASKS)
 def test_expert_succeeds_in_at_least_90_percent_of_10_seeded_episodes(task):
-    """10 seeds: the collection reports each expert's rate over 100+ episodes (README); this guards a regression
-    that costs the expert more than one episode in ten."""
+    """10 seeds: the collection reports each expert's rate over 100+ episodes (docs/training.md); this guards a
+    regression that costs the expert more than one episode in ten."""
     env = sim_robot.make(task)
     seeds = range(100, 110)
     results = [run_episode(env, ExpertPolicy(env, seed=s), seed=s, n_action_steps=1) for s in seeds]
