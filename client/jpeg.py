@@ -102,7 +102,10 @@ def decode(value: dict, shape: tuple[int, ...]) -> np.ndarray:
     cv2 = _cv2()
     out = np.empty(shape, np.uint8)
     for i, f in enumerate(frames):
-        img = cv2.imdecode(np.frombuffer(f, np.uint8), cv2.IMREAD_COLOR)
+        try:
+            img = cv2.imdecode(np.frombuffer(f, np.uint8), cv2.IMREAD_COLOR)
+        except cv2.error:
+            img = None
         if img is None or img.shape != (*want, 3):
             raise ValueError(f"frame {i} does not decode to a {want[0]}x{want[1]} RGB image")
         out[i] = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)

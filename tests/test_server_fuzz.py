@@ -24,12 +24,13 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 from test_server_http import metric, reference
 
-from client import wire
+from client import jpeg, wire
 from devkit.server_harness import ServerThread, free_port, obs_for, zenoh_config
 from server.bundle import read_bundle
 from server.config import Settings
 
 MP = {"content-type": "application/msgpack"}
+JPEG_8 = jpeg.encode(np.full((1, 8, 8, 3), 128, np.uint8), 90)["jpeg"][0]
 FUZZ = settings(max_examples=400, deadline=None, suppress_health_check=list(HealthCheck))
 SPEC_KEYS = ["agent_pos", "image"]  # the hand-built bundle's keys (devkit/tiny_bundle.py)
 
@@ -51,7 +52,19 @@ obs_maps = st.dictionaries(st.one_of(st.sampled_from(SPEC_KEYS), st.text(max_siz
 # values (NaN, inf, huge), the right shape in another dtype, or anything else; the other fields anything
 spec_values = {
     "agent_pos": st.one_of(hnp.arrays("float32", (2, 2)), hnp.arrays(dtypes, (2, 2)), leaves),
-    "image": st.one_of(hnp.arrays("uint8", (2, 8, 8, 3)), hnp.arrays(dtypes, (2, 8, 8, 3)), leaves),
+    "image": st.one_of(
+        hnp.arrays("uint8", (2, 8, 8, 3)),
+        hnp.arrays(dtypes, (2, 8, 8, 3)),
+        leaves,
+        # JPEG frames (client.jpeg): random bytes, and a real 8x8 JPEG's header followed by random bytes
+        st.fixed_dictionaries(
+            {
+                "jpeg": st.lists(
+                    st.one_of(st.binary(max_size=64), st.binary().map(lambda b: JPEG_8[:200] + b)), max_size=3
+                )
+            }
+        ),
+    ),
 }
 # ids and names long enough that an error echoing them whole would break the 8 KB bound on error bodies
 long_texts = st.integers(129, 100_000).flatmap(lambda n: st.sampled_from(["x", "€", "\x00"]).map(lambda c: c * n))
