@@ -28,6 +28,7 @@ test-fast: $(STAMP)
 lint: $(STAMP)
 	.venv/bin/ruff check .
 	.venv/bin/ruff format --check .
+	.venv/bin/mypy
 
 # the robot-side client alone (client/pyproject.toml): vermin for Python 3.8, its tests in fresh 3.8 and 3.13 venvs
 client-check: $(STAMP)

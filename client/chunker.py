@@ -183,7 +183,7 @@ class ActionChunker:
         self.last_step: TickInfo | None = None
         self.hold_since_tick: int | None = None
         self._source: tuple | None = None  # (model, version) of the episode's first chunk
-        self._counts = dict(
+        self._counts: dict[str, float] = dict(
             ticks=0,
             chunk_ticks=0,
             ensemble_ticks=0,
@@ -210,7 +210,7 @@ class ActionChunker:
     @property
     def requests_sent(self) -> int:
         """Requests handed to the policy in this episode (warm-up included)."""
-        return self._counts["requests"]
+        return int(self._counts["requests"])
 
     @property
     def in_flight(self) -> bool:
@@ -239,7 +239,7 @@ class ActionChunker:
 
     def stats(self) -> dict:
         """Counters of the episode so far; ``fresh_fraction`` = ticks served from a chunk / ticks."""
-        c = dict(self._counts)
+        c: dict[str, Any] = dict(self._counts)
         ticks = max(c["ticks"], 1)
         c["fresh_fraction"] = (c["chunk_ticks"] + c["ensemble_ticks"]) / ticks
         c["hold_fraction"] = (c["hold_ticks"] + c["zero_ticks"] + c["none_ticks"]) / ticks
@@ -441,7 +441,7 @@ class ActionChunker:
             with self._cond:
                 while self._request is None and not self._closed:
                     self._cond.wait()
-                if self._closed:
+                if self._closed or self._request is None:
                     return
                 epoch, obs_tick, obs, prefix = self._request
                 self._request = None
@@ -498,7 +498,8 @@ class ActionChunker:
             for c in covering[1:]:
                 a = (1 - self.blend_new) * a + self.blend_new * c.actions[tick - c.obs_tick]
             return a, "ensemble", newest, len(covering)
-        w = np.exp(-self.ensemble_m * np.arange(len(covering)))  # i = 0: the oldest chunk
+        m = self.ensemble_m or 0.0  # not None here: the first return caught that
+        w = np.exp(-m * np.arange(len(covering)))  # i = 0: the oldest chunk
         rows = np.stack([c.actions[tick - c.obs_tick] for c in covering])
         return (w[:, None] * rows).sum(0) / w.sum(), "ensemble", newest, len(covering)
 

@@ -188,7 +188,7 @@ class PolicyClient(BasePolicyClient):
                     data = resp.read()
                 except (TimeoutError, socket.timeout) as e:  # one class from Python 3.10 on, two before
                     self._drop()
-                    err = PolicyTimeout(
+                    err: PolicyError = PolicyTimeout(
                         f"no answer from {self.url}{url_path} within {self.timeout_s:.3f} s "
                         f"after sending ({_oserr(e)}); not resent",
                         code="client_timeout",

@@ -49,17 +49,18 @@ def encode(frames: np.ndarray, quality: int) -> dict:
 
 def compress(obs: dict, quality: int | dict[str, int]) -> dict:
     """``obs`` with its image keys JPEG-encoded: ``quality`` for every uint8 (T, H, W, 3) key, or per key."""
-    per_key = quality if isinstance(quality, dict) else None
+    if isinstance(quality, dict) and (unknown := sorted(set(quality) - set(obs))):
+        raise KeyError(f"quality names keys the observation does not have: {unknown}")
     out = dict(obs)
     for k, v in obs.items():
-        a = np.asarray(v) if not is_jpeg(v) else None
-        is_image = a is not None and a.dtype == np.uint8 and a.ndim == 4 and a.shape[-1] == 3
-        if per_key is None and is_image:
-            out[k] = encode(a, int(quality))
-        elif per_key is not None and k in per_key:
-            out[k] = encode(a, per_key[k])
-    if per_key is not None and (unknown := sorted(set(per_key) - set(obs))):
-        raise KeyError(f"quality names keys the observation does not have: {unknown}")
+        if is_jpeg(v):
+            continue
+        a = np.asarray(v)
+        if isinstance(quality, dict):
+            if k in quality:
+                out[k] = encode(a, quality[k])
+        elif a.dtype == np.uint8 and a.ndim == 4 and a.shape[-1] == 3:
+            out[k] = encode(a, quality)
     return out
 
 

@@ -44,7 +44,6 @@ if TYPE_CHECKING:
     import zenoh
 
 _POLL_S = 0.01
-_UNKNOWN = object()
 
 
 def _import_zenoh():
@@ -132,12 +131,14 @@ class ZenohPolicyClient(BasePolicyClient):
         self._publisher = None
         self._subscriber = None
         self._replies: dict[str, Any] = {}
-        self._body_limit: int | None | object = _UNKNOWN
+        self._body_limit: int | None = None  # the server's, from its info map, once looked up
+        self._body_limit_known = False
         self.unanswered = 0  # streaming: observations that got no actions in time (dropped or superseded)
         self._waiting: set[str] = set()
         self._cv = threading.Condition()
         try:
             if robot_id is None:
+                assert model is not None  # refused above otherwise
                 self.key = zenoh_predict_key(self.prefix, model)
                 self._querier = self._session.declare_querier(self.key, timeout=self.timeout_s)
             else:
@@ -187,6 +188,8 @@ class ZenohPolicyClient(BasePolicyClient):
             return self._fetch_info()
 
     def _fetch_info(self, timeout_s: float | None = None) -> dict:
+        if not self.model:
+            raise ValueError("info() needs the model's name: create the client with model=...")
         key = zenoh_info_key(self.prefix, self.model)
         timeout_s = self.timeout_s if timeout_s is None else timeout_s
         replies = list(self._session.get(key, timeout=timeout_s))
@@ -231,7 +234,8 @@ class ZenohPolicyClient(BasePolicyClient):
         """A request over the server's body limit (from its info map, read once) is refused here, unsent: Zenoh
         drops a message above the server's cap (twice the limit) without any answer. Without a model name, or
         with a server whose info has no limit or does not answer it, nothing is checked."""
-        if self._body_limit is _UNKNOWN:
+        if not self._body_limit_known:
+            self._body_limit_known = True
             try:
                 left = max(deadline - time.monotonic(), 1e-3)  # the request's own deadline bounds the lookup
                 self._body_limit = self._fetch_info(left).get("max_body_bytes") if self.model else None
@@ -253,6 +257,7 @@ class ZenohPolicyClient(BasePolicyClient):
 
     def _query(self, payload: bytes) -> Any:
         ok = err = None
+        assert self._querier is not None  # query mode
         for r in self._querier.get(payload=payload):
             if r.ok is not None:
                 ok = r.ok.payload.to_bytes()
@@ -277,6 +282,7 @@ class ZenohPolicyClient(BasePolicyClient):
         with self._cv:
             self._waiting.add(request_id)
         try:
+            assert self._publisher is not None  # streaming mode
             self._publisher.put(payload)
             with self._cv:
                 while request_id not in self._replies:

@@ -20,7 +20,7 @@ import time
 import urllib.parse
 from collections.abc import AsyncIterator, Awaitable, Callable
 from contextlib import asynccontextmanager
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from fastapi import FastAPI, Request, WebSocket
@@ -228,7 +228,7 @@ def _content_type(headers: Headers) -> str | None:
     return (headers.get("content-type") or "").split(";")[0].strip().lower() or None
 
 
-def predict_target(path: str) -> str | None | bool:
+def predict_target(path: str) -> str | None | Literal[False]:
     """The model a predict path names: ``/v1/predict`` -> None (the default), ``/v1/models/NAME/predict`` ->
     NAME; False for any other path."""
     if path == "/v1/predict":

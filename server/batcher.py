@@ -141,7 +141,8 @@ class Batcher:
                 if n >= self.max_batch_size or left <= 0:
                     break
                 self._cv.wait(left)
-            batch, rest = [], deque()
+            batch: list[Job] = []
+            rest: deque[Job] = deque()
             for j in self._q:
                 (batch if j.num_steps == steps and len(batch) < self.max_batch_size else rest).append(j)
             self._q = rest

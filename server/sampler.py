@@ -102,7 +102,7 @@ def sample(
     if noise.ndim != 4 or noise.shape[1] != want:
         raise ValueError(f"noise must be (B, {want}, horizon, action_dim) for num_steps={num_steps}, got {noise.shape}")
     b = noise.shape[0]
-    x = noise[:, 0].copy()
+    x: np.ndarray = noise[:, 0].copy()
     lo, hi = -float(clip_range), float(clip_range)
 
     def clip(v: np.ndarray) -> np.ndarray:
@@ -113,12 +113,12 @@ def sample(
     x_t_noise = noise[:, 0]
 
     def impose(v: np.ndarray, a_t: float) -> np.ndarray:
-        return v if mask is None else inpaint(v, known, mask, x_t_noise, a_t)
+        return v if mask is None or known is None else inpaint(v, known, mask, x_t_noise, a_t)
 
     if is_ddpm(num_steps, k):
         for t in range(k - 1, -1, -1):
             x = impose(x, float(ac[t]))
-            eps = np.asarray(eps_fn(x, np.full((b,), t, dtype=np.int64)), dtype=np.float32)
+            eps: np.ndarray = np.asarray(eps_fn(x, np.full((b,), t, dtype=np.int64)), dtype=np.float32)
             a_t = float(ac[t])
             a_prev = float(ac[t - 1]) if t > 0 else 1.0
             b_t = 1.0 - a_t

@@ -56,6 +56,7 @@ async def serve(ws: WebSocket, name: str | None, registry: Registry, metrics: Me
             return
         t0 = time.perf_counter()
         model_label, rid = "_unknown", None
+        reply: bytes | str
         try:
             data = msg.get("bytes")
             if data is None:

@@ -20,6 +20,7 @@ import logging
 import threading
 import time
 from concurrent.futures import Future
+from functools import partial
 from typing import TYPE_CHECKING
 
 from client import protocol, wire
@@ -31,7 +32,7 @@ from server.registry import ModelEntry, Registry
 from server.zenoh_config import make_config
 
 if TYPE_CHECKING:
-    pass
+    import zenoh
 
 log = logging.getLogger("dpag.server")
 
@@ -42,11 +43,11 @@ class ZenohTransport:
         self.registry = registry
         self.metrics = metrics
         self.prefix = settings.zenoh_prefix
-        self.session = None
+        self.session: zenoh.Session | None = None
         self.error: str | None = None
-        self._queryables: dict[str, object] = {}
-        self._subscriber = None
-        self._token = None
+        self._queryables: dict[str, tuple[zenoh.Queryable, zenoh.Queryable]] = {}  # predict, info
+        self._subscriber: zenoh.Subscriber | None = None
+        self._token: zenoh.LivelinessToken | None = None
         self._lock = threading.Lock()
         self._latest: dict[str, Future] = {}
         self._closing = False
@@ -60,10 +61,10 @@ class ZenohTransport:
         import zenoh
 
         try:
-            self.session = zenoh.open(make_config(self.settings))
+            self.session = session = zenoh.open(make_config(self.settings))
             token = protocol.zenoh_server_token(self.prefix, self.settings.server_id)
-            self._token = self.session.liveliness().declare_token(token)
-            self._subscriber = self.session.declare_subscriber(protocol.zenoh_obs_key(self.prefix, "*"), self._on_obs)
+            self._token = session.liveliness().declare_token(token)
+            self._subscriber = session.declare_subscriber(protocol.zenoh_obs_key(self.prefix, "*"), self._on_obs)
             self.sync(self.registry.entries)
         except Exception as e:  # noqa: BLE001 - zenoh raises ZError for bad configs/endpoints
             self.error = f"{type(e).__name__}: {e}"
@@ -85,10 +86,8 @@ class ZenohTransport:
                     predict_key = protocol.zenoh_predict_key(self.prefix, name)
                     info_key = protocol.zenoh_info_key(self.prefix, name)
                     self._queryables[name] = (
-                        self.session.declare_queryable(
-                            predict_key, lambda q, n=name: self._on_query(n, q), complete=True
-                        ),
-                        self.session.declare_queryable(info_key, lambda q, n=name: self._on_info(n, q), complete=True),
+                        self.session.declare_queryable(predict_key, partial(self._on_query, name), complete=True),
+                        self.session.declare_queryable(info_key, partial(self._on_info, name), complete=True),
                     )
 
     def stop_intake(self) -> None:
