@@ -40,7 +40,8 @@ __all__ = [
     "accept_response",
     "build_request",
     "executed_rows",
-    "max_prefix_len",
+    "rows_from_newest",
+    "check_n_action_steps",
     "prefix_rows",
     "zenoh_actions_key",
     "zenoh_info_key",
@@ -101,9 +102,17 @@ def executed_rows(actions: np.ndarray, n_obs_steps: int, n_action_steps: int) ->
     return a[first : first + n_action_steps]
 
 
-def max_prefix_len(horizon: int, n_obs_steps: int) -> int:
-    """The longest ``prefix_actions`` a chunk can hold: every row from ``n_obs_steps - 1`` on."""
+def rows_from_newest(horizon: int, n_obs_steps: int) -> int:
+    """The rows of a chunk from the newest observation's (row ``n_obs_steps - 1``) to the last: the most rows a
+    controller can run per chunk (``n_action_steps``) and the longest ``prefix_actions``."""
     return horizon - n_obs_steps + 1
+
+
+def check_n_action_steps(n_action_steps: int, horizon: int, n_obs_steps: int, what: str = "n_action_steps") -> None:
+    """ValueError unless ``1 <= n_action_steps <= rows_from_newest(horizon, n_obs_steps)``; ``what`` names it."""
+    top = rows_from_newest(horizon, n_obs_steps)
+    if not 1 <= n_action_steps <= top:
+        raise ValueError(f"{what} {n_action_steps} must be in [1, horizon - n_obs_steps + 1] = [1, {top}]")
 
 
 def prefix_rows(n_obs_steps: int, d: int) -> slice:

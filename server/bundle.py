@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from client.protocol import ObsSpec
+from client.protocol import ObsSpec, check_n_action_steps
 
 if TYPE_CHECKING:
     from server.runtime import OrtPolicy
@@ -169,10 +169,10 @@ def validate_meta(meta: Mapping, *, require_files: bool = True) -> None:
             raise BundleError(f"field {ws}.image must be true or false")
     a = _int(meta, "action_dim", w)
     h = _int(meta, "horizon", w)
-    _int(meta, "n_obs_steps", w)
-    n_act = _int(meta, "n_action_steps", w)
-    if n_act > h:
-        raise BundleError(f"n_action_steps {n_act} exceeds horizon {h}")
+    try:
+        check_n_action_steps(_int(meta, "n_action_steps", w), h, _int(meta, "n_obs_steps", w))
+    except ValueError as e:
+        raise BundleError(str(e)) from None
     sch = _field(meta, "scheduler", w)
     for key, want in (("type", "ddpm"), ("beta_schedule", "squaredcos_cap_v2"), ("prediction_type", "epsilon")):
         got = _field(sch, key, "scheduler")

@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from client import jpeg, wire
-from client.protocol import max_prefix_len
+from client.protocol import rows_from_newest
 from server.batcher import Job, Result
 from server.config import Settings
 from server.errors import ApiError, bad_request, invalid, shown
@@ -295,7 +295,7 @@ def build_job(
 def _prefix(value: Any, b) -> np.ndarray:
     """``prefix_actions`` checked against the model: float (d, action_dim), d within the chunk, finite, and
     inside what the action normaliser can represent."""
-    limit = max_prefix_len(b.horizon, b.n_obs_steps)
+    limit = rows_from_newest(b.horizon, b.n_obs_steps)
     want = f"(d, {b.action_dim}) with 0 <= d <= {limit}"
     expected = {"shape": ["d", b.action_dim], "max_d": limit}
     if isinstance(value, list):

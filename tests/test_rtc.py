@@ -14,7 +14,7 @@ import torch
 from test_server_http import metric
 
 from client import ActionChunker, ModelChanged, PolicyClient, PolicyRejected, ZenohPolicyClient, wire
-from client.protocol import max_prefix_len, prefix_rows
+from client.protocol import prefix_rows, rows_from_newest
 from devkit.server_harness import ServerThread, free_port, obs_for, zenoh_config
 from server.bundle import read_bundle
 from server.config import Settings
@@ -137,7 +137,7 @@ def test_inpainted_and_plain_requests_batch_together_with_solo_answers(models_di
 )
 def test_bad_prefixes_are_422s_naming_the_field(models_dir, bundle, prefix, match):
     a = bundle.action_dim
-    limit = max_prefix_len(bundle.horizon, bundle.n_obs_steps)
+    limit = rows_from_newest(bundle.horizon, bundle.n_obs_steps)
     prefix = (
         {
             "over": np.zeros((limit + 1, a), np.float32),

@@ -145,7 +145,11 @@ def _edit_meta(path, fn):
         (lambda p: _edit_meta(p, lambda m: m["inference"].update(max_steps=101)), "max_steps (101)"),
         (lambda p: _edit_meta(p, lambda m: m["normalizer"]["action"].update(scale=[1.0])), "normalizer.action.scale"),
         (lambda p: _edit_meta(p, lambda m: m["files"].pop("noise_pred.onnx")), "files lists no noise_pred.onnx"),
-        (lambda p: _edit_meta(p, lambda m: m.update(n_action_steps=9)), "exceeds horizon"),
+        # horizon 8, n_obs_steps 2: at most 7 rows run (the old check let 8 through)
+        (
+            lambda p: _edit_meta(p, lambda m: m.update(n_action_steps=8)),
+            "n_action_steps 8 must be in [1, horizon - n_obs_steps + 1] = [1, 7]",
+        ),
     ],
 )
 def test_read_bundle_refusals(tiny, tmp_path, breaker, needle):

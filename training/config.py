@@ -12,6 +12,8 @@ import json
 import math
 from dataclasses import dataclass, field
 
+from client.protocol import check_n_action_steps
+
 PRESETS = ("paper", "reference")
 ALGOS = ("dp", "dpag")
 LOWDIM_ENCODERS = ("mlp", "identity")
@@ -114,11 +116,7 @@ class PolicyConfig:
             raise ValueError(f"preset must be one of {PRESETS}, got {self.preset!r}")
         if not self.obs_spec:
             raise ValueError("obs_spec is empty: a policy needs at least one observation key")
-        if not 1 <= self.n_action_steps <= self.horizon - self.n_obs_steps + 1:
-            raise ValueError(
-                f"n_action_steps={self.n_action_steps} must be in [1, horizon - n_obs_steps + 1]"
-                f" = [1, {self.horizon - self.n_obs_steps + 1}]"
-            )
+        check_n_action_steps(self.n_action_steps, self.horizon, self.n_obs_steps)
         for k, std in self.obs_noise.items():
             if k not in self.obs_spec or self.obs_spec[k]["image"]:
                 known = sorted(q for q, s in self.obs_spec.items() if not s["image"])

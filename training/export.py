@@ -26,6 +26,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import torch
 
+from client.protocol import check_n_action_steps
 from server import bundle as bundle_lib
 from training.config import PolicyConfig
 from training.model import DiffusionPolicy
@@ -138,11 +139,10 @@ def bundle_meta(
     choice: training only used it to pad the windows at episode ends)."""
     cfg = policy.cfg
     n_action_steps = n_action_steps or cfg.n_action_steps
-    if not 1 <= n_action_steps <= cfg.horizon - cfg.n_obs_steps + 1:
-        raise SystemExit(
-            f"--n-action-steps {n_action_steps} must be in [1, horizon - n_obs_steps + 1]"
-            f" = [1, {cfg.horizon - cfg.n_obs_steps + 1}]"
-        )
+    try:
+        check_n_action_steps(n_action_steps, cfg.horizon, cfg.n_obs_steps, "--n-action-steps")
+    except ValueError as e:
+        raise SystemExit(str(e)) from None
     final = {}
     metrics = run_dir / "metrics.csv"
     rows = list(csv.DictReader(open(metrics))) if metrics.exists() else []
