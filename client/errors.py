@@ -18,6 +18,28 @@ from __future__ import annotations
 
 from typing import Any
 
+#: every error code the server answers with, and its HTTP status (DESIGN.md §4); None: the web framework's own
+#: refusals (a status of their own). Zenoh error replies carry the status in ``detail.status``.
+ERROR_STATUS: dict[str, int | None] = {
+    "bad_request": 400,
+    "unauthorized": 401,
+    "unknown_model": 404,
+    "not_found": 404,
+    "method_not_allowed": 405,
+    "http_error": None,
+    "payload_too_large": 413,
+    "unsupported_media_type": 415,
+    "invalid_request": 422,
+    "non_finite_actions": 422,
+    "internal": 500,
+    "inference_failed": 500,
+    "not_ready": 503,
+    "queue_full": 503,
+    "shutting_down": 503,
+    "cancelled": 503,
+    "deadline_exceeded": 504,
+}
+
 
 class PolicyError(Exception):
     """Base class of every error a policy client raises."""
@@ -74,20 +96,19 @@ def error_from_body(status: int | None, body: Any, *, retry_after_s: float | Non
             code = err.get("code")
             message = err.get("message")
             detail = err.get("detail")
+    code = None if code is None else str(code)
     if status is None and isinstance(detail, dict) and isinstance(detail.get("status"), int):
         status = detail["status"]  # Zenoh error replies carry the HTTP-equivalent status in detail
+    if status is None and code is not None:
+        status = ERROR_STATUS.get(code)  # the contract's status for the code
     if message is None:
         message = f"server answered status {status} without a DESIGN §4 error body"
-    code = None if code is None else str(code)
-    if status == 504 or code in ("deadline_exceeded", "timeout"):
+    if status == 504:
         cls: type[PolicyError] = PolicyTimeout
-    elif status == 503 or code in ("overloaded", "queue_full", "not_ready", "unavailable"):
+    elif status == 503:
         cls = PolicyUnavailable
     elif status is not None and 400 <= status < 500:
         cls = PolicyRejected
-    elif status is None and code is not None:
-        # Zenoh error replies carry no HTTP status: a server-coded error about the request.
-        cls = PolicyServerError if code in ("internal", "internal_error") else PolicyRejected
     else:
         cls = PolicyServerError
     return cls(str(message), code=code, status=status, detail=detail, retry_after_s=retry_after_s)

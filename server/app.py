@@ -212,14 +212,12 @@ async def _read_body(headers: Headers, stream: AsyncIterator[bytes], limit: int)
         except ValueError:
             raise bad_request(f"Content-Length {cl[:40]!r} is not an integer") from None
         if n > limit:
-            raise ApiError(
-                413, "payload_too_large", f"body is {n} bytes, over the limit of {limit} bytes", {"limit": limit}
-            )
+            raise ApiError("payload_too_large", f"body is {n} bytes, over the limit of {limit} bytes", {"limit": limit})
     chunks, size = [], 0
     async for chunk in stream:
         size += len(chunk)
         if size > limit:
-            raise ApiError(413, "payload_too_large", f"body is over the limit of {limit} bytes", {"limit": limit})
+            raise ApiError("payload_too_large", f"body is over the limit of {limit} bytes", {"limit": limit})
         chunks.append(chunk)
     return b"".join(chunks)
 
@@ -339,12 +337,13 @@ def create_app(settings: Settings | None = None) -> PolicyApp:
     @app.exception_handler(StarletteHTTPException)
     async def _http_exc(request: Request, exc: StarletteHTTPException):
         code = {404: "not_found", 405: "method_not_allowed"}.get(exc.status_code, "http_error")
-        return _error(ApiError(exc.status_code, code, str(exc.detail)), "json")
+        status = None if code != "http_error" else exc.status_code
+        return _error(ApiError(code, str(exc.detail), status=status), "json")
 
     @app.exception_handler(RequestValidationError)
     async def _validation_exc(request: Request, exc: RequestValidationError):
         return _error(
-            ApiError(422, "invalid_request", "invalid request parameters", {"errors": str(exc.errors())[:500]}), "json"
+            ApiError("invalid_request", "invalid request parameters", {"errors": str(exc.errors())[:500]}), "json"
         )
 
     def ready_problems() -> list[str]:
@@ -368,7 +367,7 @@ def create_app(settings: Settings | None = None) -> PolicyApp:
         if zenoh_open_despite_key:
             detail["zenoh"]["warning"] = ZENOH_OPEN_WARNING
         if problems:
-            return _error(ApiError(503, "not_ready", "; ".join(problems), detail), "json")
+            return _error(ApiError("not_ready", "; ".join(problems), detail), "json")
         return {"ready": True, **detail}
 
     @app.get("/v1/models", summary="the bundles served", response_model=None)
@@ -393,7 +392,7 @@ def create_app(settings: Settings | None = None) -> PolicyApp:
             model_label = entry.name
             if ctype not in MSGPACK_TYPES and ctype != JSON:
                 raise ApiError(
-                    415, "unsupported_media_type", f"Content-Type {ctype!r} is not supported; send {MSGPACK} or {JSON}"
+                    "unsupported_media_type", f"Content-Type {ctype!r} is not supported; send {MSGPACK} or {JSON}"
                 )
             budget = s.request_timeout_ms
             if (h := headers.get(TIMEOUT_HEADER)) is not None:
@@ -430,7 +429,7 @@ def create_app(settings: Settings | None = None) -> PolicyApp:
             raise
         except Exception as e:  # noqa: BLE001 - a bug must still answer in the error shape
             log.exception("predict failed")
-            resp, status = _error(ApiError(500, "internal", f"internal error: {type(e).__name__}"), fmt, rid), 500
+            resp, status = _error(ApiError("internal", f"internal error: {type(e).__name__}"), fmt, rid), 500
         dt = time.perf_counter() - t0
         metrics.observe_request(model_label, "http", status, dt)
         log.debug("http predict model=%s status=%d request_id=%s %.2f ms", model_label, status, rid, dt * 1000)

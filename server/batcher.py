@@ -87,11 +87,10 @@ class Batcher:
     def submit(self, job: Job) -> Future:
         with self._cv:
             if self._closed:
-                raise ApiError(503, "shutting_down", f"model {self.name!r} is being unloaded or the server is stopping")
+                raise ApiError("shutting_down", f"model {self.name!r} is being unloaded or the server is stopping")
             if len(self._q) >= self.capacity:
                 wait = max(1, math.ceil(self._last_batch_s * (len(self._q) / self.max_batch_size + 1)))
                 raise ApiError(
-                    503,
                     "queue_full",
                     f"the queue of model {self.name!r} is full ({self.capacity} requests)",
                     {"queue_capacity": self.capacity},
@@ -131,7 +130,7 @@ class Batcher:
                 self.metrics.queue_depth.labels(self.name).set(0)
                 for j in refused:
                     if j.future.set_running_or_notify_cancel():
-                        j.future.set_exception(ApiError(503, "shutting_down", "the server is stopping; not computed"))
+                        j.future.set_exception(ApiError("shutting_down", "the server is stopping; not computed"))
                 return []
             steps = self._q[0].num_steps
             gather_until = self._q[0].enqueued + (self.max_queue_delay_s if self._overlap else 0.0)
@@ -166,7 +165,6 @@ class Batcher:
             if now > j.deadline:
                 j.future.set_exception(
                     ApiError(
-                        504,
                         "deadline_exceeded",
                         f"deadline passed after {1000 * (now - j.enqueued):.1f} ms in the queue; not computed",
                     )
@@ -186,7 +184,7 @@ class Batcher:
         except Exception as e:  # noqa: BLE001 - a failing graph must answer, not kill the worker
             log.exception("inference failed for model %s (batch of %d)", self.name, len(live))
             for j in live:
-                j.future.set_exception(ApiError(500, "inference_failed", f"inference failed: {type(e).__name__}"))
+                j.future.set_exception(ApiError("inference_failed", f"inference failed: {type(e).__name__}"))
             return
         dt = time.perf_counter() - t0
         finite = np.isfinite(actions).reshape(len(live), -1).all(axis=1)
@@ -200,7 +198,6 @@ class Batcher:
             if not finite[i]:  # no response ever carries a non-finite action (DESIGN.md §4)
                 j.future.set_exception(
                     ApiError(
-                        422,
                         "non_finite_actions",
                         "the model produced non-finite actions for this observation; nothing to execute",
                     )

@@ -4,13 +4,27 @@ from __future__ import annotations
 
 from typing import Any
 
+from client.errors import ERROR_STATUS
+
 
 class ApiError(Exception):
-    """An answer other than a prediction: HTTP status (also the metrics label on Zenoh), code, message, detail."""
+    """An answer other than a prediction: code, message, detail, and the code's HTTP status
+    (``client.errors.ERROR_STATUS``; also the metrics label on Zenoh). ``status`` is given only for
+    ``http_error``, the web framework's own refusals."""
 
-    def __init__(self, status: int, code: str, message: str, detail: Any = None, retry_after_s: int | None = None):
+    def __init__(
+        self,
+        code: str,
+        message: str,
+        detail: Any = None,
+        retry_after_s: int | None = None,
+        *,
+        status: int | None = None,
+    ):
         super().__init__(message)
-        self.status = status
+        if code not in ERROR_STATUS or (status is None) == (ERROR_STATUS[code] is None):
+            raise ValueError(f"error code {code!r} with status {status}: not in client.errors.ERROR_STATUS")
+        self.status: int = status if status is not None else ERROR_STATUS[code]  # type: ignore[assignment]
         self.code = code
         self.message = message
         self.detail = detail
@@ -39,8 +53,8 @@ def shown(text: str, limit: int = MAX_ECHO) -> str:
 
 
 def bad_request(message: str, **detail: Any) -> ApiError:
-    return ApiError(400, "bad_request", message, detail or None)
+    return ApiError("bad_request", message, detail or None)
 
 
 def invalid(message: str, **detail: Any) -> ApiError:
-    return ApiError(422, "invalid_request", message, detail or None)
+    return ApiError("invalid_request", message, detail or None)

@@ -89,12 +89,11 @@ class Registry:
             d = self.default_name()
             if d is None:
                 if self.settings.default_model:
-                    raise ApiError(503, "not_ready", f"the default model {self.settings.default_model!r} is not loaded")
-                raise ApiError(503, "not_ready", f"no model is loaded (models directory {self.settings.models_dir})")
+                    raise ApiError("not_ready", f"the default model {self.settings.default_model!r} is not loaded")
+                raise ApiError("not_ready", f"no model is loaded (models directory {self.settings.models_dir})")
             return e[d]
         if name not in e:
             raise ApiError(
-                404,
                 "unknown_model",
                 f"unknown model {shown(name)!r}; served: {sorted(e) or 'none'}",
                 {"model": shown(name), "served": sorted(e)},

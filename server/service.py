@@ -49,16 +49,15 @@ def check_key(headers: Mapping[str, str], key: str | None, what: str, schemes: t
     scheme, _, token = headers.get("authorization", "").partition(" ")
     if scheme.lower() not in schemes or not token:
         shown = " or ".join(f"'Authorization: {s.title()} <key>'" for s in schemes)
-        raise ApiError(401, "unauthorized", f"missing {what} key: send {shown}")
+        raise ApiError("unauthorized", f"missing {what} key: send {shown}")
     if not hmac.compare_digest(token.strip().encode(), key.encode()):
-        raise ApiError(401, "unauthorized", f"wrong {what} key")
+        raise ApiError("unauthorized", f"wrong {what} key")
 
 
 def refuse_oversized(n_bytes: int, s: Settings) -> None:
     """413 for a body or message of ``n_bytes`` over the body limit (checked before it is copied, where possible)."""
     if n_bytes > s.max_body_bytes:
         raise ApiError(
-            413,
             "payload_too_large",
             f"body is {n_bytes} bytes, over the limit of {s.max_body_bytes} bytes",
             {"limit": s.max_body_bytes},
@@ -195,7 +194,7 @@ def early_request_id(obj: Any) -> str | None:
 def build_job(
     obj: Any, entry: ModelEntry, transport: str, deadline: float, *, extra_fields: tuple[str, ...] = ()
 ) -> Job:
-    """Validate one decoded request against ``entry``'s spec; raise ApiError(422) naming the problem."""
+    """Validate one decoded request against ``entry``'s spec; raise ApiError naming the problem."""
     b = entry.bundle
     if not isinstance(obj, dict):
         raise invalid(f"the request must be a map with an 'obs' field, got {_describe(obj)}")
@@ -349,7 +348,7 @@ def submit(
         fut = registry.submit(entry, job)
         if fut is not None:
             return entry, job, fut
-    raise ApiError(503, "not_ready", "the model set is being reloaded; try again", retry_after_s=1)
+    raise ApiError("not_ready", "the model set is being reloaded; try again", retry_after_s=1)
 
 
 def model_info(entry: ModelEntry, s: Settings) -> dict:

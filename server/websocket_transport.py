@@ -77,7 +77,7 @@ async def serve(ws: WebSocket, name: str | None, registry: Registry, metrics: Me
             reply, status = json.dumps(e.body(rid)), e.status
         except Exception as e:  # noqa: BLE001 - a bug must still answer in the error shape
             log.exception("websocket predict failed")
-            e = ApiError(500, "internal", f"internal error: {type(e).__name__}")
+            e = ApiError("internal", f"internal error: {type(e).__name__}")
             reply, status = json.dumps(e.body(rid)), 500
         try:
             await (ws.send_bytes(reply) if isinstance(reply, bytes) else ws.send_text(reply))

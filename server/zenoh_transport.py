@@ -148,7 +148,7 @@ class ZenohTransport:
             return
         except Exception as e:  # noqa: BLE001 - never leave a query hanging
             log.exception("zenoh query on %s failed", key)
-            self._finish_err(query, ApiError(500, "internal", f"internal error: {type(e).__name__}"), name, rid, t0)
+            self._finish_err(query, ApiError("internal", f"internal error: {type(e).__name__}"), name, rid, t0)
             return
         rid, ts = job.request_id, job.obs_timestamp
         del job  # the callback must not hold the job (see service.response)
@@ -160,7 +160,7 @@ class ZenohTransport:
                 self._finish_err(query, e, name, rid, t0)
                 return
             except BaseException as e:  # noqa: BLE001 - cancelled or inference crash
-                self._finish_err(query, ApiError(503, "cancelled", f"not computed: {type(e).__name__}"), name, rid, t0)
+                self._finish_err(query, ApiError("cancelled", f"not computed: {type(e).__name__}"), name, rid, t0)
                 return
             try:
                 query.reply(key, wire.packb(service.response(entry, rid, ts, res, t0)))
@@ -203,9 +203,7 @@ class ZenohTransport:
             if isinstance(obj, dict):
                 name = obj.pop("model", None)
                 if name is not None and not isinstance(name, str):
-                    raise ApiError(
-                        422, "invalid_request", f"field 'model' must be a model name, got {type(name).__name__}"
-                    )
+                    raise ApiError("invalid_request", f"field 'model' must be a model name, got {type(name).__name__}")
             entry, job, fut = service.submit(self.registry, name, obj, "zenoh", self._deadline())
         except ApiError as e:
             self._publish(out_key, e.body(rid))
@@ -213,7 +211,7 @@ class ZenohTransport:
             return
         except Exception as e:  # noqa: BLE001 - a bug must still answer in the error shape
             log.exception("zenoh observation on %s failed", sample.key_expr)
-            self._publish(out_key, ApiError(500, "internal", f"internal error: {type(e).__name__}").body(rid))
+            self._publish(out_key, ApiError("internal", f"internal error: {type(e).__name__}").body(rid))
             return
         with self._lock:
             prev = self._latest.get(robot)
