@@ -33,7 +33,11 @@ from .stats import Timing
 __all__ = [
     "DEFAULT_ZENOH_ENDPOINT",
     "DEFAULT_ZENOH_PREFIX",
+    "MAX_REQUEST_ID",
     "MSGPACK",
+    "REQUEST_FIELDS",
+    "RESPONSE_FIELDS",
+    "Field",
     "TIMEOUT_HEADER",
     "ModelInfo",
     "ObsSpec",
@@ -100,6 +104,53 @@ def executed_rows(actions: np.ndarray, n_obs_steps: int, n_action_steps: int) ->
             f"(n_obs_steps={n_obs_steps}, n_action_steps={n_action_steps})"
         )
     return a[first : first + n_action_steps]
+
+
+MAX_REQUEST_ID = 128  # characters of a request_id (printable); the server refuses a longer one with a 422
+
+
+@dataclass(frozen=True)
+class Field:
+    """One field of the predict request or response (DESIGN.md §4): the server's checks, its OpenAPI document
+    (``server.openapi``) and the clients' ``build_request`` and ``accept_response`` follow these tables."""
+
+    name: str
+    kind: str  # "array map" (key -> array), "array", "string", "number", "integer" or "object"
+    description: str
+    required: bool = False
+    minimum: int | None = None
+    max_length: int | None = None
+
+
+REQUEST_FIELDS = (
+    Field("obs", "array map", "observation key -> array (n_obs_steps, *shape) in the spec's dtype", required=True),
+    Field("request_id", "string", "1-128 printable characters, echoed in the response", max_length=MAX_REQUEST_ID),
+    Field("obs_timestamp", "number", "echoed in the response"),
+    Field("seed", "integer", "same seed, same chunk, whatever the batch", minimum=0),
+    Field(
+        "num_inference_steps",
+        "integer",
+        "DDIM steps; = num_train_timesteps is DDPM; at most inference.max_steps",
+        minimum=1,
+    ),
+    Field(
+        "prefix_actions",
+        "array",
+        "float (d, action_dim), env units, 0 <= d <= horizon - n_obs_steps + 1: actions the robot will still "
+        "execute; the answer's rows n_obs_steps-1 ... n_obs_steps-2+d equal them and the rest continue them "
+        "(real-time chunking)",
+    ),
+)
+RESPONSE_FIELDS = (
+    Field("actions", "array", "float32 (horizon, action_dim), env units", required=True),
+    Field("n_action_steps", "integer", "the rows a controller executes per chunk", required=True),
+    Field("model", "string", "the model's name", required=True),
+    Field("version", "string", "the model's version", required=True),
+    Field("request_id", "string", "the request's, or one the server made", required=True),
+    Field("obs_timestamp", "number", "the request's, when it sent one"),
+    Field("prefix_len", "integer", "d of the request's prefix_actions (only when sent)"),
+    Field("timing", "object", "queue_ms, inference_ms and server_ms, the server's own", required=True),
+)
 
 
 def rows_from_newest(horizon: int, n_obs_steps: int) -> int:

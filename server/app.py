@@ -38,6 +38,7 @@ from server.config import Settings
 from server.errors import ApiError, bad_request
 from server.malloc import return_large_blocks_to_the_os
 from server.metrics import Metrics
+from server.openapi import JSON, PREDICT_OPENAPI, WIRE_DOC, err_doc
 from server.registry import Registry
 from server.websocket_transport import serve as serve_websocket
 from server.zenoh_transport import ZenohTransport
@@ -45,112 +46,6 @@ from server.zenoh_transport import ZenohTransport
 log = logging.getLogger("dpag.server")
 
 MSGPACK_TYPES = frozenset({MSGPACK, "application/x-msgpack", "application/vnd.msgpack"})
-JSON = "application/json"
-
-_WIRE_DOC = (
-    "Body `application/msgpack` (openpi-client msgpack_numpy layout: an array is the map "
-    '`{"__ndarray__": true, "data": <raw C-order bytes>, "dtype": "<f4" | "|u1" | ..., "shape": [...]}` '
-    "with binary keys) or `application/json` (arrays as nested lists, converted to the spec dtype). "
-    "`obs` maps every key of the model's `obs_spec` to an array of shape `(n_obs_steps, *shape)` and the spec's dtype. "
-    "The response comes in the request's content type. Optional header `X-DPAG-Timeout-Ms`: the request's "
-    "deadline (the server's `DPAG_REQUEST_TIMEOUT_MS` applies too); a request still queued at its deadline gets 504."
-)
-
-_ARRAY_SCHEMA = {
-    "description": "msgpack: an ndarray map; JSON: nested lists",
-    "oneOf": [
-        {"type": "array", "items": {}},
-        {
-            "type": "object",
-            "properties": {
-                "__ndarray__": {"type": "boolean"},
-                "data": {"type": "string", "format": "binary"},
-                "dtype": {"type": "string"},
-                "shape": {"type": "array", "items": {"type": "integer"}},
-            },
-        },
-    ],
-}
-_REQUEST_SCHEMA = {
-    "type": "object",
-    "required": ["obs"],
-    "additionalProperties": False,
-    "properties": {
-        "obs": {
-            "type": "object",
-            "additionalProperties": _ARRAY_SCHEMA,
-            "description": "observation key -> array (n_obs_steps, *shape)",
-        },
-        "request_id": {"type": "string", "maxLength": 128},
-        "obs_timestamp": {"type": "number", "description": "echoed in the response"},
-        "seed": {"type": "integer", "minimum": 0, "description": "same seed, same chunk, whatever the batch"},
-        "num_inference_steps": {
-            "type": "integer",
-            "minimum": 1,
-            "description": "DDIM steps; = num_train_timesteps is DDPM; at most inference.max_steps",
-        },
-        "prefix_actions": dict(
-            _ARRAY_SCHEMA,
-            description="float (d, action_dim), env units, 0 <= d <= horizon - "
-            "n_obs_steps + 1: actions the robot will still execute; the answer's rows n_obs_steps-1 "
-            "... n_obs_steps-2+d equal them and the rest continue them (real-time chunking)",
-        ),
-    },
-}
-_RESPONSE_SCHEMA = {
-    "type": "object",
-    "required": ["actions", "n_action_steps", "model", "version", "request_id", "timing"],
-    "properties": {
-        "actions": dict(_ARRAY_SCHEMA, description="float32 (horizon, action_dim), env units"),
-        "n_action_steps": {"type": "integer"},
-        "model": {"type": "string"},
-        "version": {"type": "string"},
-        "request_id": {"type": "string"},
-        "obs_timestamp": {"type": "number"},
-        "prefix_len": {"type": "integer", "description": "d of the request's prefix_actions (only when sent)"},
-        "timing": {
-            "type": "object",
-            "properties": {k: {"type": "number"} for k in ("queue_ms", "inference_ms", "server_ms")},
-        },
-    },
-}
-_ERROR_SCHEMA = {
-    "type": "object",
-    "properties": {
-        "error": {
-            "type": "object",
-            "required": ["code", "message"],
-            "properties": {"code": {"type": "string"}, "message": {"type": "string"}, "detail": {"type": "object"}},
-        }
-    },
-}
-
-
-def _err_doc(desc: str) -> dict:
-    return {"description": desc, "content": {JSON: {"schema": _ERROR_SCHEMA}, MSGPACK: {"schema": _ERROR_SCHEMA}}}
-
-
-PREDICT_OPENAPI = {
-    "requestBody": {
-        "required": True,
-        "description": _WIRE_DOC,
-        "content": {MSGPACK: {"schema": _REQUEST_SCHEMA}, JSON: {"schema": _REQUEST_SCHEMA}},
-    },
-    "responses": {
-        "200": {
-            "description": "the action chunk",
-            "content": {MSGPACK: {"schema": _RESPONSE_SCHEMA}, JSON: {"schema": _RESPONSE_SCHEMA}},
-        },
-        "400": _err_doc("undecodable body"),
-        "401": _err_doc("missing or wrong API key"),
-        "404": _err_doc("unknown model"),
-        "413": _err_doc("body over DPAG_MAX_BODY_BYTES"),
-        "415": _err_doc("content type other than msgpack or JSON"),
-        "422": _err_doc("wrong keys, shapes, dtypes, non-finite values, bad seed or num_inference_steps"),
-        "503": _err_doc("queue full (Retry-After) or not ready"),
-        "504": _err_doc("deadline passed before computing"),
-    },
-}
 
 
 def _fmt(ctype: str | None, accept: str) -> str:
@@ -329,7 +224,7 @@ def create_app(settings: Settings | None = None) -> PolicyApp:
     app = PolicyApp(
         title="DP-AG policy server",
         version=client.__version__,
-        description="Action-chunk prediction for Action-Guided Diffusion Policy bundles on onnxruntime. " + _WIRE_DOC,
+        description="Action-chunk prediction for Action-Guided Diffusion Policy bundles on onnxruntime. " + WIRE_DOC,
         lifespan=lifespan,
     )
     app.state.settings, app.state.registry, app.state.metrics, app.state.zenoh = s, registry, metrics, zt
@@ -465,7 +360,7 @@ def create_app(settings: Settings | None = None) -> PolicyApp:
     @app.post(
         "/v1/admin/reload",
         summary="re-scan the models directory and swap atomically (admin key when set)",
-        responses={401: _err_doc("missing or wrong admin key")},
+        responses={401: err_doc("missing or wrong admin key")},
         response_model=None,
     )
     async def reload(request: Request) -> Response | dict:

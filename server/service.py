@@ -20,16 +20,15 @@ from typing import Any
 
 import numpy as np
 
-from client import jpeg, wire
+from client import jpeg, protocol, wire
 from client.protocol import rows_from_newest
 from server.batcher import Job, Result
 from server.config import Settings
 from server.errors import ApiError, bad_request, invalid, shown
 from server.registry import ModelEntry, Registry
 
-REQUEST_FIELDS = ("obs", "request_id", "obs_timestamp", "seed", "num_inference_steps", "prefix_actions")
+REQUEST_FIELDS = tuple(f.name for f in protocol.REQUEST_FIELDS)
 MAX_SEED = 2**64 - 1
-MAX_REQUEST_ID = 128
 MAX_NORMALIZED_OBS = 1e6  # normalised units: the training data spans [-1, 1]
 
 
@@ -181,7 +180,7 @@ def _check_in_range(key: str, arr: np.ndarray, scale: np.ndarray, offset: np.nda
 
 
 def valid_request_id(rid: Any) -> bool:
-    return isinstance(rid, str) and 0 < len(rid) <= MAX_REQUEST_ID and rid.isprintable()
+    return isinstance(rid, str) and 0 < len(rid) <= protocol.MAX_REQUEST_ID and rid.isprintable()
 
 
 def early_request_id(obj: Any) -> str | None:
@@ -209,10 +208,10 @@ def build_job(
             _describe(rid)
             if not isinstance(rid, str)
             else f"{len(rid)} characters"
-            if not 0 < len(rid) <= MAX_REQUEST_ID
+            if not 0 < len(rid) <= protocol.MAX_REQUEST_ID
             else "a control character"
         )
-        raise invalid(f"request_id must be a string of 1..{MAX_REQUEST_ID} printable characters, got {what}")
+        raise invalid(f"request_id must be a string of 1..{protocol.MAX_REQUEST_ID} printable characters, got {what}")
     obs = obj.get("obs")
     if not isinstance(obs, dict):
         raise invalid(

@@ -1,16 +1,40 @@
-"""One table of error codes and their HTTP statuses (client.errors.ERROR_STATUS): every code the server answers
-with is in it, the server's errors take their status from it, and the clients type an error by it."""
+"""The contract in one place each: the predict request's and response's fields (client.protocol.REQUEST_FIELDS,
+RESPONSE_FIELDS), which the clients' signatures, the server's checks and the OpenAPI document follow; and one table
+of error codes and their HTTP statuses (client.errors.ERROR_STATUS): every code the server answers with is in it,
+the server's errors take their status from it, and the clients type an error by it."""
 
 from __future__ import annotations
 
+import inspect
 import re
 
 import pytest
 from conftest import REPO
 
 from client import PolicyRejected, PolicyServerError, PolicyTimeout, PolicyUnavailable
+from client.base import BasePolicyClient
 from client.errors import ERROR_STATUS, error_from_body
+from client.protocol import REQUEST_FIELDS, RESPONSE_FIELDS, build_request
+from server import openapi, service
 from server.errors import ApiError, bad_request, invalid
+
+
+def test_the_request_fields_are_the_clients_signatures_the_servers_checks_and_the_openapi_document():
+    names = [f.name for f in REQUEST_FIELDS]
+    for fn in (build_request, BasePolicyClient.predict):
+        params = [p for p in inspect.signature(fn).parameters if p != "self"]
+        assert sorted(params) == sorted(names), (fn.__qualname__, params)
+    assert service.REQUEST_FIELDS == tuple(names)
+    doc = openapi.PREDICT_OPENAPI
+    request = doc["requestBody"]["content"]["application/json"]["schema"]
+    assert list(request["properties"]) == names and request["required"] == ["obs"]
+    assert request["additionalProperties"] is False and request["properties"]["request_id"]["maxLength"] == 128
+    response = doc["responses"]["200"]["content"]["application/msgpack"]["schema"]
+    assert list(response["properties"]) == [f.name for f in RESPONSE_FIELDS]
+    assert {"actions", "request_id", "timing"} <= set(response["required"])
+    error = doc["responses"]["503"]["content"]["application/json"]["schema"]["properties"]["error"]
+    assert error["properties"]["code"]["enum"] == sorted(ERROR_STATUS)
+    assert "shutting_down" in doc["responses"]["503"]["description"]
 
 
 def test_every_code_the_server_answers_with_is_in_the_table():
