@@ -15,7 +15,7 @@ from pathlib import Path
 
 import torch
 
-from training import spiral_paper as sp
+from experiments.spiral import paper as sp
 from training.outputs import write_csv_rows
 
 

@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 import torch
 
-from training import spiral
+from experiments.spiral import __main__ as spiral_cli
+from experiments.spiral import next_step as spiral
 
 
 @pytest.fixture(scope="module")
@@ -100,7 +101,7 @@ def test_vjp_latent_update_and_kl_trainable():
 def test_tiny_end_to_end_run(tmp_path, capsys):
     threads = torch.get_num_threads()
     try:
-        results = spiral.main(
+        results = spiral_cli.main(
             [
                 "--protocol",
                 "next-step",
@@ -132,7 +133,7 @@ def test_tiny_end_to_end_run(tmp_path, capsys):
 
 
 def test_paper_protocol_data_and_a_tiny_run(tmp_path):
-    from training import spiral_paper as sp
+    from experiments.spiral import paper as sp
 
     d = sp.chen_spirals(20, seed=1)
     assert d["t"].shape == (20, sp.N_POINTS) and d["obs"].shape == (20, sp.N_POINTS, 2)
@@ -149,7 +150,7 @@ def test_paper_protocol_data_and_a_tiny_run(tmp_path):
 
 
 def test_vjp_flow_noise_only_in_training():
-    from training import spiral_paper as sp
+    from experiments.spiral import paper as sp
 
     torch.manual_seed(0)
     m = sp.Flow(vjp=True)
@@ -163,7 +164,7 @@ def test_vjp_flow_noise_only_in_training():
 
 def test_state_diffusion_runs_away_and_the_constant_one_does_not():
     """softplus(Linear(z)) noise grows the latent that sets it: the VJP flow's collapse, seen at initialisation."""
-    from training import spiral_paper as sp
+    from experiments.spiral import paper as sp
 
     d = sp.chen_spirals(40, 0)
     mean, std = d["obs"].reshape(-1, 2).mean(0), d["obs"].reshape(-1, 2).std(0)
@@ -187,7 +188,7 @@ def test_state_diffusion_runs_away_and_the_constant_one_does_not():
 
 
 def test_train_epoch_clips_the_gradient_norm_it_steps_with():
-    from training import spiral_paper as sp
+    from experiments.spiral import paper as sp
 
     class RecordingSGD(torch.optim.SGD):
         def __init__(self, params):

@@ -1,6 +1,6 @@
 """The irregular-spiral experiment to the paper's protocol (Section 6.1): Base Flow vs VJP-Guided Flow.
 
-Run:  python -m training.spiral [--protocol paper] [--seeds 3] [--epochs 100] [--out DIR]
+Run:  python -m experiments.spiral [--protocol paper] [--seeds 3] [--epochs 100] [--out DIR]
 
 Data: the spiral generator of Chen et al. 2018 (latent ODE), with a per-spiral speed and noise level.
   A dense grid of 1,000 angles theta over [0, 6 pi]. Counter-clockwise: r = 0.3 theta, centred at (+5, 0).
@@ -45,8 +45,9 @@ import numpy as np
 import torch
 from torch import nn
 
+from experiments.spiral.next_step import vjp_term
+from training.evaluate.stats import mean_std
 from training.outputs import write_csv_rows
-from training.spiral import mean_std, vjp_term
 
 HIDDEN, LAYERS = 128, 2
 N_DENSE, WINDOW, N_POINTS = 1000, 200, 100

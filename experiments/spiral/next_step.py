@@ -1,7 +1,7 @@
 """Irregular-spiral regression: Base Flow vs VJP-Guided Flow (DP-AG paper, Section 6.1).
 
-Run:  python -m training.spiral --protocol next-step [--seeds 3] [--epochs 100] [--out DIR]
-(the default ``--protocol paper`` is training.spiral_paper: the paper's protocol)
+Run:  python -m experiments.spiral --protocol next-step [--seeds 3] [--epochs 100] [--out DIR]
+(the default ``--protocol paper`` is experiments.spiral.paper: the paper's protocol)
 
 Dataset (after the neural-ODE spirals of Chen et al. 2018).  ``n_spirals`` (1,000) 2-D Archimedean
 spirals, exactly half counter-clockwise (direction +1) and half clockwise (-1) in shuffled order.
@@ -48,7 +48,6 @@ relative improvement is comparable.
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import os
@@ -59,6 +58,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from training.evaluate.stats import mean_std
 from training.outputs import pyplot
 
 if TYPE_CHECKING:
@@ -265,11 +265,6 @@ def save_figure(
     plt.close(fig)
 
 
-def mean_std(values: list[float]) -> tuple[float, float]:
-    arr = np.asarray(values, dtype=np.float64)
-    return float(arr.mean()), float(arr.std(ddof=1)) if arr.size > 1 else 0.0
-
-
 def format_table(results: dict) -> str:
     cfg = results["config"]
     lines = [
@@ -279,12 +274,12 @@ def format_table(results: dict) -> str:
         f"{'model':<17}{'MSE mean':>12}{'MSE std':>12}   per seed",
     ]
     for key, name in (("base", "Base Flow"), ("vjp", "VJP-Guided Flow")):
-        m, s = mean_std(results[key])
+        m, s, _ = mean_std(results[key])
         lines.append(f"{name:<17}{m:>12.5f}{s:>12.5f}   " + " ".join(f"{v:.5f}" for v in results[key]))
-    base_m, _ = mean_std(results["base"])
-    vjp_m, _ = mean_std(results["vjp"])
+    base_m = mean_std(results["base"])[0]
+    vjp_m = mean_std(results["vjp"])[0]
     paired = [100.0 * (1 - v / b) for b, v in zip(results["base"], results["vjp"])]
-    pm, ps = mean_std(paired)
+    pm, ps, _ = mean_std(paired)
     lines.append(
         f"Relative improvement 1 - VJP/Base: {100.0 * (1 - vjp_m / base_m):.1f}% (of the means); "
         f"per seed {pm:.1f} +/- {ps:.1f}%   [paper: 0.0095 vs 0.0052, 45.3%]"
@@ -365,74 +360,3 @@ def run(
     with open(os.path.join(out, "results.json"), "w") as f:
         json.dump(results, f, indent=2)
     return results
-
-
-def main(argv: list[str] | None = None) -> dict:
-    p = argparse.ArgumentParser(prog="python -m training.spiral", description=__doc__.splitlines()[0])
-    p.add_argument(
-        "--protocol",
-        choices=("paper", "next-step"),
-        default="paper",
-        help="paper: Chen et al.'s spirals, reconstruct + extrapolate, latent SDE (training.spiral_paper); "
-        "next-step: this module's earlier one-step-ahead protocol",
-    )
-    p.add_argument("--seeds", type=int, default=3, help="number of training seeds (0..seeds-1)")
-    p.add_argument("--epochs", type=int, default=100)
-    p.add_argument("--out", default="outputs/spiral", help="directory for spiral.png and results.json")
-    p.add_argument("--n-spirals", type=int, default=1000)
-    p.add_argument("--n-points", type=int, default=100)
-    p.add_argument("--data-seed", type=int, default=0)
-    p.add_argument("--gamma", type=float, default=1.0, help="VJP strength")
-    p.add_argument("--kl-weight", type=float, default=1.0, help="lambda_KL")
-    p.add_argument(
-        "--diffusion",
-        choices=("constant", "state"),
-        default="constant",
-        help="paper protocol: the VJP flow's sigma, a learned constant per latent dimension or softplus(Linear(z))",
-    )
-    p.add_argument(
-        "--clip-grad-norm", type=float, default=1.0, help="paper protocol: clip each step's gradient norm (0: off)"
-    )
-    p.add_argument("--lr", type=float, default=1e-3)
-    p.add_argument("--batch-size", type=int, default=32)
-    p.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
-    p.add_argument("--no-progress", action="store_true", help="hide the tqdm bar")
-    a = p.parse_args(argv)
-    torch.set_num_threads(a.threads)
-    if a.protocol == "paper":
-        from training import spiral_paper
-
-        out = a.out if a.out != "outputs/spiral" else "results/spiral"
-        return spiral_paper.run(
-            a.seeds,
-            a.epochs,
-            out,
-            a.n_spirals,
-            a.data_seed,
-            a.gamma,
-            a.lr,
-            a.batch_size,
-            progress=not a.no_progress,
-            diffusion=a.diffusion,
-            clip_grad_norm=a.clip_grad_norm,
-        )
-    results = run(
-        a.seeds,
-        a.epochs,
-        a.out,
-        a.n_spirals,
-        a.n_points,
-        a.data_seed,
-        a.gamma,
-        a.kl_weight,
-        a.lr,
-        a.batch_size,
-        progress=not a.no_progress,
-    )
-    print(results["table"])
-    print(f"figure: {results['png']}")
-    return results
-
-
-if __name__ == "__main__":
-    main()

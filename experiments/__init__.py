@@ -1,0 +1,1 @@
+"""Experiments beside the product: ``python -m experiments.NAME`` from the repository root."""
