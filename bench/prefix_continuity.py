@@ -21,7 +21,7 @@ import zarr
 
 from client.protocol import executed_rows, prefix_rows
 from devkit.servers import default_bundle_dir
-from server.bundle import open_policy
+from server.runtime import open_policy
 
 
 def main(argv=None) -> int:

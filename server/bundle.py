@@ -1,12 +1,12 @@
-"""The model bundle format (DESIGN.md §3): the ONLY reader and writer of it, and the runnable ORT policy.
+"""The model bundle format (DESIGN.md §3): the ONLY reader and writer of it (``server.runtime`` runs one).
 
 A bundle is a directory ``<models_dir>/<name>/<version>/`` holding ``model.json`` (format_version 1, the
 fields of the team conventions) and the ONNX graphs ``obs_encoder.onnx`` and ``noise_pred.onnx`` plus any
 external-data files, every one of them listed with its sha256 under ``model.json["files"]``.
 
 Producers (``training.export``, the tests' hand-built bundle) fill a :class:`BundleMeta`; :func:`validate_meta` is
-the single check of a model.json, run when a bundle is written and when it is read. Importable with numpy (and
-onnxruntime for :func:`open_policy`) only; no web stack, no torch.
+the single check of a model.json, run when a bundle is written and when it is read. Importable with numpy only;
+no web stack, no torch.
 """
 
 from __future__ import annotations
@@ -22,14 +22,11 @@ import shutil
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
 from client.protocol import ObsSpec, check_n_action_steps
-
-if TYPE_CHECKING:
-    from server.runtime import OrtPolicy
 
 FORMAT_VERSION = 1
 MODEL_JSON = "model.json"
@@ -413,11 +410,3 @@ def write_bundle(
 
 
 # ------------------------------------------------------------------------------------------------ policy
-
-
-def open_policy(bundle: Bundle | os.PathLike | str, runtime: str = "onnxruntime", **kw: Any) -> OrtPolicy:
-    """A verified bundle made runnable (``server.runtime.make_policy``): the one door through which code outside
-    the server (``training/export.py``'s parity check) runs a bundle as the server does."""
-    from server.runtime import make_policy
-
-    return make_policy(bundle if isinstance(bundle, Bundle) else read_bundle(bundle), runtime, **kw)

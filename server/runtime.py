@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 
@@ -219,3 +220,9 @@ def make_policy(
     if runtime != "onnxruntime":
         raise ValueError(f"runtime must be one of {RUNTIMES}, got {runtime!r}")
     return OrtPolicy(bundle, intra_op_threads=intra_op_threads, inter_op_threads=inter_op_threads)
+
+
+def open_policy(bundle: Bundle | os.PathLike | str, runtime: str = "onnxruntime", **kw: Any) -> OrtPolicy:
+    """A verified bundle made runnable (:func:`make_policy`): the one door through which code outside the server
+    (``training/export.py``'s parity check) runs a bundle as the server does."""
+    return make_policy(bundle if isinstance(bundle, Bundle) else read_bundle(bundle), runtime, **kw)

@@ -6,7 +6,7 @@ The EMA weights become two ONNX graphs with a dynamic batch axis: `obs_encoder.o
 global condition; normalisation and centre crop inside) and `noise_pred.onnx` (the ConditionalUnet1D).
 
 `noise_pred.onnx` is `ConditionalUnet1D.forward` written channel-last (`training/onnx_graphs.py` says why and how).
-Before anything is written to OUT, the chunk sampled by onnxruntime (server.bundle.open_policy, the server's
+Before anything is written to OUT, the chunk sampled by onnxruntime (server.runtime.open_policy, the server's
 runtime) and by PyTorch from the same observations and the same noise must agree within --tolerance (max abs,
 normalised units) for batch 1 and 4, DDPM and DDIM; otherwise export fails and says by how much.
 """
@@ -28,6 +28,7 @@ import torch
 
 from client.protocol import check_n_action_steps
 from server import bundle as bundle_lib
+from server.runtime import open_policy
 from training.config import PolicyConfig
 from training.model import DiffusionPolicy
 from training.onnx_graphs import NoisePredGraph, ObsEncoderGraph
@@ -194,7 +195,7 @@ def export(
         files = {f.name: f for f in staging.iterdir()}
         meta = bundle_meta(policy, config, run_dir, out.parent.name or "model", out.name, default_steps, n_action_steps)
         bundle_lib.write_bundle(staging, meta, files)
-        rows = parity(policy, bundle_lib.open_policy(staging, intra_op_threads=1), [cfg.num_train_timesteps, ddim])
+        rows = parity(policy, open_policy(staging, intra_op_threads=1), [cfg.num_train_timesteps, ddim])
         worst = max(r["max_abs_diff"] for r in rows)
         if worst > tolerance:
             detail = ", ".join(f"batch {r['batch']} {r['sampler']}-{r['steps']}: {r['max_abs_diff']:.2e}" for r in rows)
