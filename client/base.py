@@ -18,27 +18,13 @@ class BasePolicyClient:
     #: JPEG-encode image keys before sending (``client.jpeg``): a quality for every uint8 (T, H, W, 3) key, or per key
     jpeg_quality: int | dict[str, int] | None = None
 
-    def predict(
-        self,
-        obs: dict,
-        *,
-        seed: int | None = None,
-        num_inference_steps: int | None = None,
-        obs_timestamp: float | None = None,
-        request_id: str | None = None,
-        prefix_actions: np.ndarray | None = None,
-    ) -> np.ndarray:
+    def predict(self, obs: dict, **fields: Any) -> np.ndarray:
         """Send one observation (``{key: (n_obs_steps, *shape)}``), return the action chunk (float32).
 
-        ``prefix_actions`` (d, action_dim): actions the robot will still execute; the answer continues them."""
-        req = build_request(
-            obs if self.jpeg_quality is None else jpeg.compress(obs, self.jpeg_quality),
-            seed=seed,
-            num_inference_steps=num_inference_steps,
-            obs_timestamp=obs_timestamp,
-            request_id=request_id,
-            prefix_actions=prefix_actions,
-        )
+        ``fields``: the request's optional fields, as :func:`client.protocol.build_request` takes them (``seed``,
+        ``num_inference_steps``, ``obs_timestamp``, ``request_id``, ``prefix_actions``: actions the robot will
+        still execute, which the answer continues)."""
+        req = build_request(obs if self.jpeg_quality is None else jpeg.compress(obs, self.jpeg_quality), **fields)
         reply, rtt = self._exchange(req)
         return accept_response(self, reply, req, rtt)
 

@@ -21,9 +21,8 @@ from server.errors import ApiError, bad_request, invalid
 
 def test_the_request_fields_are_the_clients_signatures_the_servers_checks_and_the_openapi_document():
     names = [f.name for f in REQUEST_FIELDS]
-    for fn in (build_request, BasePolicyClient.predict):
-        params = [p for p in inspect.signature(fn).parameters if p != "self"]
-        assert sorted(params) == sorted(names), (fn.__qualname__, params)
+    assert sorted(inspect.signature(build_request).parameters) == sorted(names)
+    assert list(inspect.signature(BasePolicyClient.predict).parameters) == ["self", "obs", "fields"]  # forwarded
     assert service.REQUEST_FIELDS == tuple(names)
     doc = openapi.PREDICT_OPENAPI
     request = doc["requestBody"]["content"]["application/json"]["schema"]
