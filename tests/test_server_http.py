@@ -16,7 +16,7 @@ import pytest
 
 from client import wire
 from devkit.server_harness import ServerThread, copy_bundle, obs_for
-from server.app import predict_target
+from server.http_transport import predict_target
 from server.bundle import read_bundle
 from server.config import Settings
 from server.runtime import OrtPolicy
