@@ -16,9 +16,9 @@ import pytest
 
 from client import wire
 from devkit.server_harness import ServerThread, copy_bundle, obs_for
-from server.http_transport import predict_target
 from server.bundle import read_bundle
 from server.config import Settings
+from server.http_transport import predict_target
 from server.runtime import OrtPolicy
 
 MP = {"content-type": "application/msgpack"}
