@@ -35,7 +35,7 @@ from client import ActionChunker, PolicyClient
 from devkit.servers import default_bundle_dir, serving
 from server.bundle import read_bundle
 from sim_robot.rollout import TickDelayedPolicy, run_delayed_episode, run_episode
-from training.learning_curve import wilson_interval
+from training.evaluate.stats import wilson_interval
 from training.outputs import pyplot, write_csv_rows
 
 REPO = Path(__file__).resolve().parents[1]

@@ -21,7 +21,8 @@ from pathlib import Path
 
 from devkit.servers import default_bundle_dir, serving
 from server.bundle import read_bundle
-from training.learning_curve import sync_episodes, wilson_interval
+from training.evaluate.stats import wilson_interval
+from training.learning_curve import sync_episodes
 
 REPO = Path(__file__).resolve().parents[1]
 

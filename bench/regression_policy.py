@@ -20,7 +20,7 @@ import sim_robot
 from bench.sensitivity import add_regression_options, regression_first_row, regression_options
 from sim_robot.rollout import Episode
 from sim_robot.run import write_summary_row
-from training.learning_curve import wilson_interval
+from training.evaluate.stats import wilson_interval
 
 
 def main() -> None:

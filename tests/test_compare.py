@@ -7,6 +7,7 @@ import csv
 import pytest
 
 from training import compare
+from training.evaluate import stats
 from training.learning_curve import write_rows
 
 
@@ -104,9 +105,9 @@ def test_paired_episodes_difference_interval_and_discordant_seeds(tmp_path, caps
     write_labelled_rows(str(path), [{"label": "b", "seed": s, "success": s < 4} for s in range(1, 9)])  # replaced
     xa, xb, seeds = paired.paired_successes(path, "a", "b")
     assert seeds == list(range(1, 8)) and xa.sum() == 6 and xb.sum() == 3  # b: seeds 1, 2, 3
-    lo, hi = paired.bootstrap_difference(xa, xb)
+    lo, hi = stats.bootstrap_difference(xa, xb)
     assert lo < 100 * (xb - xa).mean() < hi and -100 <= lo < -42.9 < hi <= 100
-    assert paired.bootstrap_difference(xa, xa) == (0.0, 0.0)
+    assert stats.bootstrap_difference(xa, xa) == (0.0, 0.0)
     assert paired.main([str(path), "--a", "a", "--b", "b"]) == 0
     out = capsys.readouterr().out
     assert "-42.9 points" in out and "discordant seeds: 4 only a, 1 only b" in out
@@ -120,6 +121,6 @@ def test_paired_difference_per_training_seed_at_the_last_common_checkpoint(compa
     assert row["mean_difference"] == -30.0
     # t(0.975, 1 df) = 12.706; std of (-50, -10) = 28.28; half-width 12.706 * 28.28 / sqrt(2) = 254.1
     assert row["ci95_lo"] == pytest.approx(-30 - 254.12, abs=0.1) and row["ci95_hi"] == pytest.approx(224.12, abs=0.1)
-    assert compare.paired_t_interval([4.0])[1] != compare.paired_t_interval([4.0])[1]  # NaN: one pair, no interval
-    mean, lo, hi = compare.paired_t_interval([-10.0, 5.0, -5.0])  # docs/results.md's DP-AG paper - DP on peg_in_hole
+    assert stats.paired_t_interval([4.0])[1] != stats.paired_t_interval([4.0])[1]  # NaN: one pair, no interval
+    mean, lo, hi = stats.paired_t_interval([-10.0, 5.0, -5.0])  # docs/results.md's DP-AG paper - DP on peg_in_hole
     assert (round(mean, 1), round(lo, 1), round(hi, 1)) == (-3.3, -22.3, 15.6)

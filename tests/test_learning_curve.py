@@ -8,7 +8,8 @@ import json
 import pytest
 import zarr
 
-from training.learning_curve import check_held_out, wilson_interval
+from training.evaluate.stats import wilson_interval
+from training.learning_curve import check_held_out
 
 
 def test_wilson_interval_known_values():

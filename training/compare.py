@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from training.evaluate.stats import epochs_to_threshold, fmt_epochs, fmt_ms, mean_std, read_val_curve
+from training.evaluate.stats import epochs_to_threshold, fmt_epochs, fmt_ms, mean_std, paired_t_interval, read_val_curve
 from training.learning_curve import BASE_FIELDS, read_rows
 from training.outputs import pyplot, write_csv_rows
 
@@ -111,19 +111,6 @@ def convergence_rows(runs: list[Run], val_threshold: float, success_threshold: f
             }
         )
     return out
-
-
-# two-sided 95% quantiles of Student's t for 1..10 degrees of freedom (then the normal's 1.96 is within 6%)
-T975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228)
-
-
-def paired_t_interval(diffs: list[float]) -> tuple[float, float, float]:
-    """Mean of paired differences and its 95% t interval (NaN bounds for a single pair)."""
-    d = np.asarray(diffs, float)
-    if len(d) < 2:
-        return float(d.mean()), float("nan"), float("nan")
-    half = (T975[len(d) - 2] if len(d) - 1 <= len(T975) else 1.96) * d.std(ddof=1) / np.sqrt(len(d))
-    return float(d.mean()), float(d.mean() - half), float(d.mean() + half)
 
 
 def paired_rows(runs: list[Run], variants: list[str]) -> list[dict]:

@@ -36,6 +36,7 @@ from tqdm import tqdm
 
 from server.launch import LocalServer
 from training.data import collection_attrs
+from training.evaluate.stats import wilson_interval
 from training.evaluate.workspace import child_env, run_logged
 from training.export import export
 from training.outputs import pyplot, write_csv_rows
@@ -53,16 +54,6 @@ BASE_FIELDS = [
     "avg_jerk",
     "time_to_complete",
 ]
-
-
-def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """95% Wilson score interval of a success rate, in percent."""
-    if n == 0:
-        return float("nan"), float("nan")
-    p = successes / n
-    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return 100.0 * max(0.0, centre - half), 100.0 * min(1.0, centre + half)
 
 
 def checkpoints(run_dir: Path) -> list[tuple[int, Path]]:

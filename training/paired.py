@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from training.learning_curve import wilson_interval
+from training.evaluate.stats import bootstrap_difference, wilson_interval
 
 
 def paired_successes(path: Path, a: str, b: str) -> tuple[np.ndarray, np.ndarray, list[int]]:
@@ -33,14 +33,6 @@ def paired_successes(path: Path, a: str, b: str) -> tuple[np.ndarray, np.ndarray
     if not seeds:
         raise SystemExit(f"{path}: {a!r} and {b!r} share no episode seed")
     return (np.array([by_label[a][s] for s in seeds], float), np.array([by_label[b][s] for s in seeds], float), seeds)
-
-
-def bootstrap_difference(xa: np.ndarray, xb: np.ndarray, n: int = 10_000, seed: int = 0) -> tuple[float, float]:
-    """95% percentile interval of mean(xb - xa) in points, resampling the pairs."""
-    d = xb - xa
-    idx = np.random.default_rng(seed).integers(0, len(d), (n, len(d)))
-    means = 100.0 * d[idx].mean(axis=1)
-    return float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))
 
 
 def main(argv: list[str] | None = None) -> int:

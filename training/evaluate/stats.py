@@ -1,9 +1,11 @@
-"""Aggregation over training seeds: mean +- std, epochs to a threshold, the results table, CSVs and verdicts."""
+"""The statistics, in one place: success-rate intervals (Wilson), paired differences (t over training seeds,
+bootstrap over episodes), mean +- std, epochs to a threshold; and the evaluation's results table, CSVs and verdicts."""
 
 from __future__ import annotations
 
 import csv
 import json
+import math
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -14,6 +16,37 @@ METHODS = ("dp", "dpag")
 
 
 # ---------------------------------------------------------------------------------------------- aggregation
+def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """95% Wilson score interval of a success rate, in percent."""
+    if n == 0:
+        return float("nan"), float("nan")
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return 100.0 * max(0.0, centre - half), 100.0 * min(1.0, centre + half)
+
+
+# two-sided 95% quantiles of Student's t for 1..10 degrees of freedom (then the normal's 1.96 is within 6%)
+T975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228)
+
+
+def paired_t_interval(diffs: list[float]) -> tuple[float, float, float]:
+    """Mean of paired differences and its 95% t interval (NaN bounds for a single pair)."""
+    d = np.asarray(diffs, float)
+    if len(d) < 2:
+        return float(d.mean()), float("nan"), float("nan")
+    half = (T975[len(d) - 2] if len(d) - 1 <= len(T975) else 1.96) * d.std(ddof=1) / np.sqrt(len(d))
+    return float(d.mean()), float(d.mean() - half), float(d.mean() + half)
+
+
+def bootstrap_difference(xa: np.ndarray, xb: np.ndarray, n: int = 10_000, seed: int = 0) -> tuple[float, float]:
+    """95% percentile interval of mean(xb - xa) in points, resampling the pairs."""
+    d = xb - xa
+    idx = np.random.default_rng(seed).integers(0, len(d), (n, len(d)))
+    means = 100.0 * d[idx].mean(axis=1)
+    return float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))
+
+
 def mean_std(values: Iterable[float | None]) -> tuple[float, float, int]:
     """Mean and sample standard deviation (ddof 1; 0 for a single value) over the finite values, and their count."""
     v = np.asarray([x for x in values if x is not None and np.isfinite(x)], dtype=float)
