@@ -9,7 +9,7 @@ Depends on numpy and msgpack only; ``ZenohPolicyClient`` imports zenoh when it i
 (``pip install dpag[zenoh]``).
 """
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 from .chunker import ActionChunker, ModelChanged, TickInfo
 from .errors import PolicyError, PolicyRejected, PolicyServerError, PolicyTimeout, PolicyUnavailable
