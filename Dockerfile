@@ -23,6 +23,8 @@ WORKDIR /src
 # ---- server-build: `pip install .[server]` with only client/ and server/ (so no training code, no torch) ---
 FROM base AS server-build
 COPY pyproject.toml ./
+# the project's one version (pyproject reads `client.__version__` from this file without importing it)
+COPY client/__init__.py client/
 # dependencies only: the project without its sources (README.md is pyproject's `readme`, a placeholder here)
 RUN touch README.md && pip install "./[server]"
 COPY README.md ./
@@ -66,6 +68,7 @@ COPY pyproject.toml ./
 # torch from the PyTorch CPU index (a plain PyPI torch on Linux x86_64 pulls the CUDA wheels); it must match
 # pyproject's train pin, which pip then finds satisfied (2.13.0+cpu) when it installs the rest from PyPI
 RUN pip install torch==2.13.0 --index-url https://download.pytorch.org/whl/cpu
+COPY client/__init__.py client/
 RUN touch README.md && pip install "./[train,sim]"
 COPY README.md ./
 COPY client/ client/
