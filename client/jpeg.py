@@ -15,6 +15,8 @@ from typing import Any
 
 import numpy as np
 
+from .protocol import is_frame_stack
+
 FIELD = "jpeg"
 
 
@@ -34,7 +36,7 @@ def encode(frames: np.ndarray, quality: int) -> dict:
     """uint8 RGB frames (n_obs_steps, H, W, 3) -> ``{"jpeg": [bytes, ...]}`` at ``quality`` (1-100)."""
     cv2 = _cv2()
     frames = np.asarray(frames)
-    if frames.dtype != np.uint8 or frames.ndim != 4 or frames.shape[-1] != 3:
+    if not is_frame_stack(frames):
         raise ValueError(f"expected uint8 RGB frames (n_obs_steps, H, W, 3), got {frames.dtype} {list(frames.shape)}")
     if not 1 <= int(quality) <= 100:
         raise ValueError(f"JPEG quality must be in 1..100, got {quality}")
@@ -59,7 +61,7 @@ def compress(obs: dict, quality: int | dict[str, int]) -> dict:
         if isinstance(quality, dict):
             if k in quality:
                 out[k] = encode(a, quality[k])
-        elif a.dtype == np.uint8 and a.ndim == 4 and a.shape[-1] == 3:
+        elif is_frame_stack(a):
             out[k] = encode(a, quality)
     return out
 

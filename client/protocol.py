@@ -26,7 +26,6 @@ from typing import Any
 
 import numpy as np
 
-from . import jpeg
 from .errors import PolicyServerError, error_from_body
 from .stats import Timing
 
@@ -44,6 +43,7 @@ __all__ = [
     "accept_response",
     "build_request",
     "executed_rows",
+    "is_frame_stack",
     "rows_from_newest",
     "check_n_action_steps",
     "prefix_rows",
@@ -104,6 +104,11 @@ def executed_rows(actions: np.ndarray, n_obs_steps: int, n_action_steps: int) ->
             f"(n_obs_steps={n_obs_steps}, n_action_steps={n_action_steps})"
         )
     return a[first : first + n_action_steps]
+
+
+def is_frame_stack(a: np.ndarray) -> bool:
+    """Whether an observation stack (steps first) holds camera frames: uint8 (T, H, W, 3) (DESIGN.md §2)."""
+    return a.dtype == np.uint8 and a.ndim == 4 and a.shape[-1] == 3
 
 
 MAX_REQUEST_ID = 128  # characters of a request_id (printable); the server refuses a longer one with a 422
@@ -185,7 +190,8 @@ def build_request(
     if not isinstance(obs, dict) or not obs:
         raise TypeError(f"obs must be a non-empty dict {{key: array (n_obs_steps, *shape)}}, got {type(obs).__name__}")
     req: dict[str, Any] = {
-        "obs": {str(k): v if jpeg.is_jpeg(v) else np.ascontiguousarray(v) for k, v in obs.items()},
+        # a map (JPEG frames, client.jpeg) goes as it is; anything else as a C-order array
+        "obs": {str(k): v if isinstance(v, dict) else np.ascontiguousarray(v) for k, v in obs.items()},
         "request_id": request_id or uuid.uuid4().hex,
     }
     if seed is not None:

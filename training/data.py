@@ -13,6 +13,7 @@ import torch
 import zarr
 from numpy.typing import ArrayLike
 
+from client.protocol import is_frame_stack
 from training.model import limits_stats, relative_to
 
 
@@ -60,7 +61,7 @@ def infer_obs_spec(data: dict[str, np.ndarray]) -> dict:
     for k, v in data.items():
         if k == "action":
             continue
-        image = v.dtype == np.uint8 and v.ndim == 4 and v.shape[-1] == 3
+        image = is_frame_stack(v)
         spec[k] = {"shape": list(v.shape[1:]), "dtype": "uint8" if image else "float32", "image": bool(image)}
     return spec
 
