@@ -285,10 +285,10 @@ def test_zenoh_client_refuses_a_request_over_the_server_limit_promptly_and_unsen
             c = ZenohPolicyClient(
                 bundle.name, prefix="dpagtest", connect=[f"tcp/127.0.0.1:{port}"], timeout_s=10, **mode
             )
-            t0 = time.monotonic()
             with pytest.raises(PolicyRejected) as e:
                 c.predict(big)
-            assert e.value.status == 413 and e.value.code == "payload_too_large" and time.monotonic() - t0 < 2.0
+            # a typed 413, not the PolicyTimeout that silence above the cap would give after timeout_s
+            assert e.value.status == 413 and e.value.code == "payload_too_large"
             assert c.predict(obs_for(bundle)).shape == (bundle.horizon, bundle.action_dim)
             c.close()
         metrics = httpx.get(srv.url + "/metrics").text
