@@ -42,4 +42,4 @@ bench: $(STAMP)
 	$(PY) -m bench.inference
 
 clean:
-	rm -rf .venv .pytest_cache
+	rm -rf .venv .venv-lerobot .pytest_cache

@@ -1,6 +1,9 @@
-"""Collect scripted-expert demonstrations into a Diffusion Policy zarr replay buffer.
+"""Collect scripted-expert demonstrations into a Diffusion Policy zarr replay buffer, or a LeRobotDataset.
 
     python -m sim_robot.collect --task candy_push --episodes 100 --out candy_push.zarr [--images] [--image-size 96]
+    python -m sim_robot.collect --task candy_push --episodes 100 --out candy_push_lerobot --format lerobot
+
+The LeRobotDataset layout (v3.0, or v2.1 with --lerobot-version) is `sim_robot.lerobot_dataset`'s.
 
 Layout (DESIGN.md section 1): data/<obs key> and data/action, every step of every kept episode
 concatenated on axis 0 (low-dim float32 (T, D), images uint8 (T, H, W, 3)); meta/episode_ends int64,
@@ -35,6 +38,7 @@ from .base import UR5Env
 from .metrics import format_table, summarize
 from .rollout import Episode
 
+OUTPUT_FORMATS = ("zarr", "lerobot")
 DART_RHO = 0.8  # tick-to-tick correlation of the injected perturbation: it drifts for about 5 ticks (0.5 s)
 
 
@@ -114,6 +118,28 @@ def read_episodes(path: str) -> tuple[list[tuple[dict[str, list], list]], dict]:
     return episodes, attrs
 
 
+def episode_arrays(
+    episodes: list[tuple[dict[str, list], list]], spec: dict
+) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """Episodes as the replay-buffer layout: {key: every step of every episode on axis 0} (``action`` among
+    them, each key in its spec's dtype) and the exclusive end of each episode."""
+    data = {k: np.concatenate([np.stack(obs[k]) for obs, _ in episodes]).astype(s["dtype"]) for k, s in spec.items()}
+    data["action"] = np.concatenate([np.stack(acts) for _, acts in episodes]).astype(np.float32)
+    return data, np.cumsum([len(acts) for _, acts in episodes]).astype(np.int64)
+
+
+def collection_record(env: UR5Env, seeds_tried: tuple[int, int], dart_std: float) -> dict:
+    """What a collection knew about its demonstrations, beside the data (the zarr's root attrs)."""
+    return {
+        "task": env.name,
+        "control_hz": env.control_hz,
+        "obs_spec": json.loads(json.dumps(env.obs_spec)),
+        "action_dim": env.action_dim,
+        "seeds_tried": list(seeds_tried),
+        "dart_std": dart_std,
+    }
+
+
 def write_zarr(
     path: str,
     episodes: list[tuple[dict[str, list], list]],
@@ -125,23 +151,40 @@ def write_zarr(
     data = root.require_group("data")
     meta = root.require_group("meta")
     spec = env.obs_spec
-    ends = np.cumsum([len(acts) for _, acts in episodes]).astype(np.int64)
-    for key, s in spec.items():
-        arr = np.concatenate([np.stack(obs[key]) for obs, _ in episodes]).astype(s["dtype"])
-        chunks = (min(len(arr), 256 if s["image"] else 4096),) + arr.shape[1:]
+    arrays, ends = episode_arrays(episodes, spec)
+    for key, arr in arrays.items():
+        image = key in spec and spec[key]["image"]
+        chunks = (min(len(arr), 256 if image else 4096),) + arr.shape[1:]
         data.array(key, arr, chunks=chunks, overwrite=True)
-    act = np.concatenate([np.stack(acts) for _, acts in episodes]).astype(np.float32)
-    data.array("action", act, chunks=(min(len(act), 4096), act.shape[1]), overwrite=True)
     meta.array("episode_ends", ends, dtype=np.int64, overwrite=True)
-    root.attrs.update(
-        {
-            "task": env.name,
-            "control_hz": env.control_hz,
-            "obs_spec": json.loads(json.dumps(spec)),
-            "action_dim": env.action_dim,
-            "seeds_tried": list(seeds_tried),
-            "dart_std": dart_std,
-        }
+    root.attrs.update(collection_record(env, seeds_tried, dart_std))
+
+
+def write_lerobot_dataset(
+    path: str,
+    episodes: list[tuple[dict[str, list], list]],
+    env: UR5Env,
+    seeds_tried: tuple[int, int],
+    dart_std: float = 0.0,
+    version: str = "v3.0",
+    video_codec: str = "av1",
+) -> None:
+    from .lerobot_dataset import write_lerobot  # pyarrow and PyAV: only a LeRobot collection needs them
+
+    data, ends = episode_arrays(episodes, env.obs_spec)
+    fps = env.control_hz
+    if fps != int(fps):
+        raise ValueError(f"a LeRobotDataset needs an integer fps; the control rate is {fps} Hz")
+    write_lerobot(
+        path,
+        data,
+        ends,
+        env.obs_spec,
+        int(fps),
+        env.name.replace("_", " "),
+        collection_record(env, seeds_tried, dart_std),
+        version=version,
+        video_codec=video_codec,
     )
 
 
@@ -153,9 +196,15 @@ def collect(
     seed: int = 0,
     progress: bool = True,
     dart_std: float = 0.0,
+    output_format: str = "zarr",
+    lerobot_version: str = "v3.0",
+    video_codec: str = "av1",
     **env_kwargs: Any,
 ) -> dict:
-    """Collect `episodes` successful expert episodes; returns the expert's summary over all tries."""
+    """Collect `episodes` successful expert episodes into a zarr replay buffer, or with ``output_format``
+    "lerobot" a LeRobotDataset; returns the expert's summary over all tries."""
+    if output_format not in OUTPUT_FORMATS:
+        raise ValueError(f"output_format must be one of {OUTPUT_FORMATS}, got {output_format!r}")
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     if not dart_std >= 0:
@@ -179,7 +228,10 @@ def collect(
         raise RuntimeError(
             f"{task}: only {len(kept)} of {len(all_metrics)} expert episodes succeeded (wanted {episodes})"
         )
-    write_zarr(out, kept, env, (seed, s), dart_std)
+    if output_format == "lerobot":
+        write_lerobot_dataset(out, kept, env, (seed, s), dart_std, lerobot_version, video_codec)
+    else:
+        write_zarr(out, kept, env, (seed, s), dart_std)
     return summarize(all_metrics)
 
 
@@ -219,7 +271,20 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m sim_robot.collect", description=__doc__.split("\n\n")[0])
     p.add_argument("--task", required=True, choices=sorted(TASKS))
     p.add_argument("--episodes", type=int, required=True)
-    p.add_argument("--out", required=True, help="output .zarr directory (overwritten)")
+    p.add_argument("--out", required=True, help="output directory: a .zarr, or a LeRobotDataset (overwritten)")
+    p.add_argument(
+        "--format",
+        choices=OUTPUT_FORMATS,
+        default="zarr",
+        help="zarr: Diffusion Policy's replay buffer (default); lerobot: a LeRobotDataset (parquet + mp4)",
+    )
+    p.add_argument("--lerobot-version", choices=["v3.0", "v2.1"], default="v3.0", help="with --format lerobot")
+    p.add_argument(
+        "--video-codec",
+        choices=["av1", "h264"],
+        default="av1",
+        help="with --format lerobot: the cameras' codec (default av1, as LeRobot records)",
+    )
     p.add_argument("--images", action="store_true", help="also record the scene and wrist cameras' RGB")
     p.add_argument("--image-size", type=int, default=96, help="camera frames are SIZE x SIZE (default 96)")
     p.add_argument("--seed", type=int, default=0)
@@ -241,6 +306,8 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     if (args.dagger_server is None) != (args.aggregate_with is None):
         p.error("--dagger-server and --aggregate-with go together")
+    if args.dagger_server is not None and args.format != "zarr":
+        p.error("DAgger appends to a zarr replay buffer; --format lerobot is for expert collections")
     if args.dagger_server is not None:
         with PolicyClient(args.dagger_server) as policy:
             summary = collect_dagger(args.task, args.episodes, args.out, policy, args.aggregate_with, args.dagger_beta)
@@ -256,6 +323,9 @@ def main(argv: list[str] | None = None) -> int:
         images=args.images,
         seed=args.seed,
         dart_std=args.dart_std,
+        output_format=args.format,
+        lerobot_version=args.lerobot_version,
+        video_codec=args.video_codec,
         image_size=args.image_size,
     )
     print(f"wrote {args.episodes} episodes to {args.out}")

@@ -1,4 +1,5 @@
-"""Diffusion Policy's zarr replay buffer (DESIGN.md §1) as training windows.
+"""Demonstrations as training windows: Diffusion Policy's zarr replay buffer (DESIGN.md §1), or a LeRobotDataset
+(`training.lerobot_dataset`), read into the same arrays.
 
 `data/<key>` holds every step of every episode on axis 0 and `meta/episode_ends` the exclusive end of each
 episode. A sample is `n_obs_steps` observations and `horizon` actions starting at the same step, padded by
@@ -14,7 +15,21 @@ import zarr
 from numpy.typing import ArrayLike
 
 from client.protocol import is_frame_stack
+from training.lerobot_dataset import collection_record, is_lerobot_dataset, read_lerobot
 from training.model import limits_stats, relative_to
+
+
+def read_demonstrations(
+    path: str, keys: list[str] | None = None, rename: dict[str, str] | None = None
+) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """{key: every step of every episode on axis 0} (``keys`` and ``action``, or all) and the exclusive end of
+    each episode, from a zarr replay buffer or a LeRobotDataset directory (whose feature names ``rename``
+    maps to keys, see `training.lerobot_dataset.feature_key`)."""
+    if is_lerobot_dataset(path):
+        return read_lerobot(path, keys, rename)
+    if rename:
+        raise ValueError(f"{path}: renaming maps a LeRobotDataset's feature names; this is a zarr replay buffer")
+    return read_replay_buffer(path, keys)
 
 
 def read_replay_buffer(path: str, keys: list[str] | None = None) -> tuple[dict[str, np.ndarray], np.ndarray]:
@@ -48,7 +63,10 @@ def read_replay_buffer(path: str, keys: list[str] | None = None) -> tuple[dict[s
 
 def collection_attrs(path: str) -> dict:
     """What ``sim_robot.collect`` recorded about the demonstrations (task, control rate, obs spec, seeds tried,
-    DART std); empty for a replay buffer written by other tools, or none at ``path`` (reading it says why)."""
+    DART std); empty for a replay buffer written by other tools, or none at ``path`` (reading it says why);
+    for another tool's LeRobotDataset, its fps as the control rate."""
+    if is_lerobot_dataset(path):
+        return collection_record(path)
     try:
         return dict(zarr.open_group(str(path), mode="r").attrs)
     except (zarr.errors.PathNotFoundError, zarr.errors.GroupNotFoundError, FileNotFoundError):

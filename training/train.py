@@ -129,14 +129,35 @@ def plot_losses(csv_path: Path, png_path: Path, title: str) -> None:
     plt.close(fig)
 
 
+def parse_rename(text: str) -> dict[str, str]:
+    """``FEATURE=KEY[,FEATURE=KEY...]`` as {feature: key}."""
+    pairs = [item.split("=") for item in text.split(",") if item]
+    bad = [item for item in pairs if len(item) != 2 or not all(item)]
+    if bad:
+        raise argparse.ArgumentTypeError(f"expected FEATURE=KEY[,FEATURE=KEY...], got {text!r}")
+    return dict(pairs)
+
+
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="python -m training.train", description=__doc__.split("\n\n")[0])
-    p.add_argument("--data", required=True, help="Diffusion Policy zarr dataset (DESIGN.md §1)")
+    p.add_argument(
+        "--data",
+        required=True,
+        help="a Diffusion Policy zarr (DESIGN.md §1), or a local LeRobotDataset directory (v3.0 or v2.1)",
+    )
     p.add_argument("--out", required=True, help="run directory")
     p.add_argument("--algo", choices=ALGOS, default="dpag")
     p.add_argument("--preset", choices=PRESETS, default="paper")
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoints/latest.pt")
     p.add_argument("--obs-keys", default=None, help="comma-separated observation keys (default: every data/ key)")
+    p.add_argument(
+        "--rename",
+        type=parse_rename,
+        default=None,
+        metavar="FEATURE=KEY[,...]",
+        help="a LeRobotDataset's feature names -> observation keys, e.g. observation.state=ee_pos (default: the "
+        "name without its observation.images. or observation. prefix)",
+    )
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     for f in dataclasses.fields(TrainConfig):
         if f.name != "extra":
@@ -347,7 +368,7 @@ def main(argv: list[str] | None = None) -> int:
     latest = ckpt_dir / "latest.pt"
 
     keys = args.obs_keys.split(",") if args.obs_keys else None
-    data, ends = data_lib.read_replay_buffer(args.data, keys)
+    data, ends = data_lib.read_demonstrations(args.data, keys, args.rename)
     if args.resume:
         saved = json.loads((out / "config.json").read_text())
         pcfg = PolicyConfig.from_dict(saved["policy"])
@@ -410,6 +431,7 @@ def main(argv: list[str] | None = None) -> int:
                     "train": dataclasses.asdict(tcfg),
                     "data": {
                         "path": str(args.data),
+                        "rename": args.rename,
                         "episodes": len(ends),
                         "train_episodes": len(train_eps),
                         "val_episodes": len(val_eps),
