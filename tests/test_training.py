@@ -423,3 +423,25 @@ def test_policy_overfits_a_tiny_dataset(tmp_path, algo_args):
     ds = data_lib.SequenceDataset(d, ends, np.arange(len(ends)), list(untrained.cfg.obs_spec), 16, 2, 8)
     initial = validation_mse(untrained.eval(), ds, 32, 1, 10, "cpu")
     assert final < initial / 10, f"action MSE {initial:.4f} -> {final:.4f}"
+
+
+def test_a_run_with_no_sampler_flags_exports_a_bundle_that_serves_ddim16(reaching_zarr, tmp_path):
+    """The README's pipeline run as written (no recipe, no --num-inference-steps) serves at the measured best
+    default: DDIM-16, not DDPM over every training step."""
+    from server.bundle import read_bundle
+
+    run_cli(
+        "training.train",
+        "--data",
+        str(reaching_zarr),
+        "--out",
+        str(tmp_path / "run"),
+        "--algo",
+        "dp",
+        "--epochs",
+        "1",
+        *TINY_TRAIN_ARGS,
+    )
+    run_cli("training.export", str(tmp_path / "run"), "--out", str(tmp_path / "models/reach/1"))
+    bundle = read_bundle(tmp_path / "models/reach/1")
+    assert (bundle.default_steps, bundle.num_train_timesteps) == (16, 100)

@@ -81,7 +81,9 @@ class PolicyConfig:
     num_train_timesteps: int = 100
     beta_schedule: str = "squaredcos_cap_v2"
     clip_sample_range: float = 1.0
-    num_inference_steps: int = 100  # default at inference; == num_train_timesteps -> DDPM, fewer -> DDIM
+    # default at inference; == num_train_timesteps -> DDPM, fewer -> DDIM. DDIM-16: 85% on peg_in_hole at 45 ms a
+    # chunk against DDPM-100's 75% at 234 ms (results/denoise_steps/peg_in_hole.csv, bench.denoise_steps)
+    num_inference_steps: int = 16
     # the sampler uses sample_eps_scale * eps_theta (1: the ordinary sampler; the released DP-AG code's sampler
     # passes its noise/0.4-trained output, about 2.5 eps, to the scheduler: a lower-temperature sampler)
     sample_eps_scale: float = 1.0
