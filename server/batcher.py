@@ -21,7 +21,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from server import sampler
 from server.errors import ApiError
 from server.metrics import Metrics
 from server.runtime import OrtPolicy
@@ -77,9 +76,6 @@ class Batcher:
         # whether requests overlapped lately (last batch > 1, or work queued while it computed): only then is
         # it worth holding a request for up to max_queue_delay; a lone client in request-response never waits
         self._overlap = True
-        b = policy.bundle
-        self._noise_args = (b.horizon, b.action_dim)
-        self._k = b.num_train_timesteps
         self._thread = threading.Thread(target=self._run, name=f"dpag-batcher-{name}", daemon=True)
         self._thread.start()
 
@@ -176,7 +172,7 @@ class Batcher:
         t0 = time.perf_counter()
         try:
             obs = {k: np.stack([j.obs[k] for j in live]) for k in live[0].obs}
-            noise = np.stack([sampler.draw_noise(j.seed, *self._noise_args, j.num_steps, self._k) for j in live])
+            noise = self.policy.noise([j.seed for j in live], live[0].num_steps)
             prefixes = [j.prefix for j in live]
             actions = self.policy.predict(
                 obs, noise, live[0].num_steps, prefixes if any(p is not None and len(p) for p in prefixes) else None

@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from client.protocol import ObsSpec, check_n_action_steps
+from server.sampler import Consistency
 
 FORMAT_VERSION = 1
 MODEL_JSON = "model.json"
@@ -35,6 +36,7 @@ NOISE_PRED = "noise_pred.onnx"
 OBS_DTYPES = ("float32", "uint8")
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]{0,127}$")
 _SHA_RE = re.compile(r"^[0-9a-f]{64}$")
+SCHEDULER_TYPES = ("ddpm", "consistency")  # ddpm: DDPM at K steps, DDIM below; consistency: a distilled student
 
 
 class BundleError(ValueError):
@@ -109,6 +111,22 @@ class BundleMeta:
     clip_sample: bool = True
     clip_sample_range: float = 1.0
     training: Mapping[str, Any] = field(default_factory=dict)  # free-form summary: task, epochs, losses, ...
+    consistency: Consistency | None = None  # a consistency-distilled student's sampler (training.distill)
+
+    def scheduler_json(self) -> dict[str, Any]:
+        out: dict[str, Any] = {
+            "type": "ddpm" if self.consistency is None else "consistency",
+            "num_train_timesteps": self.num_train_timesteps,
+            "beta_schedule": "squaredcos_cap_v2",
+            "prediction_type": "epsilon",
+            "clip_sample": self.clip_sample,
+            "clip_sample_range": self.clip_sample_range,
+        }
+        if self.consistency is not None:
+            out["timesteps"] = list(self.consistency.timesteps)
+            out["sigma_data"] = self.consistency.sigma_data
+            out["timestep_scaling"] = self.consistency.timestep_scaling
+        return out
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -121,18 +139,30 @@ class BundleMeta:
             "horizon": self.horizon,
             "n_obs_steps": self.n_obs_steps,
             "n_action_steps": self.n_action_steps,
-            "scheduler": {
-                "type": "ddpm",
-                "num_train_timesteps": self.num_train_timesteps,
-                "beta_schedule": "squaredcos_cap_v2",
-                "prediction_type": "epsilon",
-                "clip_sample": self.clip_sample,
-                "clip_sample_range": self.clip_sample_range,
-            },
+            "scheduler": self.scheduler_json(),
             "inference": {"default_steps": self.default_steps, "max_steps": self.max_steps},
             "normalizer": json.loads(json.dumps(self.normalizer)),
             "training": json.loads(json.dumps(self.training)),
         }
+
+
+def scheduler_consistency(sch: Mapping) -> Consistency | None:
+    """The consistency sampler a model.json scheduler section describes (None for type ddpm)."""
+    if sch.get("type") != "consistency":
+        return None
+    grid = _field(sch, "timesteps", "scheduler")
+    if not isinstance(grid, list) or not all(isinstance(t, int) and not isinstance(t, bool) for t in grid):
+        raise BundleError(f"field scheduler.timesteps must be a list of integers, got {grid!r:.80}")
+    values = []
+    for key in ("sigma_data", "timestep_scaling"):
+        v = _field(sch, key, "scheduler")
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise BundleError(f"field scheduler.{key} must be a number, got {v!r:.40}")
+        values.append(float(v))
+    try:
+        return Consistency(tuple(grid), *values)
+    except ValueError as e:
+        raise BundleError(f"field scheduler: {e}") from None
 
 
 def validate_meta(meta: Mapping, *, require_files: bool = True) -> None:
@@ -171,13 +201,22 @@ def validate_meta(meta: Mapping, *, require_files: bool = True) -> None:
     except ValueError as e:
         raise BundleError(str(e)) from None
     sch = _field(meta, "scheduler", w)
-    for key, want in (("type", "ddpm"), ("beta_schedule", "squaredcos_cap_v2"), ("prediction_type", "epsilon")):
+    kind = _field(sch, "type", "scheduler")
+    if kind not in SCHEDULER_TYPES:
+        raise BundleError(f"field scheduler.type must be one of {list(SCHEDULER_TYPES)}, got {kind!r}")
+    for key, want in (("beta_schedule", "squaredcos_cap_v2"), ("prediction_type", "epsilon")):
         got = _field(sch, key, "scheduler")
         if got != want:
             raise BundleError(
                 f"field scheduler.{key} must be {want!r} (the only one this server implements), got {got!r}"
             )
     k = _int(sch, "num_train_timesteps", "scheduler")
+    most = k
+    consistency = scheduler_consistency(sch)
+    if consistency is not None:
+        if consistency.timesteps[-1] >= k:
+            raise BundleError(f"field scheduler.timesteps must lie in [0, {k}), got {list(consistency.timesteps)}")
+        most = len(consistency.timesteps)
     if not isinstance(_field(sch, "clip_sample", "scheduler"), bool):
         raise BundleError("field scheduler.clip_sample must be true or false")
     cr = _field(sch, "clip_sample_range", "scheduler")
@@ -186,8 +225,9 @@ def validate_meta(meta: Mapping, *, require_files: bool = True) -> None:
     inf = _field(meta, "inference", w)
     d = _int(inf, "default_steps", "inference")
     m = _int(inf, "max_steps", "inference")
-    if not d <= m <= k:
-        raise BundleError(f"need inference.default_steps ({d}) <= max_steps ({m}) <= num_train_timesteps ({k})")
+    if not d <= m <= most:
+        bound = "num_train_timesteps" if kind == "ddpm" else "len(scheduler.timesteps)"
+        raise BundleError(f"need inference.default_steps ({d}) <= max_steps ({m}) <= {bound} ({most})")
     norm = _field(meta, "normalizer", w)
     act = _field(norm, "action", "normalizer")
     _floats(_field(act, "scale", "normalizer.action"), a, "normalizer.action.scale", nonzero=True)
@@ -278,6 +318,11 @@ class Bundle:
     @property
     def default_steps(self) -> int:
         return self.meta["inference"]["default_steps"]
+
+    @functools.cached_property
+    def consistency(self) -> Consistency | None:
+        """A distilled student's sampler, or None for DDPM / DDIM."""
+        return scheduler_consistency(self.meta["scheduler"])
 
     @property
     def max_steps(self) -> int:

@@ -27,9 +27,9 @@ class OrtPolicy:
     """A bundle made runnable on onnxruntime: observations + noise -> unnormalised action chunks.
 
     ``predict(obs, noise, num_steps)``: ``obs`` maps every obs key to (B, n_obs_steps, *shape) (cast to the
-    spec dtype), ``noise`` is float32 (B, n_noise, horizon, action_dim) with n_noise = K for DDPM
-    (num_steps == K) else 1 (see :func:`server.sampler.draw_noise`); returns float32 (B, horizon, action_dim)
-    in the env's units.  Thread-safe (onnxruntime sessions are).
+    spec dtype), ``noise`` is float32 (B, n_noise, horizon, action_dim) as :meth:`noise` draws it (n_noise = K
+    for DDPM, 1 for DDIM, n for a student's n steps: :func:`server.sampler.n_noise`); returns float32
+    (B, horizon, action_dim) in the env's units.  Thread-safe (onnxruntime sessions are).
     """
 
     def __init__(
@@ -62,6 +62,7 @@ class OrtPolicy:
         b = self.bundle
         sch = b.meta["scheduler"]
         self.ac = sampler.alphas_cumprod(sch["num_train_timesteps"])
+        self.consistency = b.consistency
         self.clip_sample = sch["clip_sample"]
         self.clip_range = float(sch["clip_sample_range"])
         scale, offset, self.action_reference = b.action_decoding
@@ -88,7 +89,10 @@ class OrtPolicy:
         """Stacked per-seed noise, float32 (len(seeds), n_noise, horizon, action_dim)."""
         b = self.bundle
         return np.stack(
-            [sampler.draw_noise(s, b.horizon, b.action_dim, num_steps, b.num_train_timesteps) for s in seeds]
+            [
+                sampler.draw_noise(s, b.horizon, b.action_dim, num_steps, b.num_train_timesteps, self.consistency)
+                for s in seeds
+            ]
         )
 
     def encode(self, obs: Mapping[str, np.ndarray]) -> np.ndarray:
@@ -155,7 +159,9 @@ class OrtPolicy:
 
         reference = self.reference(obs)
         known, mask = self.inpainting(prefixes, reference) if prefixes is not None else (None, None)
-        x = sampler.sample(eps_fn, noise, num_steps, self.ac, self.clip_sample, self.clip_range, known, mask)
+        x = sampler.sample(
+            eps_fn, noise, num_steps, self.ac, self.clip_sample, self.clip_range, known, mask, self.consistency
+        )
         if normalized:
             return x
         actions = ((x - self.offset) / self.scale + reference).astype(np.float32, copy=False)

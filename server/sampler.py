@@ -1,18 +1,24 @@
-"""Numpy diffusion sampler: the noise schedule, per-seed noise and DDPM / DDIM sampling.
+"""Numpy diffusion sampler: the noise schedule, per-seed noise, and DDPM / DDIM / consistency sampling.
 
 Exactly the sampler contract of the team conventions (the torch twin in training/ must agree to ~1e-6):
 coefficients are float64 python floats (``math``, never ``np.float64``, so that float32 arrays stay
 float32 under NEP 50), arrays are float32, and the timestep is fed to the network as int64.
 
 Noise for one request with seed ``s``: ``rng = np.random.default_rng(s)``; row 0 is ``x_T``; for DDPM
-rows ``1..K-1`` are ``z_{K-1} .. z_1`` in that order.  So a request's answer depends on its seed only,
-never on which batch it was computed in.
+rows ``1..K-1`` are ``z_{K-1} .. z_1`` in that order; for a consistency student's n-step sampling rows
+``1..n-1`` re-noise its estimate before steps 2..n. So a request's answer depends on its seed only, never on
+which batch it was computed in.
+
+A consistency student (``training.distill``, :class:`Consistency`) predicts eps with the teacher's network; its
+consistency function is f(x_t, t) = c_skip(t) x_t + c_out(t) x0(x_t, eps), with x0 the usual estimate and
+LCM's boundary scalings (``c_skip(0) = 1``, ``c_out(0) = 0``, so f(x, 0) = x).
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -33,36 +39,84 @@ def alphas_cumprod(num_train_timesteps: int) -> np.ndarray:
     return np.cumprod(1.0 - betas)
 
 
+@dataclass(frozen=True)
+class Consistency:
+    """How a consistency-distilled student samples (model.json's scheduler of type "consistency").
+
+    ``timesteps``: the ascending grid it was distilled on (the teacher's DDIM grid; its first is 0), so at
+    most ``len(timesteps)`` steps. ``sigma_data`` and ``timestep_scaling``: the boundary scalings' constants."""
+
+    timesteps: tuple[int, ...]
+    sigma_data: float = 0.5
+    timestep_scaling: float = 10.0
+
+    def __post_init__(self) -> None:
+        grid = self.timesteps
+        if not grid or grid[0] != 0 or any(b <= a for a, b in zip(grid, grid[1:])):
+            raise ValueError(f"consistency timesteps must be ascending integers from 0, got {list(grid)}")
+        if not (self.sigma_data > 0 and self.timestep_scaling > 0):
+            raise ValueError("consistency sigma_data and timestep_scaling must be positive")
+
+    def scalings(self, t: int) -> tuple[float, float]:
+        """(c_skip, c_out) at timestep ``t``: c_skip = s^2 / ((k t)^2 + s^2), c_out = k t / sqrt((k t)^2 + s^2)."""
+        kt = self.timestep_scaling * t
+        d = kt * kt + self.sigma_data**2
+        return self.sigma_data**2 / d, kt / math.sqrt(d)
+
+    def visited(self, num_steps: int) -> list[int]:
+        """The grid timesteps an n-step sampling visits, first to last: n of them spread from the top down."""
+        n = len(self.timesteps)
+        return [self.timesteps[n - 1 - (i * n) // int(num_steps)] for i in range(int(num_steps))]
+
+
 def is_ddpm(num_steps: int, num_train_timesteps: int) -> bool:
     return int(num_steps) == int(num_train_timesteps)
 
 
-def n_noise(num_steps: int, num_train_timesteps: int) -> int:
-    """Rows of noise one request needs: K for DDPM (x_T and z_{K-1}..z_1), 1 for DDIM (x_T)."""
-    check_steps(num_steps, num_train_timesteps)
+def max_steps(num_train_timesteps: int, consistency: Consistency | None = None) -> int:
+    """The most steps a scheduler samples with: K (DDPM), or a student's grid size."""
+    return len(consistency.timesteps) if consistency is not None else int(num_train_timesteps)
+
+
+def n_noise(num_steps: int, num_train_timesteps: int, consistency: Consistency | None = None) -> int:
+    """Rows of noise one request needs: K for DDPM (x_T and z_{K-1}..z_1), 1 for DDIM (x_T), n for an n-step
+    consistency sampling (x_T and a re-noising draw before each later step)."""
+    check_steps(num_steps, num_train_timesteps, consistency)
+    if consistency is not None:
+        return int(num_steps)
     return int(num_train_timesteps) if is_ddpm(num_steps, num_train_timesteps) else 1
 
 
-def check_steps(num_steps: int, num_train_timesteps: int) -> None:
+def check_steps(num_steps: int, num_train_timesteps: int, consistency: Consistency | None = None) -> None:
     if isinstance(num_steps, bool) or not isinstance(num_steps, (int, np.integer)):
         raise ValueError(f"num_steps must be an integer, got {type(num_steps).__name__}")
-    if not 1 <= int(num_steps) <= int(num_train_timesteps):
-        raise ValueError(f"num_steps must be in [1, {num_train_timesteps}], got {num_steps}")
+    most = max_steps(num_train_timesteps, consistency)
+    if not 1 <= int(num_steps) <= most:
+        raise ValueError(f"num_steps must be in [1, {most}], got {num_steps}")
 
 
-def draw_noise(seed: int, horizon: int, action_dim: int, num_steps: int, num_train_timesteps: int) -> np.ndarray:
+def draw_noise(
+    seed: int,
+    horizon: int,
+    action_dim: int,
+    num_steps: int,
+    num_train_timesteps: int,
+    consistency: Consistency | None = None,
+) -> np.ndarray:
     """The noise of one request: float32 (n_noise, horizon, action_dim), reproducible from ``seed``."""
     rng = np.random.default_rng(seed)
-    rows = n_noise(num_steps, num_train_timesteps)
+    rows = n_noise(num_steps, num_train_timesteps, consistency)
     out = np.empty((rows, horizon, action_dim), dtype=np.float32)
     for j in range(rows):
         out[j] = rng.standard_normal((horizon, action_dim), dtype=np.float32)
     return out
 
 
-def timesteps(num_steps: int, num_train_timesteps: int) -> list[int]:
+def timesteps(num_steps: int, num_train_timesteps: int, consistency: Consistency | None = None) -> list[int]:
     """The timesteps visited, first to last."""
-    check_steps(num_steps, num_train_timesteps)
+    check_steps(num_steps, num_train_timesteps, consistency)
+    if consistency is not None:
+        return consistency.visited(num_steps)
     k = int(num_train_timesteps)
     if is_ddpm(num_steps, k):
         return list(range(k - 1, -1, -1))
@@ -86,19 +140,22 @@ def sample(
     clip_range: float = 1.0,
     known: np.ndarray | None = None,
     mask: np.ndarray | None = None,
+    consistency: Consistency | None = None,
 ) -> np.ndarray:
     """Run the reverse process; ``noise`` is float32 (B, n_noise, H, A); returns normalised x_0 float32 (B, H, A).
 
-    ``ac`` is :func:`alphas_cumprod` of the scheduler; ``num_steps == len(ac)`` is DDPM, fewer is DDIM (eta 0).
+    ``ac`` is :func:`alphas_cumprod` of the scheduler; ``num_steps == len(ac)`` is DDPM, fewer is DDIM (eta 0);
+    with ``consistency``, a student's multistep consistency sampling: at each visited timestep x_0 = f(x_t, t)
+    (clipped), then x_0 forward-noised to the next visited timestep with the next noise row.
     Inpainting (real-time chunking): ``known`` float32 (B, H, A) normalised values and ``mask`` bool (B, H, 1)
     the rows they fix. Before every network call the masked rows of x_t are replaced by ``known`` noised to
     that step's level (:func:`inpaint`), and after the last step by ``known`` itself. An all-False mask gives
     the plain chunk bit for bit.
     """
     k = len(ac)
-    check_steps(num_steps, k)
+    check_steps(num_steps, k, consistency)
     noise = np.asarray(noise, dtype=np.float32)
-    want = n_noise(num_steps, k)
+    want = n_noise(num_steps, k, consistency)
     if noise.ndim != 4 or noise.shape[1] != want:
         raise ValueError(f"noise must be (B, {want}, horizon, action_dim) for num_steps={num_steps}, got {noise.shape}")
     b = noise.shape[0]
@@ -115,10 +172,23 @@ def sample(
     def impose(v: np.ndarray, a_t: float) -> np.ndarray:
         return v if mask is None or known is None else inpaint(v, known, mask, x_t_noise, a_t)
 
-    if is_ddpm(num_steps, k):
-        for t in range(k - 1, -1, -1):
+    if consistency is not None:
+        visited = consistency.visited(num_steps)
+        for i, t in enumerate(visited):
             x = impose(x, float(ac[t]))
             eps: np.ndarray = np.asarray(eps_fn(x, np.full((b,), t, dtype=np.int64)), dtype=np.float32)
+            a_t = float(ac[t])
+            c_skip, c_out = consistency.scalings(t)
+            x0 = clip(c_skip * x + c_out * ((x - math.sqrt(1.0 - a_t) * eps) / math.sqrt(a_t)))
+            if i + 1 < len(visited):
+                a_next = float(ac[visited[i + 1]])
+                x = math.sqrt(a_next) * x0 + math.sqrt(1.0 - a_next) * noise[:, i + 1]
+            else:
+                x = x0
+    elif is_ddpm(num_steps, k):
+        for t in range(k - 1, -1, -1):
+            x = impose(x, float(ac[t]))
+            eps = np.asarray(eps_fn(x, np.full((b,), t, dtype=np.int64)), dtype=np.float32)
             a_t = float(ac[t])
             a_prev = float(ac[t - 1]) if t > 0 else 1.0
             b_t = 1.0 - a_t

@@ -83,6 +83,56 @@ def tiny_bundle(tmp_path_factory, tiny_run) -> Path:
     return out
 
 
+#: training.distill's flags for the tiny teacher: enough steps on the reaching data to move the student
+TINY_DISTILL_ARGS = ("--batch-size", "16", "--lr", "1e-3", "--warmup-steps", "10", "--val-batches", "1")
+
+
+@pytest.fixture(scope="session")
+def tiny_teacher(tmp_path_factory, reaching_zarr) -> Path:
+    """A DP run trained on the reaching data long enough for its DDIM-16 chunks to differ from its 1-step ones
+    (tiny_run's 5 epochs do not: there is nothing to distil)."""
+    out = tmp_path_factory.mktemp("runs") / "tiny_teacher"
+    run_cli(
+        "training.train",
+        "--data",
+        str(reaching_zarr),
+        "--out",
+        str(out),
+        "--algo",
+        "dp",
+        "--epochs",
+        "30",
+        *TINY_TRAIN_ARGS,
+    )
+    return out
+
+
+@pytest.fixture(scope="session")
+def tiny_student(tmp_path_factory, tiny_teacher) -> Path:
+    """tiny_teacher distilled by training.distill into a consistency student (1 step by default)."""
+    out = tmp_path_factory.mktemp("runs") / "tiny_student"
+    run_cli(
+        "training.distill",
+        str(tiny_teacher),
+        "--out",
+        str(out),
+        "--epochs",
+        "8",
+        "--val-every",
+        "8",
+        *TINY_DISTILL_ARGS,
+    )
+    return out
+
+
+@pytest.fixture(scope="session")
+def student_bundle(tmp_path_factory, tiny_student) -> Path:
+    """tiny_student exported by training.export into <models_dir>/tiny_student/1."""
+    out = tmp_path_factory.mktemp("models") / "tiny_student" / "1"
+    run_cli("training.export", str(tiny_student), "--out", str(out))
+    return out
+
+
 @pytest.fixture(scope="session")
 def tiny_torch_policy(tiny_run):
     """The PyTorch EMA policy that tiny_bundle was exported from (eval mode)."""
@@ -140,7 +190,17 @@ def models_dir(source_bundle, tmp_path) -> Path:
 
 # fixtures whose cost makes every test that uses them slow: a model trained in the session, or scripted-expert
 # episodes (tests/test_chunk_rows.py's oracle episode, tests/test_sim_collect.py's recorded demos)
-SLOW_FIXTURES = {"tiny_run", "tiny_bundle", "tiny_torch_policy", "ur5_bundle", "expert_episode", "peg_zarr"}
+SLOW_FIXTURES = {
+    "tiny_run",
+    "tiny_bundle",
+    "tiny_torch_policy",
+    "tiny_teacher",
+    "tiny_student",
+    "student_bundle",
+    "ur5_bundle",
+    "expert_episode",
+    "peg_zarr",
+}
 
 
 def pytest_collection_modifyitems(items):

@@ -356,3 +356,41 @@ def test_delayed_episode_serves_each_chunk_from_tick_k_plus_1_plus_d(d):
     first_new = 5 + d
     assert env.actions[:first_new] == [float(t) for t in range(first_new)]
     assert env.actions[first_new] == 40.0 + 1 + d
+
+
+def test_a_distilled_student_inpaints_as_the_ddim_sampler_does(student_bundle, tiny_student):
+    """The consistency sampler conditions on a prefix as DDIM does: before every network call the prefix rows of
+    x_t are the prefix noised to that timestep with the request's x_T noise, and the answer's rows are the prefix."""
+    from training.export import load_policy
+
+    b = read_bundle(student_bundle)
+    pol = OrtPolicy(b, intra_op_threads=1)
+    policy = load_policy(tiny_student)[0]
+    obs = example_obs(policy, 1, seed=3)
+    prefix = a_prefix(b, 3)
+    rows = prefix_rows(b.n_obs_steps, 3)
+    scale = policy.action_normalizer.action_scale.numpy()
+    for steps in (1, 2, 4):
+        noise = pol.noise([7], steps)
+        plain = pol.predict(obs, noise, steps)
+        assert np.array_equal(pol.predict(obs, noise, steps, [np.zeros((0, b.action_dim), np.float32)]), plain)
+        got = pol.predict(obs, noise, steps, [prefix])[0]
+        assert np.array_equal(got[rows], prefix)
+        assert not np.allclose(got[rows.stop :], plain[0][rows.stop :], atol=1e-6)
+        known, mask = pol.inpainting([prefix])
+        want = policy.predict_action(
+            {k: torch.from_numpy(v) for k, v in obs.items()},
+            noise=torch.from_numpy(noise),
+            num_steps=steps,
+            known=torch.from_numpy(known),
+            mask=torch.from_numpy(mask),
+        )[0].numpy()
+        assert np.abs((got - want) * scale).max() <= 1e-4, steps
+    obs4 = example_obs(policy, 4, seed=5)
+    seeds, prefixes = [10, 11, 12, 13], [None, prefix[:1], None, prefix]
+    batch = pol.predict(obs4, pol.noise(seeds, 2), 2, prefixes)
+    for i, (seed, p) in enumerate(zip(seeds, prefixes)):
+        solo = pol.predict({k: v[i : i + 1] for k, v in obs4.items()}, pol.noise([seed], 2), 2, [p])[0]
+        np.testing.assert_allclose(batch[i], solo, atol=1e-4)
+        if p is not None:
+            assert np.array_equal(batch[i][prefix_rows(b.n_obs_steps, len(p))], p)

@@ -143,6 +143,29 @@ def _edit_meta(path, fn):
         (lambda p: _edit_meta(p, lambda m: m["scheduler"].update(prediction_type="sample")), "prediction_type"),
         (lambda p: _edit_meta(p, lambda m: m["obs_spec"]["image"].update(dtype="float64")), "obs_spec['image'].dtype"),
         (lambda p: _edit_meta(p, lambda m: m["inference"].update(max_steps=101)), "max_steps (101)"),
+        (lambda p: _edit_meta(p, lambda m: m["scheduler"].update(type="euler")), "scheduler.type must be one of"),
+        (
+            lambda p: _edit_meta(p, lambda m: m["scheduler"].update(type="consistency")),
+            "missing field scheduler.timesteps",
+        ),
+        (
+            lambda p: _edit_meta(
+                p,
+                lambda m: m["scheduler"].update(
+                    type="consistency", timesteps=[0, 50, 20], sigma_data=0.5, timestep_scaling=10.0
+                ),
+            ),
+            "ascending integers from 0",
+        ),
+        (
+            lambda p: _edit_meta(
+                p,
+                lambda m: m["scheduler"].update(
+                    type="consistency", timesteps=[0, 50], sigma_data=0.5, timestep_scaling=10.0
+                ),
+            ),
+            "<= len(scheduler.timesteps) (2)",
+        ),
         (lambda p: _edit_meta(p, lambda m: m["normalizer"]["action"].update(scale=[1.0])), "normalizer.action.scale"),
         (lambda p: _edit_meta(p, lambda m: m["files"].pop("noise_pred.onnx")), "files lists no noise_pred.onnx"),
         # horizon 8, n_obs_steps 2: at most 7 rows run (the old check let 8 through)

@@ -13,6 +13,7 @@ import math
 from dataclasses import dataclass, field
 
 from client.protocol import check_n_action_steps
+from server.sampler import Consistency, max_steps
 
 PRESETS = ("paper", "reference")
 ALGOS = ("dp", "dpag")
@@ -84,6 +85,11 @@ class PolicyConfig:
     # default at inference; == num_train_timesteps -> DDPM, fewer -> DDIM. DDIM-16: 85% on peg_in_hole at 45 ms a
     # chunk against DDPM-100's 75% at 234 ms (results/denoise_steps/peg_in_hole.csv, bench.denoise_steps)
     num_inference_steps: int = 16
+    # a consistency-distilled student (training.distill): the ascending timestep grid it was distilled on (its
+    # sampler's server.sampler.Consistency; at most len(grid) steps); empty for a DDPM-trained policy
+    consistency_timesteps: tuple[int, ...] = ()
+    consistency_sigma_data: float = 0.5  # the boundary scalings' sigma_data (LCM's 0.5)
+    consistency_timestep_scaling: float = 10.0  # ... and timestep scaling (LCM's 10)
     # the sampler uses sample_eps_scale * eps_theta (1: the ordinary sampler; the released DP-AG code's sampler
     # passes its noise/0.4-trained output, about 2.5 eps, to the scheduler: a lower-temperature sampler)
     sample_eps_scale: float = 1.0
@@ -167,8 +173,13 @@ class PolicyConfig:
         for name in ("dp_reduction", "kl_reduction"):
             if getattr(self, name) not in REDUCTIONS:
                 raise ValueError(f"{name} must be one of {REDUCTIONS}, got {getattr(self, name)!r}")
-        if not 1 <= self.num_inference_steps <= self.num_train_timesteps:
-            raise ValueError(f"num_inference_steps must be in [1, {self.num_train_timesteps}]")
+        self.consistency_timesteps = tuple(self.consistency_timesteps)
+        consistency = self.consistency  # checks the grid
+        if consistency is not None and consistency.timesteps[-1] >= self.num_train_timesteps:
+            raise ValueError(f"consistency_timesteps must lie in [0, {self.num_train_timesteps})")
+        most = max_steps(self.num_train_timesteps, consistency)
+        if not 1 <= self.num_inference_steps <= most:
+            raise ValueError(f"num_inference_steps must be in [1, {most}]")
         self.down_dims = tuple(self.down_dims)
         self.logvar_clamp = tuple(self.logvar_clamp)
         if self.crop_shape is not None:
@@ -190,6 +201,13 @@ class PolicyConfig:
     @property
     def reference(self) -> bool:
         return self.preset == "reference"
+
+    @property
+    def consistency(self) -> Consistency | None:
+        """The student's sampler, or None for a policy that samples with DDPM / DDIM."""
+        if not self.consistency_timesteps:
+            return None
+        return Consistency(self.consistency_timesteps, self.consistency_sigma_data, self.consistency_timestep_scaling)
 
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self), indent=2)

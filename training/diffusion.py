@@ -1,9 +1,10 @@
-"""DDPM noise schedule and the DDPM / DDIM samplers in torch.
+"""DDPM noise schedule and the DDPM / DDIM / consistency samplers in torch.
 
 The numpy twin in `server/sampler.py` runs the same arithmetic on onnxruntime outputs; export checks that the
 two agree. Conventions (diffusers' DDPMScheduler with fixed_small variance, DDIMScheduler with eta = 0,
-set_alpha_to_one and "leading" spacing, epsilon prediction, x0 clipped to [-clip, clip]) are written out in
-`server/sampler.py`'s docstring.
+set_alpha_to_one and "leading" spacing, epsilon prediction, x0 clipped to [-clip, clip]; a distilled student's
+consistency function and multistep sampling) are written out in `server/sampler.py`'s docstring, which also
+owns the noise rows a request needs (`server.sampler.n_noise`) and the student's grid (`Consistency`).
 """
 
 from __future__ import annotations
@@ -13,6 +14,8 @@ from collections.abc import Callable
 
 import numpy as np
 import torch
+
+from server.sampler import Consistency, n_noise
 
 
 def squaredcos_cap_v2(num_train_timesteps: int, max_beta: float = 0.999) -> np.ndarray:
@@ -37,9 +40,16 @@ def add_noise(x0: torch.Tensor, noise: torch.Tensor, t: torch.Tensor, ac: torch.
     return a.sqrt() * x0 + (1 - a).sqrt() * noise
 
 
-def n_noise(num_steps: int, num_train_timesteps: int) -> int:
-    """Noise rows a request consumes: x_T, plus one per stochastic DDPM step."""
-    return num_train_timesteps if num_steps == num_train_timesteps else 1
+def consistency_function(
+    x: torch.Tensor, eps: torch.Tensor, t: torch.Tensor, ac: torch.Tensor, consistency: Consistency
+) -> torch.Tensor:
+    """f(x_t, t) = c_skip(t) x_t + c_out(t) x0(x_t, eps) per batch row (`server.sampler.Consistency.scalings`);
+    unclipped, as distillation trains it."""
+    shape = (-1, *([1] * (x.dim() - 1)))
+    a = ac[t].view(shape).to(x.dtype)
+    scalings = torch.tensor([consistency.scalings(int(i)) for i in t.tolist()], dtype=x.dtype, device=x.device)
+    c_skip, c_out = scalings[:, 0].view(shape), scalings[:, 1].view(shape)
+    return c_skip * x + c_out * (x - (1 - a).sqrt() * eps) / a.sqrt()
 
 
 def sample(
@@ -50,8 +60,10 @@ def sample(
     clip: float = 1.0,
     known: torch.Tensor | None = None,
     mask: torch.Tensor | None = None,
+    consistency: Consistency | None = None,
 ) -> torch.Tensor:
-    """Run the reverse process. `denoise(x, t_batch) -> eps`; `noise` is (B, n_noise, H, A) (see `n_noise`).
+    """Run the reverse process. `denoise(x, t_batch) -> eps`; `noise` is (B, n_noise, H, A) (see `n_noise`);
+    `consistency`: a distilled student's multistep sampling, as `server.sampler.sample` runs it.
 
     `known` (B, H, A) and `mask` (B, H, 1) bool inpaint rows as `server.sampler.sample` does: before every
     network call the masked rows of x_t are `known` noised to that step's level with the request's x_T noise,
@@ -65,12 +77,25 @@ def sample(
         level = known if a_t >= 1.0 else math.sqrt(a_t) * known + math.sqrt(1 - a_t) * x_t_noise
         return torch.where(mask, level, v)
 
-    if not 1 <= num_steps <= k:
-        raise ValueError(f"num_steps must be in [1, {k}], got {num_steps}")
-    if noise.shape[1] != n_noise(num_steps, k):
-        raise ValueError(f"noise has {noise.shape[1]} rows, {n_noise(num_steps, k)} needed for {num_steps} steps")
+    rows = n_noise(num_steps, k, consistency)
+    if noise.shape[1] != rows:
+        raise ValueError(f"noise has {noise.shape[1]} rows, {rows} needed for {num_steps} steps")
     x = noise[:, 0]
     b = x.shape[0]
+    if consistency is not None:
+        visited = consistency.visited(num_steps)
+        for i, t in enumerate(visited):
+            x = impose(x, float(ac[t]))
+            eps = denoise(x, torch.full((b,), t, dtype=torch.long, device=x.device))
+            a_t = float(ac[t])
+            c_skip, c_out = consistency.scalings(t)
+            x0 = (c_skip * x + c_out * ((x - math.sqrt(1 - a_t) * eps) / math.sqrt(a_t))).clamp(-clip, clip)
+            if i + 1 < len(visited):
+                a_next = float(ac[visited[i + 1]])
+                x = math.sqrt(a_next) * x0 + math.sqrt(1 - a_next) * noise[:, i + 1]
+            else:
+                x = x0
+        return impose(x, 1.0)
     if num_steps == k:
         for t in range(k - 1, -1, -1):
             x = impose(x, float(ac[t]))

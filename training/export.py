@@ -8,7 +8,8 @@ global condition; normalisation and centre crop inside) and `noise_pred.onnx` (t
 `noise_pred.onnx` is `ConditionalUnet1D.forward` written channel-last (`training/onnx_graphs.py` says why and how).
 Before anything is written to OUT, the chunk sampled by onnxruntime (server.runtime.open_policy, the server's
 runtime) and by PyTorch from the same observations and the same noise must agree within --tolerance (max abs,
-normalised units) for batch 1 and 4, DDPM and DDIM; otherwise export fails and says by how much.
+normalised units) for batch 1 and 4, DDPM and DDIM (a distilled student: 1 step, its default and its most);
+otherwise export fails and says by how much.
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ import torch
 from client.protocol import check_n_action_steps
 from server import bundle as bundle_lib
 from server.runtime import open_policy
+from server.sampler import max_steps
 from training.config import PolicyConfig
 from training.model import DiffusionPolicy
 from training.onnx_graphs import NoisePredGraph, ObsEncoderGraph
@@ -120,11 +122,25 @@ def parity(policy: DiffusionPolicy, ort_policy: OrtPolicy, steps: list[int]) -> 
                 {
                     "batch": batch,
                     "steps": n,
-                    "sampler": "DDPM" if n == cfg.num_train_timesteps else "DDIM",
+                    "sampler": sampler_name(cfg, n),
                     "max_abs_diff": float(np.abs(got - ref).max()),
                 }
             )
     return rows
+
+
+def sampler_name(cfg: PolicyConfig, num_steps: int) -> str:
+    if cfg.consistency is not None:
+        return "consistency"
+    return "DDPM" if num_steps == cfg.num_train_timesteps else "DDIM"
+
+
+def parity_steps(cfg: PolicyConfig, default_steps: int) -> list[int]:
+    """The samplers export checks: DDPM and a DDIM (the default's when it is one), or a student's 1 step, its
+    default and its most."""
+    if cfg.consistency is not None:
+        return sorted({1, default_steps, len(cfg.consistency.timesteps)})
+    return [cfg.num_train_timesteps, default_steps if default_steps < cfg.num_train_timesteps else 10]
 
 
 def bundle_meta(
@@ -162,7 +178,8 @@ def bundle_meta(
         num_train_timesteps=cfg.num_train_timesteps,
         clip_sample_range=cfg.clip_sample_range,
         default_steps=default_steps,
-        max_steps=cfg.num_train_timesteps,
+        max_steps=max_steps(cfg.num_train_timesteps, cfg.consistency),
+        consistency=cfg.consistency,
         normalizer=policy.normalizer_stats(),
         training={
             "task": extra.get("task", ""),
@@ -188,14 +205,13 @@ def export(
     policy, config = load_policy(run_dir, checkpoint, sample_eps_scale)
     cfg = policy.cfg
     default_steps = default_steps or cfg.num_inference_steps
-    ddim = default_steps if default_steps < cfg.num_train_timesteps else 10
     staging = Path(tempfile.mkdtemp(prefix=".export-", dir=out.parent if out.parent.exists() else None))
     try:
         export_onnx(policy, staging)
         files = {f.name: f for f in staging.iterdir()}
         meta = bundle_meta(policy, config, run_dir, out.parent.name or "model", out.name, default_steps, n_action_steps)
         bundle_lib.write_bundle(staging, meta, files)
-        rows = parity(policy, open_policy(staging, intra_op_threads=1), [cfg.num_train_timesteps, ddim])
+        rows = parity(policy, open_policy(staging, intra_op_threads=1), parity_steps(cfg, default_steps))
         worst = max(r["max_abs_diff"] for r in rows)
         if worst > tolerance:
             detail = ", ".join(f"batch {r['batch']} {r['sampler']}-{r['steps']}: {r['max_abs_diff']:.2e}" for r in rows)

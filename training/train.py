@@ -29,6 +29,7 @@ import torch.distributed as dist
 from tqdm import tqdm
 
 from training import data as data_lib
+from training import diffusion
 from training.config import ALGOS, LOWDIM_ENCODERS, PRESETS, REDUCTIONS, PolicyConfig, TrainConfig
 from training.model import EMA, DiffusionPolicy
 from training.outputs import pyplot
@@ -96,7 +97,7 @@ def validation_mse(
     for chunk in idx.split(batch_size):
         b = to_device(dataset.batch(chunk.numpy()), device)
         cfg = policy.cfg
-        n = 1 if steps < cfg.num_train_timesteps else cfg.num_train_timesteps
+        n = diffusion.n_noise(steps, cfg.num_train_timesteps, cfg.consistency)
         noise = torch.randn(len(chunk), n, cfg.horizon, cfg.action_dim, generator=gen).to(device)
         pred = policy.predict_action(b["obs"], noise=noise, num_steps=steps, normalized=True)
         target = policy.encode_action(b["action"], b["obs"])
@@ -104,7 +105,14 @@ def validation_mse(
     return float(torch.cat(errs).mean())
 
 
-def plot_losses(csv_path: Path, png_path: Path, title: str) -> None:
+def plot_losses(
+    csv_path: Path,
+    png_path: Path,
+    title: str,
+    loss_keys: tuple[str, ...] = ("loss", "loss_dp", "loss_cont", "loss_kl", "loss_lh"),
+    val_keys: tuple[str, ...] = ("val_action_mse",),
+) -> None:
+    """The training losses (left) and validation figures (right) of a metrics.csv, per epoch."""
     plt = pyplot()
 
     rows = list(csv.DictReader(open(csv_path)))
@@ -112,16 +120,19 @@ def plot_losses(csv_path: Path, png_path: Path, title: str) -> None:
         return
     ep = [int(r["epoch"]) for r in rows]
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4))
-    for key in ("loss", "loss_dp", "loss_cont", "loss_kl", "loss_lh"):
+    for key in loss_keys:
         vals = [float(r[key]) if r[key] else float("nan") for r in rows]
         if not all(math.isnan(v) for v in vals):
             ax1.plot(ep, vals, label=key)
     ax1.set_xlabel("epoch"), ax1.set_ylabel("training loss"), ax1.set_yscale("symlog", linthresh=1e-2)
     ax1.legend(), ax1.grid(alpha=0.3)
-    val = [(e, float(r["val_action_mse"])) for e, r in zip(ep, rows) if r["val_action_mse"] not in ("", "nan")]
-    if val:
-        ax2.plot(*zip(*val), marker="o")
-    ax2.set_xlabel("epoch"), ax2.set_ylabel("validation action MSE (normalised)"), ax2.set_yscale("log")
+    for key in val_keys:
+        val = [(e, float(r[key])) for e, r in zip(ep, rows) if r[key] not in ("", "nan")]
+        if val:
+            ax2.plot(*zip(*val), marker="o", label=key)
+    if len(val_keys) > 1:
+        ax2.legend()
+    ax2.set_xlabel("epoch"), ax2.set_ylabel("validation MSE (normalised)"), ax2.set_yscale("log")
     ax2.grid(alpha=0.3)
     fig.suptitle(title)
     fig.tight_layout()
