@@ -1,7 +1,7 @@
 """Per action chunk: PyTorch eager vs our onnxruntime bundle vs the compute floor (prints, no asserts).
 
     python -m bench.inference [--threads 1] [--reps 3] [--cell-seconds 15] [--models small,dp]
-                              [--batches 1,8] [--steps 100,10,16] [--paths torch,ort,ort-conv1d]
+                              [--batches 1,8] [--steps 100,10,16] [--paths torch,ort,ort-conv1d,ort-fused]
 
 In one run, for the small U-Net (down_dims 64,128,256) and Diffusion Policy's 64 M-parameter U-Net
 (256,512,1024), both with random weights, a limits normaliser of random data and low-dim candy_push-like
@@ -14,6 +14,8 @@ observations ({"agent_pos": [3], "candies": [6]}, horizon 16, n_obs_steps 2, act
     ort         our bundle, server.runtime.OrtPolicy.predict (channel-last MatMul noise_pred.onnx);
     ort-conv1d  the same OrtPolicy over the plain TorchScript export of ConditionalUnet1D (Conv1d, opset 17),
                 i.e. the graph the exporter wrote before, kept here to show what the channel-last graph buys;
+    ort-fused   the bundle's encoder, then the whole DDIM loop unrolled into one graph (`FusedDDIM`): one
+                onnxruntime call per chunk instead of one per step (DDIM only);
 * the compute floor: FLOPs per chunk (torch.utils.flop_counter on the encoder and one U-Net call, times the
   steps) divided by the float32 GEMM rate measured here (torch matmul 2048^2, best of the start and the end
   of the run), and each path's ratio to it.  At batch 1 the big U-Net is bound by streaming its weights
@@ -30,6 +32,7 @@ import argparse
 import dataclasses
 import functools
 import json
+import math
 import os
 import platform
 import sys
@@ -45,17 +48,83 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from server import bundle as bundle_lib
 from server.runtime import OrtPolicy
-from server.sampler import draw_noise
+from server.sampler import draw_noise, timesteps
 from training import export as export_lib
 from training.config import PolicyConfig
 from training.model import DiffusionPolicy, limits_stats
+from training.onnx_graphs import NoisePredGraph
 
 OBS_SPEC = {
     "agent_pos": {"shape": [3], "dtype": "float32", "image": False},
     "candies": {"shape": [6], "dtype": "float32", "image": False},
 }
 MODELS = {"small": (64, 128, 256), "dp": (256, 512, 1024)}
-PATHS = {"torch": "PyTorch eager", "ort": "ORT bundle", "ort-conv1d": "ORT Conv1d graph"}
+PATHS = {"torch": "PyTorch eager", "ort": "ORT bundle", "ort-conv1d": "ORT Conv1d graph", "ort-fused": "ORT fused loop"}
+
+
+class FusedDDIM(torch.nn.Module):
+    """The whole DDIM-n loop of `server.sampler.sample` (no inpainting) unrolled into one graph around the bundle's
+    channel-last U-Net: (global_cond, x_T) -> normalised x_0, so a chunk costs one onnxruntime call per sampler
+    instead of one per step. DDPM's n = K is left out: it would hold K copies of the U-Net's nodes."""
+
+    def __init__(self, policy: DiffusionPolicy, num_steps: int):
+        super().__init__()
+        self.net = NoisePredGraph(policy)
+        ac, clip = policy.alphas_cumprod.double().numpy(), policy.cfg.clip_sample_range
+        step = policy.cfg.num_train_timesteps // num_steps
+        visited = timesteps(num_steps, len(ac))
+        self.plan = [(t, float(ac[t]), float(ac[t - step]) if t >= step else 1.0) for t in visited]
+        self.clip = float(clip)
+
+    def forward(self, global_cond: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        ones = torch.ones_like(x[:, 0, 0], dtype=torch.long)
+        for t, a_t, a_prev in self.plan:
+            eps = self.net(x, ones * t, global_cond)
+            x0 = ((x - math.sqrt(1 - a_t) * eps) / math.sqrt(a_t)).clamp(-self.clip, self.clip)
+            eps = (x - math.sqrt(a_t) * x0) / math.sqrt(1 - a_t)
+            x = math.sqrt(a_prev) * x0 + math.sqrt(1 - a_prev) * eps
+        return x
+
+
+class FusedRunner:
+    """`OrtPolicy.predict` for DDIM with the loop in one call: the bundle's encoder, then one fused graph per step
+    count (exported on first use)."""
+
+    def __init__(self, policy: DiffusionPolicy, bundle: bundle_lib.Bundle, out: Path, threads: int):
+        self.policy, self.out, self.threads = policy, out, threads
+        self.ort = OrtPolicy(bundle, intra_op_threads=threads)
+        self.sessions: dict[int, ort.InferenceSession] = {}
+        out.mkdir(parents=True, exist_ok=True)
+
+    def session(self, n: int) -> ort.InferenceSession:
+        if n not in self.sessions:
+            cfg = self.policy.cfg
+            example = export_lib.example_obs(self.policy, 2, 0)
+            cond = self.policy.global_cond({k: torch.from_numpy(v) for k, v in example.items()})
+            path = self.out / f"fused_ddim{n}.onnx"
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                torch.onnx.export(
+                    FusedDDIM(self.policy, n).eval(),
+                    (cond, torch.zeros(2, cfg.horizon, cfg.action_dim)),
+                    str(path),
+                    input_names=["global_cond", "x"],
+                    output_names=["x0"],
+                    opset_version=export_lib.OPSET,
+                    dynamo=False,
+                    dynamic_axes={k: {0: "batch"} for k in ("global_cond", "x", "x0")},
+                )
+            so = ort.SessionOptions()
+            so.intra_op_num_threads, so.inter_op_num_threads = self.threads, 1
+            so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+            self.sessions[n] = ort.InferenceSession(str(path), sess_options=so, providers=["CPUExecutionProvider"])
+        return self.sessions[n]
+
+    def predict(self, obs: dict, noise: np.ndarray, n: int) -> np.ndarray:
+        if n == self.policy.cfg.num_train_timesteps:
+            raise ValueError("the fused path runs DDIM only")
+        x = self.session(n).run(["x0"], {"global_cond": self.ort.encode(obs), "x": noise[:, 0]})[0]
+        return ((x - self.ort.offset) / self.ort.scale).astype(np.float32, copy=False)
 
 
 def make_run(run_dir: Path, down_dims: tuple[int, ...], seed: int = 0) -> None:
@@ -196,6 +265,7 @@ def main(argv=None) -> int:
     )
 
     results, info = {}, {}
+    fused_diffs: list[float] = []  # max |fused - per-step| chunk, env units, per cell
     with tempfile.TemporaryDirectory(prefix="bench-inference-") as tmp:
         tmp = Path(tmp)
         for m in models:
@@ -213,6 +283,8 @@ def main(argv=None) -> int:
             runners = {}
             if "ort" in paths:
                 runners["ort"] = OrtPolicy(bundle, intra_op_threads=threads)
+            if "ort-fused" in paths:
+                runners["ort-fused"] = FusedRunner(policy, bundle, tmp / "fused" / m, threads)
             if "ort-conv1d" in paths:
                 runners["ort-conv1d"] = OrtPolicy(
                     conv1d_bundle(policy, bundle, tmp / "conv1d" / m), intra_op_threads=threads
@@ -230,6 +302,13 @@ def main(argv=None) -> int:
                     key = (m, n, b)
                     results[key] = {"flops": f_enc + n * f_unet, "weight_bytes": n * unet_params * 4}
                     for q in paths:
+                        if q == "ort-fused" and n == K:
+                            results[key][q] = (float("nan"), 0, False)
+                            continue
+                        if q == "ort-fused":
+                            fused = runners[q].predict(obs, noise, n)
+                            per_step = runners["ort"].predict(obs, noise, n) if "ort" in runners else fused
+                            fused_diffs.append(float(np.abs(fused - per_step).max()))
                         if q == "torch":
                             torch.set_num_threads(threads)
                             noise_t, warm_t = torch.from_numpy(noise), torch.from_numpy(warm_noise)
@@ -238,7 +317,7 @@ def main(argv=None) -> int:
                         else:
                             r = runners[q]
                             fn = functools.partial(r.predict, obs, noise, n)
-                            warm = functools.partial(r.predict, obs, warm_noise, 1)
+                            warm = functools.partial(r.predict, obs, warm_noise, 1 if q != "ort-fused" else n)
                         results[key][q] = timed(fn, warm, a.reps, a.cell_seconds)
                         sec, reps, capped = results[key][q]
                         print(
@@ -253,6 +332,11 @@ def main(argv=None) -> int:
     print(f"# GEMM rate at the end of the run: {gemm1:.1f} GFLOP/s; floor uses the best, {gemm:.1f} GFLOP/s")
     print()
     _table(results, info, models, steps, batches, paths, gemm, bw, threads, K)
+    if fused_diffs:
+        print(
+            f"ORT fused loop: one onnxruntime call per chunk (DDIM unrolled); its chunks differ from the "
+            f"per-step path's by at most {max(fused_diffs):.1e} (env units)"
+        )
     return 0
 
 
