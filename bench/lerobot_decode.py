@@ -13,7 +13,6 @@ the video files decoded, which is what a training run pays once before its first
 from __future__ import annotations
 
 import argparse
-import csv
 import tempfile
 import time
 from pathlib import Path
@@ -25,6 +24,7 @@ import zarr
 from sim_robot.lerobot_dataset import VIDEO_ENCODERS, encode_video
 from training import data as data_lib
 from training import lerobot_dataset
+from training.outputs import write_csv_rows
 
 
 def best_of(repeats: int, fn) -> tuple[float, object]:
@@ -80,26 +80,23 @@ def main(argv: list[str] | None = None) -> int:
     with mock.patch.object(lerobot_dataset, "decode_video", counting):
         t_l, _ = best_of(args.repeats, lambda: data_lib.read_demonstrations(args.lerobot))
     files = len(decodes) // args.repeats
-    rows.append({"what": "read_demonstrations, zarr", "frames": total, "ms_per_frame": 1e3 * t_z / total, "mae": ""})
+    rows.append({"what": "read_demonstrations, zarr", "frames": total, "ms_per_frame": 1e3 * t_z / total, "mae": None})
     rows.append(
         {
             "what": f"read_demonstrations, LeRobot ({files} video files decoded once each)",
             "frames": total,
             "ms_per_frame": 1e3 * t_l / total,
-            "mae": "",
+            "mae": None,
         }
     )
     print(f"{'what':<62} {'frames':>7} {'ms/frame':>9} {'MAE':>6}")
     for r in rows:
-        mae = f"{r['mae']:.2f}" if r["mae"] != "" else ""
+        mae = f"{r['mae']:.2f}" if r["mae"] is not None else ""
         print(f"{r['what']:<62} {r['frames']:>7} {r['ms_per_frame']:>9.4f} {mae:>6}")
     print(f"whole read: zarr {t_z:.2f} s, LeRobot {t_l:.2f} s ({t_l / t_z:.1f}x), for {total} steps")
     if args.csv:
         Path(args.csv).parent.mkdir(parents=True, exist_ok=True)
-        with open(args.csv, "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=list(rows[0]))
-            w.writeheader()
-            w.writerows(rows)
+        write_csv_rows(rows, args.csv)
     return 0
 
 
