@@ -29,15 +29,33 @@ def val_windows(run) -> data_lib.SequenceDataset:
     )
 
 
+@pytest.mark.parametrize("method", ["consistency", "kd"])
 def test_the_distilled_one_step_chunk_is_closer_to_the_teachers_ddim16_than_the_undistilled_students(
-    tiny_teacher, tiny_student, tmp_path
+    tiny_teacher, tiny_student, tmp_path, method
 ):
     """Fails if distillation is skipped: the student with 0 epochs is the teacher's weights, and its gap is the
     baseline the distilled one must beat."""
     run_cli("training.distill", str(tiny_teacher), "--out", str(tmp_path / "none"), "--epochs", "0", *TINY_DISTILL_ARGS)
     teacher = load_policy(tiny_teacher)[0]
     untrained = load_policy(tmp_path / "none")[0]
-    distilled = load_policy(tiny_student)[0]
+    if method == "consistency":
+        distilled = load_policy(tiny_student)[0]
+    else:
+        kd = tmp_path / "kd"
+        run_cli(
+            "training.distill",
+            str(tiny_teacher),
+            "--out",
+            str(kd),
+            "--method",
+            "kd",
+            "--epochs",
+            "8",
+            "--val-every",
+            "8",
+            *TINY_DISTILL_ARGS,
+        )
+        distilled = load_policy(kd)[0]
     for name, t in teacher.state_dict().items():
         assert torch.equal(untrained.state_dict()[name], t), name  # skipping distillation changes nothing
     windows = val_windows(tiny_teacher)

@@ -1,6 +1,6 @@
 """Distil a trained DP or DP-AG policy into a few-step consistency student.
 
-    python -m training.distill RUN_DIR --out RUN_DIR_student [--epochs 20] [--teacher-steps 16] [--resume]
+    python -m training.distill RUN_DIR --out RUN_DIR_student [--epochs 20] [--teacher-steps 16] [--method kd] [--resume]
     python -m training.export RUN_DIR_student --out models/NAME/VERSION      # serves 1 step by default
 
 The method is consistency distillation (Song et al., "Consistency Models", ICML 2023, Algorithm 2), as
@@ -21,6 +21,11 @@ adjacent grid points and multistep sampling. Changed: the teacher's own DDPM squ
 ODE solver (Consistency Policy uses EDM's Karras sigmas and Heun), squared error instead of a pseudo-Huber or
 LPIPS distance, and the observation encoder frozen at the teacher's weights (the student learns the U-Net only,
 so the conditioning is computed once per batch for teacher, student and target).
+
+``--method kd`` trains the one-step map alone by knowledge distillation (Luhman & Luhman, 2021): f(x_T, t_top)
+regressed onto the teacher's DDIM chunk from the same x_T, which is the 1-step student's own sampling path and
+its validation gap to the teacher. It needs a teacher's whole chain per batch (N network calls without
+gradient), and the student's other grid timesteps keep the teacher's x0 estimate.
 
 OUT receives config.json (the student's PolicyConfig: the teacher's, plus its consistency grid), metrics.csv
 (loss; val_action_mse of 1-step chunks against the demonstrations; val_teacher_mse against the teacher's
@@ -54,11 +59,16 @@ from training.model import EMA, DiffusionPolicy
 from training.train import cosine_with_warmup, epoch_seed, plot_losses, validation_mse
 
 METRIC_FIELDS = ["epoch", "step", "lr", "loss", "val_action_mse", "val_teacher_mse", "seconds"]
+#: consistency: consistency distillation (the default, above); kd: knowledge distillation (Luhman & Luhman,
+#: "Knowledge Distillation in Iterative Generative Models for Improved Sampling Speed", 2021): the student's
+#: one-step map f(x_T, t_top) regressed onto the teacher's whole DDIM chunk from the same x_T ~ N(0, I)
+METHODS = ("consistency", "kd")
 
 
 @dataclass
 class DistillConfig:
     epochs: int = 20
+    method: str = "consistency"  # or "kd" (METHODS): what the student is trained to match
     batch_size: int = 64
     lr: float = 1e-4  # AdamW; cosine decay after the warm-up
     warmup_steps: int = 100
@@ -80,6 +90,8 @@ class DistillConfig:
             raise ValueError(f"teacher_steps must be at least 2 (a grid of two timesteps), got {self.teacher_steps}")
         if not 0.0 <= self.target_ema < 1.0:
             raise ValueError(f"target_ema must be in [0, 1), got {self.target_ema}")
+        if self.method not in METHODS:
+            raise ValueError(f"method must be one of {METHODS}, got {self.method!r}")
         if not (self.lr > 0 and math.isfinite(self.lr)):
             raise ValueError(f"lr must be a positive number, got {self.lr}")
 
@@ -144,6 +156,28 @@ def distillation_loss(
         goal = consistency_output(target, x_lo, t_lo, cond, consistency)
     pred = consistency_output(student, x_hi, t_hi, cond, consistency)
     return ((pred - goal) ** 2).mean()
+
+
+def kd_loss(
+    student: DiffusionPolicy, teacher: DiffusionPolicy, batch: dict, generator: torch.Generator, teacher_steps: int
+) -> torch.Tensor:
+    """Knowledge distillation on one batch: || f_student(x_T, t_top) - DDIM-N_teacher(x_T) ||^2, x_T ~ N(0, I)."""
+    consistency = student.cfg.consistency
+    assert consistency is not None
+    cfg = teacher.cfg
+    with torch.no_grad():
+        teacher.obs_encoder.train()
+        cond = teacher.global_cond(batch["obs"])
+        teacher.obs_encoder.eval()
+        x_t = torch.randn(len(cond), cfg.horizon, cfg.action_dim, generator=generator)
+        ac = teacher.alphas_cumprod.double().numpy()
+
+        def eps(x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+            return cfg.sample_eps_scale * teacher.unet(x, t, cond)
+
+        goal = diffusion.sample(eps, x_t[:, None], teacher_steps, ac, cfg.clip_sample_range)
+    top = torch.full((len(cond),), consistency.timesteps[-1], dtype=torch.long)
+    return ((consistency_output(student, x_t, top, cond, consistency) - goal) ** 2).mean()
 
 
 @torch.no_grad()
@@ -252,7 +286,11 @@ def main(argv: list[str] | None = None) -> int:
         student.train()
         total, count = 0.0, 0
         for idx in perm.split(dcfg.batch_size):
-            loss = distillation_loss(student, target.model, teacher, train_set.batch(idx.numpy()), gen)
+            batch = train_set.batch(idx.numpy())
+            if dcfg.method == "kd":
+                loss = kd_loss(student, teacher, batch, gen, dcfg.teacher_steps)
+            else:
+                loss = distillation_loss(student, target.model, teacher, batch, gen)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
