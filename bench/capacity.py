@@ -25,6 +25,7 @@ from client import ActionChunker, PolicyClient, ZenohPolicyClient
 from devkit.servers import default_bundle_dir, serving
 from server.bundle import read_bundle
 from server.launch import LocalServer
+from training.outputs import write_csv_rows
 
 
 def robot(make_client, bundle, hz: float, seconds: float, phase_s: float, out: dict) -> None:
@@ -103,6 +104,7 @@ def main(argv=None) -> int:
     p.add_argument("--seconds", type=float, default=10.0)
     p.add_argument("--control-hz", type=float, default=10.0)
     p.add_argument("--transports", nargs="+", default=["http", "zenoh"], choices=["http", "zenoh"])
+    p.add_argument("--csv", type=Path, default=None, help="also write the table's rows, with the bundle's name")
     a = p.parse_args(argv)
     bundle_dir = (a.bundle or default_bundle_dir()).resolve()
     bundle = read_bundle(bundle_dir)
@@ -131,6 +133,8 @@ def main(argv=None) -> int:
             f"{r['transport']:>9} {r['robots']:>6} {r['holds']:>6} {r['p50_ms']:>7.1f} {r['p99_ms']:>7.1f} "
             f"{r['chunks_per_s']:>9.1f} {'yes' if r['ok'] else 'no':>4}"
         )
+    if a.csv:
+        write_csv_rows([{"model": bundle.name, **r} for r in rows], a.csv)
     for tr in a.transports:
         ok = [r for r in rows if r["transport"] == tr and r["ok"]]
         if ok:
