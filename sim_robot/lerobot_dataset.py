@@ -27,35 +27,20 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from client.lerobot_names import COLLECTION_FILE, DEFAULT_CHUNKS_SIZE, INDEX_FEATURES, feature_name
+
 CODEBASE_VERSIONS = ("v3.0", "v2.1")
 #: `--video-codec` name -> the PyAV encoder; AV1 is LeRobot's default, H.264 what every decoder reads
 VIDEO_ENCODERS = {"av1": "libsvtav1", "h264": "libx264"}
 #: LeRobot's default encoder settings (lerobot.datasets.video_utils): a keyframe every 2 frames, CRF 30
 ENCODER_OPTIONS = {"g": "2", "crf": "30"}
 PIX_FMT = "yuv420p"
-#: the per-frame bookkeeping columns every LeRobotDataset carries (lerobot.utils.constants.DEFAULT_FEATURES)
-INDEX_FEATURES = {
-    "timestamp": {"dtype": "float32", "shape": [1], "names": None},
-    "frame_index": {"dtype": "int64", "shape": [1], "names": None},
-    "episode_index": {"dtype": "int64", "shape": [1], "names": None},
-    "index": {"dtype": "int64", "shape": [1], "names": None},
-    "task_index": {"dtype": "int64", "shape": [1], "names": None},
-}
 QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)
-CHUNKS_SIZE = 1000  # files per chunk directory, LeRobot's default
-COLLECTION_FILE = "meta/collection.json"
 V30_DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 V30_VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
 V30_EPISODES_PATH = "meta/episodes/chunk-000/file-000.parquet"
 V21_DATA_PATH = "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet"
 V21_VIDEO_PATH = "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4"
-
-
-def feature_name(key: str, image: bool) -> str:
-    """The LeRobot feature that holds observation key ``key`` (``action`` stays ``action``)."""
-    if key == "action":
-        return key
-    return f"observation.images.{key}" if image else f"observation.{key}"
 
 
 def _stats(x: np.ndarray, image: bool) -> dict[str, list]:
@@ -210,7 +195,7 @@ def write_lerobot(
         "total_episodes": len(ends),
         "total_frames": n,
         "total_tasks": 1,
-        "chunks_size": CHUNKS_SIZE,
+        "chunks_size": DEFAULT_CHUNKS_SIZE,
         "fps": fps,
         "splits": {"train": f"0:{len(ends)}"},
         "features": features,
@@ -256,7 +241,7 @@ def write_lerobot(
     else:
         info.update(
             {
-                "total_chunks": (len(ends) - 1) // CHUNKS_SIZE + 1,
+                "total_chunks": (len(ends) - 1) // DEFAULT_CHUNKS_SIZE + 1,
                 "total_videos": len(cameras) * len(ends),
                 "data_path": V21_DATA_PATH,
                 "video_path": V21_VIDEO_PATH if cameras else None,
@@ -264,7 +249,7 @@ def write_lerobot(
         )
         with open(root / "meta/episodes.jsonl", "w") as eps, open(root / "meta/episodes_stats.jsonl", "w") as est:
             for e in range(len(ends)):
-                s, t, chunk = int(starts[e]), int(ends[e]), e // CHUNKS_SIZE
+                s, t, chunk = int(starts[e]), int(ends[e]), e // DEFAULT_CHUNKS_SIZE
                 data_file = root / V21_DATA_PATH.format(episode_chunk=chunk, episode_index=e)
                 data_file.parent.mkdir(parents=True, exist_ok=True)
                 pq.write_table(table(slice(s, t)), data_file)

@@ -16,9 +16,10 @@ import pyarrow.parquet as pq
 import pytest
 from conftest import REPO, TINY_TRAIN_ARGS, run_cli
 
-from sim_robot.lerobot_dataset import INDEX_FEATURES, write_lerobot
+from client.lerobot_names import INDEX_FEATURES, feature_key
+from sim_robot.lerobot_dataset import write_lerobot
 from training import data as data_lib
-from training.lerobot_dataset import decode_video, feature_key, read_lerobot
+from training.lerobot_dataset import decode_video, read_lerobot
 
 SPEC = {
     "agent_pos": {"shape": [2], "dtype": "float32", "image": False},

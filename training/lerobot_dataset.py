@@ -21,27 +21,14 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from client.lerobot_names import COLLECTION_FILE, DEFAULT_CHUNKS_SIZE, INDEX_FEATURES, feature_key
+
 SUPPORTED_VERSIONS = ("v2.0", "v2.1", "v3.0")
 INFO_FILE = "meta/info.json"
-COLLECTION_FILE = "meta/collection.json"
-#: the per-frame bookkeeping columns of every LeRobotDataset, not observations
-INDEX_COLUMNS = ("timestamp", "frame_index", "episode_index", "index", "task_index")
-FEATURE_PREFIXES = ("observation.images.", "observation.")
 
 
 def is_lerobot_dataset(path: str | Path) -> bool:
     return (Path(path) / INFO_FILE).is_file()
-
-
-def feature_key(feature: str, rename: dict[str, str] | None = None) -> str:
-    """The observation key of a LeRobot feature: ``rename``'s choice, else the name without its
-    `observation.images.` or `observation.` prefix (dots become underscores)."""
-    if rename and feature in rename:
-        return rename[feature]
-    for prefix in FEATURE_PREFIXES:
-        if feature.startswith(prefix):
-            return feature[len(prefix) :].replace(".", "_")
-    return feature.replace(".", "_")
 
 
 def read_info(path: str | Path) -> dict[str, Any]:
@@ -101,7 +88,7 @@ def _data_files(root: Path, info: dict, episodes: list[dict]) -> list[Path]:
     if info["codebase_version"] == "v3.0":
         pairs = sorted({(int(e["data/chunk_index"]), int(e["data/file_index"])) for e in episodes})
         return [root / info["data_path"].format(chunk_index=c, file_index=f) for c, f in pairs]
-    chunks = int(info.get("chunks_size", 1000))
+    chunks = int(info.get("chunks_size", DEFAULT_CHUNKS_SIZE))
     return [
         root / info["data_path"].format(episode_chunk=e["episode_index"] // chunks, episode_index=e["episode_index"])
         for e in episodes
@@ -181,7 +168,7 @@ def _video_file(root: Path, info: dict, feature: str, episode: dict) -> tuple[Pa
                 f"{root / 'meta/episodes'}: episode {episode['episode_index']} has no {e.args[0]!r}"
             ) from e
         return root / info["video_path"].format(video_key=feature, chunk_index=chunk, file_index=index), start
-    chunk = episode["episode_index"] // int(info.get("chunks_size", 1000))
+    chunk = episode["episode_index"] // int(info.get("chunks_size", DEFAULT_CHUNKS_SIZE))
     file = info["video_path"].format(episode_chunk=chunk, video_key=feature, episode_index=episode["episode_index"])
     return root / file, 0.0
 
@@ -198,7 +185,7 @@ def read_lerobot(
         raise ValueError(f"{root / INFO_FILE}: no feature maps to key 'action' (features: {sorted(features)})")
     by_key: dict[str, str] = {}
     for feature, spec in features.items():
-        if feature in INDEX_COLUMNS:
+        if feature in INDEX_FEATURES:
             continue
         key = feature_key(feature, rename)
         if key in by_key:
