@@ -40,6 +40,20 @@ def add_noise(x0: torch.Tensor, noise: torch.Tensor, t: torch.Tensor, ac: torch.
     return a.sqrt() * x0 + (1 - a).sqrt() * noise
 
 
+def _sqrt(v: float | torch.Tensor) -> float | torch.Tensor:
+    return v.sqrt() if isinstance(v, torch.Tensor) else math.sqrt(v)
+
+
+def ddim_step(
+    x: torch.Tensor, eps: torch.Tensor, a_t: float | torch.Tensor, a_prev: float | torch.Tensor, clip: float
+) -> torch.Tensor:
+    """One DDIM step (eta 0) from alpha-bar ``a_t`` to ``a_prev``, x0 clipped to [-clip, clip]; the alphas are
+    floats (the sampler) or per-row tensors broadcast against ``x`` (distillation's teacher step)."""
+    x0 = ((x - _sqrt(1 - a_t) * eps) / _sqrt(a_t)).clamp(-clip, clip)
+    eps = (x - _sqrt(a_t) * x0) / _sqrt(1 - a_t)
+    return _sqrt(a_prev) * x0 + _sqrt(1 - a_prev) * eps
+
+
 def consistency_function(
     x: torch.Tensor, eps: torch.Tensor, t: torch.Tensor, ac: torch.Tensor, consistency: Consistency
 ) -> torch.Tensor:
@@ -115,7 +129,5 @@ def sample(
         eps = denoise(x, torch.full((b,), t, dtype=torch.long, device=x.device))
         a_t = float(ac[t])
         a_prev = float(ac[t - step]) if t - step >= 0 else 1.0
-        x0 = ((x - math.sqrt(1 - a_t) * eps) / math.sqrt(a_t)).clamp(-clip, clip)
-        eps = (x - math.sqrt(a_t) * x0) / math.sqrt(1 - a_t)
-        x = math.sqrt(a_prev) * x0 + math.sqrt(1 - a_prev) * eps
+        x = ddim_step(x, eps, a_t, a_prev, clip)
     return impose(x, 1.0)

@@ -117,12 +117,8 @@ def teacher_ddim_step(
     """One DDIM step (eta 0, x0 clipped as the teacher's sampler clips it) of the teacher from t_hi to t_lo."""
     cfg = teacher.cfg
     ac = teacher.alphas_cumprod.to(x.dtype)
-    shape = (-1, 1, 1)
-    a_hi, a_lo = ac[t_hi].view(shape), ac[t_lo].view(shape)
     eps = cfg.sample_eps_scale * teacher.unet(x, t_hi, cond)
-    x0 = ((x - (1 - a_hi).sqrt() * eps) / a_hi.sqrt()).clamp(-cfg.clip_sample_range, cfg.clip_sample_range)
-    eps = (x - a_hi.sqrt() * x0) / (1 - a_hi).sqrt()
-    return a_lo.sqrt() * x0 + (1 - a_lo).sqrt() * eps
+    return diffusion.ddim_step(x, eps, ac[t_hi].view(-1, 1, 1), ac[t_lo].view(-1, 1, 1), cfg.clip_sample_range)
 
 
 def consistency_output(
