@@ -164,6 +164,9 @@ def test_metadata_that_disagrees_with_its_files_is_refused_by_file_and_field(wri
     pq.write_table(table.drop(["observation.ft"]), data_file)
     with pytest.raises(ValueError, match=r"file-000.parquet: has no column 'observation.ft'"):
         read_lerobot(root)
+    pq.write_table(table.drop(["timestamp"]), data_file)
+    with pytest.raises(ValueError, match=r"file-000.parquet: has no column 'timestamp'"):
+        read_lerobot(root)
     pq.write_table(table.slice(0, len(table) - 1), data_file)
     with pytest.raises(ValueError, match="episode 2: the episodes metadata says length 15, but .* holds 14 rows"):
         read_lerobot(root)

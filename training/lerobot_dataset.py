@@ -220,7 +220,7 @@ def read_lerobot(
         if not file.is_file():
             raise ValueError(f"{file}: missing (meta/info.json's data_path for an episode)")
         schema = pq.read_schema(file)
-        for column in ["episode_index", "frame_index", *(by_key[k] for k in lowdim)]:
+        for column in ["episode_index", "frame_index", "timestamp", *(by_key[k] for k in lowdim)]:
             if column not in schema.names:
                 raise ValueError(f"{file}: has no column {column!r} that meta/info.json's features declare")
         tables.append(
