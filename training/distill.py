@@ -56,7 +56,14 @@ from training import diffusion
 from training.config import PolicyConfig
 from training.export import load_policy
 from training.model import EMA, DiffusionPolicy
-from training.train import cosine_with_warmup, epoch_seed, plot_losses, validation_mse
+from training.train import (
+    cosine_with_warmup,
+    epoch_seed,
+    load_checkpoint,
+    plot_losses,
+    save_checkpoint,
+    validation_mse,
+)
 
 METRIC_FIELDS = ["epoch", "step", "lr", "loss", "val_action_mse", "val_teacher_mse", "seconds"]
 #: consistency: consistency distillation (the default, above); kd: knowledge distillation (Luhman & Luhman,
@@ -249,12 +256,7 @@ def main(argv: list[str] | None = None) -> int:
     sched = torch.optim.lr_scheduler.LambdaLR(opt, cosine_with_warmup(dcfg.warmup_steps, steps_per_epoch * dcfg.epochs))
     start_epoch, step = 0, 0
     if args.resume:
-        state = torch.load(latest, weights_only=True)
-        student.load_state_dict(state["model"])
-        target.load_state_dict(state["ema"])
-        opt.load_state_dict(state["optimizer"])
-        sched.load_state_dict(state["lr_scheduler"])
-        start_epoch, step = int(state["epoch"]) + 1, int(state["step"])
+        start_epoch, step = load_checkpoint(latest, student, target, opt, sched)
     latest.parent.mkdir(parents=True, exist_ok=True)
     config = {
         "policy": dataclasses.asdict(scfg),
@@ -306,20 +308,10 @@ def main(argv: list[str] | None = None) -> int:
             csv.DictWriter(f, METRIC_FIELDS).writerow(row)
         bar.set_postfix(loss=f"{row['loss']:.5f}", teacher_gap=f"{row.get('val_teacher_mse', float('nan')):.4f}")
         if (epoch + 1) % dcfg.checkpoint_every == 0 or epoch + 1 == dcfg.epochs:
-            state = {
-                "model": student.state_dict(),
-                "ema": target.state_dict(),
-                "optimizer": opt.state_dict(),
-                "lr_scheduler": sched.state_dict(),
-                "epoch": epoch,
-                "step": step,
-            }
-            torch.save(state, out / "checkpoints" / f"epoch_{epoch + 1:04d}.pt")
-            torch.save(state, latest)
+            save_checkpoint(latest.parent, student, target, opt, sched, epoch, step)
     bar.close()
-    if dcfg.epochs == 0 or not latest.exists():  # nothing trained: the student is the teacher's weights
-        init = {"model": student.state_dict(), "ema": target.state_dict(), "epoch": -1, "step": 0}
-        torch.save({**init, "optimizer": opt.state_dict(), "lr_scheduler": sched.state_dict()}, latest)
+    if not latest.exists():  # nothing trained (0 epochs): the student is the teacher's weights
+        save_checkpoint(latest.parent, student, target, opt, sched, -1, 0, numbered=False)
     plot_losses(
         metrics_path,
         out / "loss_curve.png",

@@ -71,6 +71,35 @@ def to_device(batch: dict, device: torch.device) -> dict:
     return {"obs": {k: v.to(device) for k, v in batch["obs"].items()}, "action": batch["action"].to(device)}
 
 
+def save_checkpoint(
+    ckpt_dir: Path, model: torch.nn.Module, ema: EMA, opt, sched, epoch: int, step: int, numbered: bool = True
+) -> None:
+    """checkpoints/latest.pt (and epoch_NNNN.pt), state dicts only: what ``--resume`` and export read."""
+    state = {
+        "model": model.state_dict(),
+        "ema": ema.state_dict(),
+        "optimizer": opt.state_dict(),
+        "lr_scheduler": sched.state_dict(),
+        "epoch": epoch,
+        "step": step,
+    }
+    if numbered:
+        torch.save(state, ckpt_dir / f"epoch_{epoch + 1:04d}.pt")
+    torch.save(state, ckpt_dir / "latest.pt")
+
+
+def load_checkpoint(
+    path: Path, model: torch.nn.Module, ema: EMA, opt, sched, device: torch.device | str = "cpu"
+) -> tuple[int, int]:
+    """Restore what :func:`save_checkpoint` wrote; returns (the epoch to start at, the step count)."""
+    state = torch.load(path, map_location=device, weights_only=True)
+    model.load_state_dict(state["model"])
+    ema.load_state_dict(state["ema"])
+    opt.load_state_dict(state["optimizer"])
+    sched.load_state_dict(state["lr_scheduler"])
+    return int(state["epoch"]) + 1, int(state["step"])
+
+
 def weights_digest(model: torch.nn.Module) -> str:
     h = hashlib.sha256()
     for name, t in sorted(model.state_dict().items()):
@@ -424,12 +453,7 @@ def main(argv: list[str] | None = None) -> int:
 
     start_epoch, step = 0, 0
     if args.resume:
-        state = torch.load(latest, map_location=device, weights_only=True)
-        policy.load_state_dict(state["model"])
-        ema.load_state_dict(state["ema"])
-        opt.load_state_dict(state["optimizer"])
-        sched.load_state_dict(state["lr_scheduler"])
-        start_epoch, step = int(state["epoch"]) + 1, int(state["step"])
+        start_epoch, step = load_checkpoint(latest, policy, ema, opt, sched, device)
 
     main_proc = rank == 0
     metrics_path = out / "metrics.csv"
@@ -515,16 +539,7 @@ def main(argv: list[str] | None = None) -> int:
                 loss=f"{row.get('loss', float('nan')):.4f}", val=f"{row.get('val_action_mse', float('nan')):.4f}"
             )
             if (epoch + 1) % tcfg.checkpoint_every == 0 or epoch + 1 == tcfg.epochs:
-                state = {
-                    "model": policy.state_dict(),
-                    "ema": ema.state_dict(),
-                    "optimizer": opt.state_dict(),
-                    "lr_scheduler": sched.state_dict(),
-                    "epoch": epoch,
-                    "step": step,
-                }
-                torch.save(state, ckpt_dir / f"epoch_{epoch + 1:04d}.pt")
-                torch.save(state, latest)
+                save_checkpoint(ckpt_dir, policy, ema, opt, sched, epoch, step)
     bar.close()
 
     if world > 1:
