@@ -112,3 +112,11 @@ def error_from_body(status: int | None, body: Any, *, retry_after_s: float | Non
     else:
         cls = PolicyServerError
     return cls(str(message), code=code, status=status, detail=detail, retry_after_s=retry_after_s)
+
+
+def worth_another_replica(e: PolicyError) -> bool:
+    """Whether a failover client resends the request to another replica: this one did not compute the answer or
+    went away before sending it (unreachable, not ready, queue full, shutting down, cancelled, a connection lost),
+    or something in between failed without our error body (a proxy's bare 5xx). A refusal of the request itself
+    (4xx), a passed deadline (504 or the call's own) or a server error with our body is the same on every replica."""
+    return isinstance(e, PolicyUnavailable) or (isinstance(e, PolicyServerError) and e.code is None)

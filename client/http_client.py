@@ -8,7 +8,12 @@ parallel requests). Retries are bounded (``max_retries``, exponential backoff, a
 * a kept-alive connection the server already closed is detected *before* sending and reopened;
 * HTTP 503 with ``Retry-After`` (queue full: the server did not compute it) is retried after that delay.
 
-A request that was sent is never resent for a predict: a read timeout or a dropped connection after
+With ``failover=True`` a predict whose answer was lost on the way (a dropped connection, a proxy's bare 5xx:
+Ray Serve's when the replica computing it died) or that the server did not compute (503) is resent with the same
+request id and seed (``client.errors.worth_another_replica``), until ``timeout_s``; behind a Ray Serve proxy the
+resend reaches a live replica. The caller sees one answer.
+
+Otherwise a request that was sent is never resent for a predict: a read timeout or a dropped connection after
 sending raises ``PolicyTimeout`` / ``PolicyUnavailable``, and 504 raises ``PolicyTimeout``. GET requests
 (``info``, ``health``) have no side effects and are also retried after a connection lost mid-way.
 """
@@ -26,7 +31,14 @@ from urllib.parse import quote, urlsplit
 
 from . import wire
 from .base import BasePolicyClient
-from .errors import PolicyError, PolicyServerError, PolicyTimeout, PolicyUnavailable, error_from_body
+from .errors import (
+    PolicyError,
+    PolicyServerError,
+    PolicyTimeout,
+    PolicyUnavailable,
+    error_from_body,
+    worth_another_replica,
+)
 from .protocol import MSGPACK, TIMEOUT_HEADER
 from .stats import LatencyStats, Timing
 
@@ -38,6 +50,7 @@ class PolicyClient(BasePolicyClient):
     (``None``: the server's default model, ``POST /v1/predict``). api_key: sent as
     ``Authorization: Bearer <key>``. timeout_s: deadline of one call, retries included; predict requests
     carry the time left in ``X-DPAG-Timeout-Ms`` so the server does not compute answers that come too late.
+    failover: resend a predict whose answer was lost (module docstring).
     """
 
     def __init__(
@@ -51,8 +64,10 @@ class PolicyClient(BasePolicyClient):
         backoff_s: tuple[float, float] = (0.05, 0.5),
         stats_window: int = 1000,
         jpeg_quality: int | dict[str, int] | None = None,
+        failover: bool = False,
     ):
         self.jpeg_quality = jpeg_quality
+        self.failover = failover
         parts = urlsplit(url)
         if parts.scheme not in ("http", "https") or not parts.hostname:
             raise ValueError(f"url must look like http://host:port, got {url!r}")
@@ -81,11 +96,20 @@ class PolicyClient(BasePolicyClient):
     def _exchange(self, req: dict) -> tuple[Any, float]:
         path = f"/v1/models/{quote(self.model, safe='')}/predict" if self.model else "/v1/predict"
         body = wire.packb(req)
-        status, headers, data, rtt = self._call("POST", path, body, idempotent=False)
-        reply = _decode(status, headers, data)
-        if status != 200:
-            raise error_from_body(status, reply, retry_after_s=_retry_after(headers))
-        return reply, rtt
+        deadline = time.monotonic() + self.timeout_s
+        while True:
+            try:
+                status, headers, data, rtt = self._call("POST", path, body, idempotent=False, deadline=deadline)
+                reply = _decode(status, headers, data)
+                if status != 200:
+                    raise error_from_body(status, reply, retry_after_s=_retry_after(headers))
+                return reply, rtt
+            except PolicyError as e:
+                pause = self.backoff_s[0] if e.retry_after_s is None else e.retry_after_s
+                if not (self.failover and worth_another_replica(e)) or time.monotonic() + pause >= deadline:
+                    raise
+                self.resent += 1
+                time.sleep(pause)
 
     def info(self) -> dict:
         """The model's metadata (``GET /v1/models/{name}``; without a model name, ``GET /v1/models``)."""
@@ -149,10 +173,10 @@ class PolicyClient(BasePolicyClient):
         self._conn = conn
         return conn
 
-    def _call(self, method: str, path: str, body: bytes | None, *, idempotent: bool):
+    def _call(self, method: str, path: str, body: bytes | None, *, idempotent: bool, deadline: float | None = None):
         """One request with the retry rules of the module docstring; returns (status, headers, data, rtt_s)."""
         url_path = self._base + path
-        deadline = time.monotonic() + self.timeout_s
+        deadline = time.monotonic() + self.timeout_s if deadline is None else deadline
         backoff = self.backoff_s[0]
         last: PolicyError | None = None
         with self._lock:

@@ -51,6 +51,7 @@ __all__ = [
     "zenoh_info_key",
     "zenoh_obs_key",
     "zenoh_predict_key",
+    "zenoh_replica_predict_key",
     "zenoh_server_token",
 ]
 
@@ -77,6 +78,12 @@ def zenoh_obs_key(prefix: str, robot_id: str) -> str:
 def zenoh_actions_key(prefix: str, robot_id: str) -> str:
     """Where the server publishes the answers to ``robot_id``'s streamed requests."""
     return f"{prefix}/robots/{robot_id}/actions"
+
+
+def zenoh_replica_predict_key(prefix: str, server_id: str, model: str) -> str:
+    """One replica's own predict queryable for ``model``, beside the shared one: a failover client picks the
+    replica (from the liveliness tokens) and spreads its queries over them (DESIGN.md §6)."""
+    return f"{prefix}/replicas/{server_id}/models/{model}/predict"
 
 
 def zenoh_server_token(prefix: str, server_id: str) -> str:

@@ -9,9 +9,15 @@ Two modes:
   the same ``request_id`` on ``<prefix>/robots/<robot_id>/actions`` (the server drops a queued observation
   superseded by a newer one of the same robot: its caller then times out).
 
-Nothing is resent once sent. Before sending, the client checks that a server matches the key (Zenoh's
-matching status): while none does, it waits (bounded by ``timeout_s``) and then raises
-``PolicyUnavailable`` — nothing was sent, so waiting for a server to (re)appear is safe.
+With ``failover=True`` (query mode) the client picks the replica itself: it follows the servers' liveliness
+tokens (``<prefix>/servers/*``), sends each request to one live replica's own key
+(``<prefix>/replicas/<server_id>/models/<model>/predict``), taking them in turn so that many robots spread over
+them, and when that replica's token goes away (the process died or closed) before it answered, or it answered
+that it did not compute the request (``client.errors.worth_another_replica``), resends the same request, seed
+included, to the next one; the caller sees one answer. Otherwise nothing is resent once sent. Before sending,
+the client checks that a server matches the key (Zenoh's matching status): while none does, it waits (bounded
+by ``timeout_s``) and then raises ``PolicyUnavailable`` — nothing was sent, so waiting for a server to
+(re)appear is safe.
 
 zenoh is imported here only (``pip install dpag[zenoh]``); ``import client`` works without it.
 Sessions are peers with multicast scouting off by default: give explicit ``connect`` endpoints
@@ -29,13 +35,22 @@ from typing import TYPE_CHECKING, Any
 
 from . import wire
 from .base import BasePolicyClient
-from .errors import PolicyError, PolicyRejected, PolicyServerError, PolicyTimeout, PolicyUnavailable, error_from_body
+from .errors import (
+    PolicyError,
+    PolicyRejected,
+    PolicyServerError,
+    PolicyTimeout,
+    PolicyUnavailable,
+    error_from_body,
+    worth_another_replica,
+)
 from .protocol import (
     DEFAULT_ZENOH_PREFIX,
     zenoh_actions_key,
     zenoh_info_key,
     zenoh_obs_key,
     zenoh_predict_key,
+    zenoh_replica_predict_key,
     zenoh_server_token,
 )
 from .stats import LatencyStats, Timing
@@ -84,7 +99,8 @@ class ZenohPolicyClient(BasePolicyClient):
     robot_id: streaming mode over ``<prefix>/robots/<robot_id>/{obs,actions}``.
     connect / mode / multicast_scouting / config: how the Zenoh session is opened (see ``make_config``);
     or pass an open ``session`` to share (it is then not closed by ``close()``).
-    timeout_s: deadline of one call (waiting for a server included).
+    timeout_s: deadline of one call (waiting for a server, and resending, included).
+    failover: choose the replica per request and resend to another when it fails (module docstring).
     """
 
     def __init__(
@@ -101,8 +117,11 @@ class ZenohPolicyClient(BasePolicyClient):
         timeout_s: float = 5.0,
         stats_window: int = 1000,
         jpeg_quality: int | dict[str, int] | None = None,
+        failover: bool = False,
     ):
         self.jpeg_quality = jpeg_quality
+        if failover and robot_id is not None:
+            raise ValueError("failover=True is for query mode: a streamed observation reaches every replica already")
         if not timeout_s > 0:
             raise ValueError(f"timeout_s must be > 0, got {timeout_s}")
         if robot_id is None and not model:
@@ -136,7 +155,15 @@ class ZenohPolicyClient(BasePolicyClient):
         self.unanswered = 0  # streaming: observations that got no actions in time (dropped or superseded)
         self._waiting: set[str] = set()
         self._cv = threading.Condition()
+        self.failover = failover
+        self._replicas: list[str] = []  # live server ids, in the order their tokens appeared
+        self._turn = int.from_bytes(os.urandom(2), "little")  # robots start their rounds at different replicas
+        self._liveliness = None
         try:
+            if failover:
+                self._liveliness = self._session.liveliness().declare_subscriber(
+                    zenoh_server_token(self.prefix, "*"), self._on_token, history=True
+                )
             if robot_id is None:
                 assert model is not None  # refused above otherwise
                 self.key = zenoh_predict_key(self.prefix, model)
@@ -164,11 +191,14 @@ class ZenohPolicyClient(BasePolicyClient):
         with self._lock:
             if self._session is None:
                 raise PolicyUnavailable("the Zenoh client is closed", code="closed")
-            self._wait_for_server(deadline)
+            if not self.failover:
+                self._wait_for_server(deadline)
             self._refuse_oversized(len(payload), deadline)
             t0 = time.perf_counter()
             try:
-                if self._querier is not None:
+                if self.failover:
+                    reply = self._query_replicas(payload, deadline)
+                elif self._querier is not None:
                     reply = self._query(payload)
                 else:
                     reply = self._stream(payload, req["request_id"], deadline)
@@ -201,19 +231,33 @@ class ZenohPolicyClient(BasePolicyClient):
             raise error_from_body(None, body)
         return body
 
+    @property
+    def replicas(self) -> list[str]:
+        """failover: the server ids of the live replicas this client spreads its queries over."""
+        with self._cv:
+            return list(self._replicas)
+
+    def wait_for_replicas(self, n: int, timeout_s: float) -> list[str]:
+        """failover: wait until at least ``n`` replicas are live (or ``timeout_s`` passes); return them."""
+        deadline = time.monotonic() + timeout_s
+        with self._cv:
+            while len(self._replicas) < n and (left := deadline - time.monotonic()) > 0:
+                self._cv.wait(left)
+            return list(self._replicas)
+
     def health(self) -> dict:
         """``{"live": any server replica alive, "ready": a server matches our key, "servers": [...]}``."""
         servers = self._servers()
         return {"live": bool(servers), "ready": self._matching(), "servers": servers}
 
     def close(self) -> None:
-        for ent in (self._querier, self._publisher, self._subscriber):
+        for ent in (self._querier, self._publisher, self._subscriber, self._liveliness):
             if ent is not None:
                 try:
                     ent.undeclare()
                 except Exception:  # noqa: BLE001 - already closed with the session
                     pass
-        self._querier = self._publisher = self._subscriber = None
+        self._querier = self._publisher = self._subscriber = self._liveliness = None
         if self._own_session and self._session is not None:
             self._session.close()
         self._session = None
@@ -255,6 +299,78 @@ class ZenohPolicyClient(BasePolicyClient):
                 raise PolicyUnavailable(f"no Zenoh server answers on {self.key} (nothing was sent)", code="unreachable")
             time.sleep(_POLL_S)
 
+    def _on_token(self, sample) -> None:
+        server_id = str(sample.key_expr).rsplit("/", 1)[-1]
+        with self._cv:
+            if sample.kind == self._zenoh.SampleKind.PUT and server_id not in self._replicas:
+                self._replicas.append(server_id)
+            elif sample.kind == self._zenoh.SampleKind.DELETE and server_id in self._replicas:
+                self._replicas.remove(server_id)
+            self._cv.notify_all()
+
+    def _next_replica(self, deadline: float) -> str:
+        """The next live replica in turn; waits (bounded by the deadline) while there is none."""
+        with self._cv:
+            while not self._replicas:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise PolicyUnavailable(
+                        f"no live server replica under {zenoh_server_token(self.prefix, '*')}", code="unreachable"
+                    )
+                self._cv.wait(left)
+            self._turn += 1
+            return self._replicas[self._turn % len(self._replicas)]
+
+    def _query_replicas(self, payload: bytes, deadline: float) -> Any:
+        """Send to one replica; resend to the next when it dies or declines before answering, until the deadline."""
+        assert self.model is not None  # query mode
+        while True:
+            replica = self._next_replica(deadline)
+            try:
+                key = zenoh_replica_predict_key(self.prefix, replica, self.model)
+                return self._query_replica(key, replica, payload, deadline)
+            except PolicyError as e:
+                if not worth_another_replica(e) or time.monotonic() >= deadline:
+                    raise
+                self.resent += 1
+                with self._cv:  # a replica that declined but is still live: give the others their turn first
+                    if replica in self._replicas and len(self._replicas) == 1:
+                        self._cv.wait(min(0.05, max(deadline - time.monotonic(), 0)))
+
+    def _query_replica(self, key: str, replica: str, payload: bytes, deadline: float) -> Any:
+        """One query to one replica, abandoned as soon as its liveliness token goes."""
+        replies: list = []
+        finished = threading.Event()
+
+        def on_reply(reply) -> None:
+            sample = reply.ok if reply.ok is not None else reply.err
+            with self._cv:
+                replies.append((reply.ok is not None, sample.payload.to_bytes()))
+                self._cv.notify_all()
+
+        def on_done() -> None:
+            finished.set()
+            with self._cv:
+                self._cv.notify_all()
+
+        left = max(deadline - time.monotonic(), 1e-3)
+        self._session.get(key, self._zenoh.handlers.Callback(on_reply, on_done), payload=payload, timeout=left)
+        with self._cv:
+            while not replies and not finished.is_set() and replica in self._replicas:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    break
+                self._cv.wait(left)
+            got = list(replies)
+        for ok, data in got:
+            if ok:
+                return _unpack(data)
+        if got:
+            return self._error_reply(got[0][1], key)
+        if replica not in self._replicas or finished.is_set() and time.monotonic() < deadline:
+            raise PolicyUnavailable(f"replica {replica} went away before answering {key}", code="connection_lost")
+        raise PolicyTimeout(f"no reply on {key} within {self.timeout_s:.3f} s", code="client_timeout")
+
     def _query(self, payload: bytes) -> Any:
         ok = err = None
         assert self._querier is not None  # query mode
@@ -267,15 +383,19 @@ class ZenohPolicyClient(BasePolicyClient):
             return _unpack(ok)
         if err is None:
             raise PolicyUnavailable(f"no reply on {self.key}: the server went away; not resent", code="connection_lost")
+        return self._error_reply(err, self.key)
+
+    def _error_reply(self, err: bytes, key: str) -> Any:
+        """Raise the typed error of an error reply (our error map, or Zenoh's own text)."""
         try:
             body = wire.unpackb(err)
         except wire.WireError:
             text = err.decode("utf-8", "replace")
             if "timeout" in text.lower():
                 raise PolicyTimeout(
-                    f"no reply on {self.key} within {self.timeout_s:.3f} s; not resent", code="client_timeout"
+                    f"no reply on {key} within {self.timeout_s:.3f} s; not resent", code="client_timeout"
                 ) from None
-            raise PolicyServerError(f"error reply on {self.key}: {text[:200]}", code="bad_response") from None
+            raise PolicyServerError(f"error reply on {key}: {text[:200]}", code="bad_response") from None
         raise error_from_body(None, body)
 
     def _stream(self, payload: bytes, request_id: str, deadline: float) -> Any:

@@ -27,6 +27,7 @@ from server.malloc import return_large_blocks_to_the_os
 from server.metrics import Metrics
 from server.openapi import WIRE_DOC
 from server.registry import Registry
+from server.runtime import cuda_refusal
 from server.websocket_transport import serve as serve_websocket
 from server.zenoh_transport import ZenohTransport
 
@@ -49,7 +50,7 @@ def _setup_logging(level: str) -> None:
 
 def create_app(settings: Settings | None = None) -> PolicyApp:
     s = settings or Settings.from_env()
-    metrics = Metrics()
+    metrics = Metrics(s.server_id)
     registry = Registry(s, metrics)
     zt = ZenohTransport(s, registry, metrics) if s.zenoh else None
     zenoh_access = zenoh_config.access(zenoh_config.make_config(s)) if s.zenoh else None
@@ -59,9 +60,13 @@ def create_app(settings: Settings | None = None) -> PolicyApp:
     async def lifespan(app: PolicyApp) -> AsyncIterator[None]:
         _setup_logging(s.log_level)
         return_large_blocks_to_the_os()
-        if zenoh_access is not None and (refused := zenoh_config.refusal(s, zenoh_access)):
-            log.error("%s", refused)
-            raise SystemExit(refused)
+        for refused in (
+            zenoh_access is not None and zenoh_config.refusal(s, zenoh_access),
+            s.runtime == "cuda" and cuda_refusal(),
+        ):
+            if refused:
+                log.error("%s", refused)
+                raise SystemExit(refused)
         await asyncio.to_thread(registry.load)
         if zt is not None:
             await asyncio.to_thread(zt.open)

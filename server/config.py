@@ -19,7 +19,7 @@ DEFAULT_MODELS_DIR = Path(__file__).resolve().parent / "default_models"
 
 
 #: the runtimes a bundle can run on (server.runtime.make_policy)
-RUNTIMES = ("onnxruntime", "openvino")
+RUNTIMES = ("onnxruntime", "cuda", "openvino")
 
 
 @dataclass(frozen=True)
@@ -40,7 +40,7 @@ class Settings:
     drain_timeout_s: float = 2.0
     ort_intra_threads: int | None = None  # None: half the cores, 1..4
     ort_inter_threads: int = 1
-    runtime: str = "onnxruntime"  # or "openvino" (pip install 'dpag[openvino]')
+    runtime: str = "onnxruntime"  # or "cuda" (pip install 'dpag[cuda]'), "openvino" (pip install 'dpag[openvino]')
     inference_precision: str | None = None  # OpenVINO only: "bf16" on CPUs with AMX / AVX512-BF16 (opt-in)
     zenoh: bool = False
     zenoh_config: Path | None = None

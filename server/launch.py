@@ -34,7 +34,8 @@ def free_port() -> int:
 class LocalServer:
     """``python -m uvicorn server.app:app`` on 127.0.0.1:<free port> serving ``models_dir``.
 
-    ``zenoh``: also a Zenoh peer listening on ``tcp/127.0.0.1:<free port>``; ``env``: more ``DPAG_*`` settings;
+    ``zenoh``: also a Zenoh peer listening on ``tcp/127.0.0.1:<free port>``, or with ``zenoh_connect`` a Zenoh client
+    of those routers (listening on nothing); ``env``: more ``DPAG_*`` settings;
     ``uvicorn_args``: more uvicorn flags; ``checkout``: the source tree to run (another revision, for a baseline);
     ``log_path``: where its output goes (default ``workdir/server-<port>.log``).
     ``with LocalServer(...) as srv:`` starts it and waits until ``/readyz`` answers 200."""
@@ -49,12 +50,13 @@ class LocalServer:
         uvicorn_args: tuple[str, ...] = (),
         checkout: Path = REPO,
         log_path: Path | None = None,
+        zenoh_connect: tuple[str, ...] = (),
     ):
         self.models_dir = Path(models_dir)
         self.workdir = Path(workdir)
         self.workdir.mkdir(parents=True, exist_ok=True)
         self.port = free_port()
-        self.zenoh_port = free_port() if zenoh else None
+        self.zenoh_port = free_port() if zenoh and not zenoh_connect else None
         self.url = f"http://127.0.0.1:{self.port}"
         self.log_path = Path(log_path) if log_path else self.workdir / f"server-{self.port}.log"
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
@@ -69,16 +71,13 @@ class LocalServer:
             "DPAG_ZENOH": "0",
         }
         if zenoh:
-            cfg = self.workdir / f"zenoh-{self.zenoh_port}.json5"
-            cfg.write_text(
-                json.dumps(
-                    {
-                        "mode": "peer",
-                        "listen": {"endpoints": [self.zenoh_endpoint]},
-                        "scouting": {"multicast": {"enabled": False}},
-                    }
-                )
+            cfg = self.workdir / f"zenoh-{self.port}.json5"
+            where = (
+                {"mode": "client", "connect": {"endpoints": list(zenoh_connect)}}
+                if zenoh_connect
+                else {"mode": "peer", "listen": {"endpoints": [self.zenoh_endpoint]}}
             )
+            cfg.write_text(json.dumps({**where, "scouting": {"multicast": {"enabled": False}}}))
             self.env.update(DPAG_ZENOH="1", DPAG_ZENOH_CONFIG=str(cfg))
         self.proc: subprocess.Popen | None = None
 

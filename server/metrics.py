@@ -1,6 +1,8 @@
 """Prometheus metrics (DESIGN.md §9): base units, ``_seconds`` / ``_total``, labels model, transport, status.
 
-Each app owns its registry, so several apps (tests, reloads) never clash on names.
+Each app owns its registry, so several apps (tests, reloads) never clash on names. Every series also carries
+``server_id``, the replica that counted it: behind a Ray Serve proxy a scrape of ``/metrics`` reaches one
+replica of several, and the label keeps their series apart.
 """
 
 from __future__ import annotations
@@ -34,9 +36,23 @@ LATENCY_BUCKETS = (
 BATCH_BUCKETS = (1, 2, 3, 4, 6, 8, 12, 16, 24, 32, 48, 64, 128)
 
 
+class _WithLabels:
+    """A collector that yields another registry's metrics with ``labels`` added to every sample."""
+
+    def __init__(self, registry: CollectorRegistry, labels: dict[str, str]):
+        self.registry, self.labels = registry, labels
+
+    def collect(self):
+        for family in self.registry.collect():
+            family.samples = [s._replace(labels={**s.labels, **self.labels}) for s in family.samples]
+            yield family
+
+
 class Metrics:
-    def __init__(self) -> None:
+    def __init__(self, server_id: str) -> None:
+        self.exposed = CollectorRegistry(auto_describe=False)
         r = self.registry = CollectorRegistry()
+        self.exposed.register(_WithLabels(r, {"server_id": server_id}))
         self.requests = Counter(
             "dpag_requests", "Predict requests answered", ["model", "transport", "status"], registry=r
         )
@@ -79,4 +95,4 @@ class Metrics:
         children[1].observe(seconds)
 
     def render(self) -> tuple[bytes, str]:
-        return generate_latest(self.registry), CONTENT_TYPE_LATEST
+        return generate_latest(self.exposed), CONTENT_TYPE_LATEST

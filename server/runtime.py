@@ -1,4 +1,5 @@
-"""Running a bundle: the policy a batcher calls, on onnxruntime (the default) or OpenVINO (``DPAG_RUNTIME``).
+"""Running a bundle: the policy a batcher calls, on onnxruntime (the default), onnxruntime's CUDA execution provider
+(``cuda``, the ``cuda`` extra: onnxruntime-gpu) or OpenVINO (``DPAG_RUNTIME``).
 
 ``server.bundle`` is the format (files, manifest, checks); this module turns a verified bundle into
 ``predict(obs, noise, num_steps, prefixes) -> actions`` with the numpy sampler of ``server.sampler``.
@@ -38,9 +39,12 @@ class OrtPolicy:
         *,
         intra_op_threads: int | None = None,
         inter_op_threads: int = 1,
+        cuda: bool = False,
     ):
         import onnxruntime as ort
 
+        if cuda and (refused := cuda_refusal()):
+            raise BundleError(refused)
         self.bundle = bundle if isinstance(bundle, Bundle) else read_bundle(bundle)
         b = self.bundle
         so = ort.SessionOptions()
@@ -49,12 +53,15 @@ class OrtPolicy:
         so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
         so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         so.log_severity_level = 3
-        providers = ["CPUExecutionProvider"]
+        providers = ["CUDAExecutionProvider", "CPUExecutionProvider"] if cuda else ["CPUExecutionProvider"]
         try:
             self._enc = ort.InferenceSession(str(b.path / OBS_ENCODER), sess_options=so, providers=providers)
             self._eps = ort.InferenceSession(str(b.path / NOISE_PRED), sess_options=so, providers=providers)
         except Exception as e:  # onnxruntime raises its own exception types for bad graphs
             raise BundleError(f"{b.path}: onnxruntime cannot load the graphs: {e}") from None
+        if cuda and "CUDAExecutionProvider" not in self._eps.get_providers():
+            # onnxruntime falls back to the CPU when the CUDA provider cannot start (no device, no CUDA libraries)
+            raise BundleError(f"{b.path}: DPAG_RUNTIME=cuda, but onnxruntime could not start its CUDA provider here")
         self._check_io()
         self._init_sampling()
 
@@ -212,6 +219,20 @@ class OpenVinoPolicy(OrtPolicy):
         return np.array(self._eps.infer({"sample": x, "timestep": t, "global_cond": cond})["eps"], dtype=np.float32)
 
 
+def cuda_refusal() -> str | None:
+    """Why ``DPAG_RUNTIME=cuda`` cannot run here, in one line; None when onnxruntime has its CUDA provider."""
+    import onnxruntime as ort
+
+    available = ort.get_available_providers()
+    if "CUDAExecutionProvider" in available:
+        return None
+    return (
+        f"DPAG_RUNTIME=cuda needs onnxruntime's CUDA execution provider, and this onnxruntime {ort.__version__} has "
+        f"only {', '.join(available)}: install onnxruntime-gpu in place of onnxruntime (pip uninstall onnxruntime; "
+        "pip install 'dpag[cuda]') on a machine with an NVIDIA GPU, or use DPAG_RUNTIME=onnxruntime"
+    )
+
+
 def make_policy(
     bundle: Bundle,
     runtime: str = "onnxruntime",
@@ -223,9 +244,11 @@ def make_policy(
     """The runnable policy of a bundle on the chosen runtime (``DPAG_RUNTIME``)."""
     if runtime == "openvino":
         return OpenVinoPolicy(bundle, intra_op_threads=intra_op_threads, inference_precision=inference_precision)
-    if runtime != "onnxruntime":
+    if runtime not in ("onnxruntime", "cuda"):
         raise ValueError(f"runtime must be one of {RUNTIMES}, got {runtime!r}")
-    return OrtPolicy(bundle, intra_op_threads=intra_op_threads, inter_op_threads=inter_op_threads)
+    return OrtPolicy(
+        bundle, intra_op_threads=intra_op_threads, inter_op_threads=inter_op_threads, cuda=runtime == "cuda"
+    )
 
 
 def open_policy(bundle: Bundle | os.PathLike | str, runtime: str = "onnxruntime", **kw: Any) -> OrtPolicy:

@@ -113,11 +113,13 @@ def access(cfg: zenoh.Config) -> Access:
     return Access(exposed, auth)
 
 
-def refusal(settings: Settings, acc: Access) -> str | None:
-    """The one line the server stops with when its Zenoh endpoint would be open to the network, else None."""
+def refusal(settings: Settings, acc: Access, where: str | None = None) -> str | None:
+    """The one line a server (or a router: ``where`` names its config) stops with when its Zenoh endpoint would be
+    open to the network, else None."""
     if not acc.open_to_the_network or settings.zenoh_allow_unauthenticated:
         return None
-    where = f"DPAG_ZENOH_CONFIG={settings.zenoh_config}" if settings.zenoh_config else "the built-in Zenoh config"
+    if where is None:
+        where = f"DPAG_ZENOH_CONFIG={settings.zenoh_config}" if settings.zenoh_config else "the built-in Zenoh config"
     return (
         f"refusing to open Zenoh: {where} listens on {', '.join(acc.exposed)}, reachable from other hosts, with no "
         "authentication; set transport.auth.usrpwd.dictionary_file, or tls/ endpoints with "

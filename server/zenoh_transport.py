@@ -3,6 +3,8 @@
 * ``<prefix>/models/<name>/predict``: one queryable per served model (re-declared on reload); the query
   payload is the msgpack predict request, the reply the msgpack response, an error the error map sent
   with ``reply_err``;
+* ``<prefix>/replicas/<server_id>/models/<name>/predict``: the same, on this replica only, for clients that
+  choose the replica themselves (``ZenohPolicyClient(failover=True)``);
 * ``<prefix>/robots/<robot_id>/obs`` -> ``<prefix>/robots/<robot_id>/actions``: a subscriber takes each
   observation (the same request map, optionally with ``"model"``; default model otherwise) and the
   server publishes the response or the error map on the robot's actions key.  Only the newest
@@ -45,7 +47,7 @@ class ZenohTransport:
         self.prefix = settings.zenoh_prefix
         self.session: zenoh.Session | None = None
         self.error: str | None = None
-        self._queryables: dict[str, tuple[zenoh.Queryable, zenoh.Queryable]] = {}  # predict, info
+        self._queryables: dict[str, tuple[zenoh.Queryable, ...]] = {}  # predict, this replica's predict, info
         self._subscriber: zenoh.Subscriber | None = None
         self._token: zenoh.LivelinessToken | None = None
         self._lock = threading.Lock()
@@ -83,10 +85,16 @@ class ZenohTransport:
                         q.undeclare()
             for name in entries:
                 if name not in self._queryables:
-                    predict_key = protocol.zenoh_predict_key(self.prefix, name)
+                    predict_keys = (
+                        protocol.zenoh_predict_key(self.prefix, name),
+                        protocol.zenoh_replica_predict_key(self.prefix, self.settings.server_id, name),
+                    )
                     info_key = protocol.zenoh_info_key(self.prefix, name)
                     self._queryables[name] = (
-                        self.session.declare_queryable(predict_key, partial(self._on_query, name), complete=True),
+                        *(
+                            self.session.declare_queryable(k, partial(self._on_query, name, k), complete=True)
+                            for k in predict_keys
+                        ),
                         self.session.declare_queryable(info_key, partial(self._on_info, name), complete=True),
                     )
 
@@ -94,8 +102,8 @@ class ZenohTransport:
         """Stop taking queries and observations (first step of shutdown); the session stays open to answer."""
         with self._lock:
             self._closing = True
-            for pair in self._queryables.values():
-                for q in pair:
+            for declared in self._queryables.values():
+                for q in declared:
                     q.undeclare()
             self._queryables.clear()
             if self._subscriber is not None:
@@ -135,9 +143,8 @@ class ZenohTransport:
         except Exception:  # noqa: BLE001 - the session may be closing
             log.exception("zenoh info query on %s failed", key)
 
-    def _on_query(self, name: str, query) -> None:
+    def _on_query(self, name: str, key: str, query) -> None:
         t0 = time.perf_counter()
-        key = protocol.zenoh_predict_key(self.prefix, name)
         rid = None
         try:
             obj = self._decode(query.payload)

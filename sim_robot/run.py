@@ -207,6 +207,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--timeout-s", type=float, default=5.0)
     p.add_argument(
+        "--failover",
+        action="store_true",
+        help="resend a request whose answer was lost to another replica (PolicyClient / ZenohPolicyClient failover)",
+    )
+    p.add_argument(
         "--zenoh-connect",
         action="append",
         default=None,
@@ -337,6 +342,7 @@ def main(argv: list[str] | None = None) -> int:
                 timeout_s=args.timeout_s,
                 connect=args.zenoh_connect or [DEFAULT_ZENOH_ENDPOINT],
                 jpeg_quality=args.jpeg_quality,
+                failover=args.failover,
             )
             meta = policy.model_info()
         else:
@@ -346,6 +352,7 @@ def main(argv: list[str] | None = None) -> int:
                 api_key=args.api_key,
                 timeout_s=args.timeout_s,
                 jpeg_quality=args.jpeg_quality,
+                failover=args.failover,
             )
             meta = http.model_info()
             policy = http
@@ -356,6 +363,7 @@ def main(argv: list[str] | None = None) -> int:
                     timeout_s=args.timeout_s,
                     connect=args.zenoh_connect or [DEFAULT_ZENOH_ENDPOINT],
                     jpeg_quality=args.jpeg_quality,
+                    failover=args.failover,
                 )
     except (PolicyError, ValueError) as e:
         print(f"cannot get the model's metadata from {args.server or 'Zenoh'}: {e}", file=sys.stderr)

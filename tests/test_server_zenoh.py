@@ -6,6 +6,7 @@ Peer mode, multicast scouting off, explicit tcp/127.0.0.1:<free port> (tls/... f
 
 from __future__ import annotations
 
+import re
 import shutil
 import subprocess
 import threading
@@ -124,7 +125,9 @@ def test_zenoh_predict_stream_liveliness_and_errors(models_dir, bundle, tmp_path
         sub.undeclare()
         pub.undeclare()
         text = httpx.get(srv.url + "/metrics").text
-        assert f'dpag_requests_total{{model="{bundle.name}",status="200",transport="zenoh"}}' in text
+        assert re.search(
+            rf'dpag_requests_total{{model="{bundle.name}",server_id="[^"]+",status="200",transport="zenoh"}}', text
+        )
         assert 'status="422",transport="zenoh"' in text
 
 

@@ -409,6 +409,8 @@ def main(argv: list[str] | None = None) -> int:
 
     keys = args.obs_keys.split(",") if args.obs_keys else None
     data, ends = data_lib.read_demonstrations(args.data, keys, args.rename)
+    if args.resume and not latest.exists():
+        raise SystemExit(f"--resume: {latest} does not exist (no checkpoint yet); run without --resume to start")
     if args.resume:
         saved = json.loads((out / "config.json").read_text())
         pcfg = PolicyConfig.from_dict(saved["policy"])

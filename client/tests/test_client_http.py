@@ -207,6 +207,40 @@ def test_connection_dropped_after_the_request_arrived_is_not_resent(server):
     assert len(server.arrivals) == 2
 
 
+@pytest.mark.parametrize("lost", [("drop",), ("text", 500), ("text", 502), ("error", 503, "shutting_down")])
+def test_failover_resends_a_lost_answer_with_the_same_request_and_seed(server, lost):
+    """A connection dropped after sending, a proxy's bare 5xx (Ray Serve's when its replica died) or a 503 the
+    server did not compute: resent once, unseen by the caller, with the same request id and a seed drawn for it."""
+    server.steps = [lost, "ok"]
+    c = PolicyClient(server.url, timeout_s=2, max_retries=0, failover=True)
+    assert c.predict(OBS).shape == (8, 2)
+    assert c.resent == 1 and len(server.arrivals) == 2
+    first, second = server.arrivals
+    assert isinstance(first["seed"], int) and first["seed"] == second["seed"]
+    assert first["request_id"] == second["request_id"]
+    server.steps = ["ok"]
+    c.predict(OBS, seed=4)
+    assert server.arrivals[-1]["seed"] == 4  # the caller's seed is kept
+
+
+@pytest.mark.parametrize("answer", [("error", 422, "invalid_request"), ("error", 500, "inference_failed")])
+def test_failover_does_not_resend_what_every_replica_would_answer_alike(server, answer):
+    server.steps = [answer, "ok"]
+    c = PolicyClient(server.url, timeout_s=2, max_retries=0, failover=True)
+    with pytest.raises(PolicyError):
+        c.predict(OBS)
+    assert c.resent == 0 and len(server.arrivals) == 1
+
+
+def test_failover_stops_at_the_deadline(server):
+    server.steps = [("drop",)]
+    c = PolicyClient(server.url, timeout_s=0.5, max_retries=0, failover=True)
+    t0 = time.monotonic()
+    with pytest.raises(PolicyUnavailable):
+        c.predict(OBS)
+    assert time.monotonic() - t0 < 1.5 and c.resent >= 1
+
+
 @pytest.mark.parametrize("how", ["header", "silent"])
 def test_kept_alive_connection_closed_by_the_server_is_reopened_before_sending(server, how):
     server.steps = [("close_after", how), "ok"]
