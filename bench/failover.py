@@ -20,7 +20,6 @@ kill, requests resent, errors the loop saw, the replacement time.
 from __future__ import annotations
 
 import argparse
-import os
 import shutil
 import sys
 import tempfile
@@ -31,10 +30,17 @@ from contextlib import contextmanager
 from pathlib import Path
 
 from client import PolicyClient, ZenohPolicyClient
-from devkit.fleet import KillRun, ZenohRouter, drive_through_kill
+from devkit.fleet import (
+    KillRun,
+    ZenohRouter,
+    drive_through_kill,
+    kill_one_ray_replica,
+    local_ray_serve,
+    running_ray_replicas,
+)
 from devkit.servers import default_bundle_dir, request_obs
 from server.bundle import read_bundle
-from server.launch import LocalServer, free_port
+from server.launch import LocalServer
 from training.outputs import write_csv_rows
 
 CONTROL_HZ = 10.0
@@ -128,48 +134,26 @@ def zenoh_kill(models: Path, workdir: Path, bundle, load: int) -> tuple[KillRun,
 
 
 def ray_kill(models: Path, bundle, load: int) -> tuple[KillRun, float, dict]:
-    import ray
-    from ray import serve
-
-    os.environ.setdefault("RAY_SERVE_PROXY_READY_CHECK_TIMEOUT_S", "120")
-    ray.init(
-        num_cpus=2,
-        include_dashboard=False,
-        _node_ip_address="127.0.0.1",
-        runtime_env={"env_vars": {"DPAG_MODELS_DIR": str(models), "DPAG_ZENOH": "0"}},
-        configure_logging=False,
-    )
-    try:
-        port = free_port()
-        serve.start(http_options={"host": "127.0.0.1", "port": port})
-        from server.ray_app import PolicyServer
-
-        two = PolicyServer.options(num_replicas=2, ray_actor_options={"num_cpus": 1})
-        serve.run(two.bind(), name="dpag", route_prefix="/")
+    with local_ray_serve(models, replicas=2, cpus_per_replica=1) as url:
         killed_at: list[float] = []
 
         def kill() -> None:
-            actor = next(a for a in ray.util.list_named_actors(all_namespaces=True) if "PolicyServer" in a["name"])
-            ray.kill(ray.get_actor(actor["name"], namespace=actor["namespace"]), no_restart=True)
+            kill_one_ray_replica()
             killed_at.append(time.monotonic())
 
         def make_client() -> PolicyClient:
-            return PolicyClient(f"http://127.0.0.1:{port}", model=bundle.name, failover=True, timeout_s=5)
+            return PolicyClient(url, model=bundle.name, failover=True, timeout_s=5)
 
         with make_client() as client, background_load(make_client, load, bundle) as seen:
             run = _run(client, bundle, kill)
         replacement = float("nan")
         deadline = time.monotonic() + 120
         while time.monotonic() < deadline:
-            states = serve.status().applications["dpag"].deployments["PolicyServer"].replica_states
-            if states.get("RUNNING", 0) == 2 and len(states) == 1:
+            if running_ray_replicas() == 2:
                 replacement = time.monotonic() - killed_at[0]
                 break
             time.sleep(0.2)
         return run, replacement, seen
-    finally:
-        serve.shutdown()
-        ray.shutdown()
 
 
 def main(argv: list[str] | None = None) -> int:

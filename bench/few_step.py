@@ -89,7 +89,6 @@ def main(argv: list[str] | None = None) -> int:
         ratio = r["teacher_over_this"]
         print(f"{r['batch']:>5} {r['model']:>8} {r['sampler']:>15} {r['ms_per_chunk']:>9.2f} {ratio:>15.2f}")
     if a.csv:
-        a.csv.parent.mkdir(parents=True, exist_ok=True)
         write_csv_rows(rows, a.csv)
     return 0
 

@@ -64,7 +64,6 @@ def main(argv: list[str] | None = None) -> int:
             f"{r['robots']:>6} {r['replicas']:>8} {r['cpus']:>5} {r['expected_p99_ms']:>17.0f}  {r['serve_deployment']}"
         )
     if a.csv:
-        a.csv.parent.mkdir(parents=True, exist_ok=True)
         write_csv_rows(out, a.csv)
     return 0
 

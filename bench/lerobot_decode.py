@@ -95,7 +95,6 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{r['what']:<62} {r['frames']:>7} {r['ms_per_frame']:>9.4f} {mae:>6}")
     print(f"whole read: zarr {t_z:.2f} s, LeRobot {t_l:.2f} s ({t_l / t_z:.1f}x), for {total} steps")
     if args.csv:
-        Path(args.csv).parent.mkdir(parents=True, exist_ok=True)
         write_csv_rows(rows, args.csv)
     return 0
 

@@ -16,7 +16,6 @@ The count per replica comes from each replica's own ``dpag_requests_total`` (``s
 from __future__ import annotations
 
 import argparse
-import os
 import re
 import shutil
 import sys
@@ -28,10 +27,10 @@ from collections.abc import Callable
 from pathlib import Path
 
 from client import PolicyClient, ZenohPolicyClient
-from devkit.fleet import ZenohRouter
+from devkit.fleet import ZenohRouter, local_ray_serve
 from devkit.servers import default_bundle_dir, request_obs
 from server.bundle import read_bundle
-from server.launch import LocalServer, free_port
+from server.launch import LocalServer
 from training.outputs import write_csv_rows
 
 #: one replica's answered predicts, per series (labels in Prometheus' sorted order)
@@ -82,24 +81,7 @@ def zenoh_spread(models: Path, workdir: Path, bundle, robots: int, requests: int
 
 
 def ray_spread(models: Path, bundle, robots: int, requests: int) -> tuple[list, float]:
-    import ray
-    from ray import serve
-
-    os.environ.setdefault("RAY_SERVE_PROXY_READY_CHECK_TIMEOUT_S", "120")
-    ray.init(
-        num_cpus=2,
-        include_dashboard=False,
-        _node_ip_address="127.0.0.1",
-        runtime_env={"env_vars": {"DPAG_MODELS_DIR": str(models), "DPAG_ZENOH": "0"}},
-        configure_logging=False,
-    )
-    try:
-        port = free_port()
-        serve.start(http_options={"host": "127.0.0.1", "port": port})
-        from server.ray_app import PolicyServer
-
-        serve.run(PolicyServer.options(num_replicas=2).bind(), name="dpag", route_prefix="/")
-        url = f"http://127.0.0.1:{port}"
+    with local_ray_serve(models, replicas=2, cpus_per_replica=1) as url:
         wall = send_all(lambda: PolicyClient(url, model=bundle.name, timeout_s=10), robots, requests, bundle)
         counts: dict[str, float] = {}
         deadline = time.monotonic() + 30
@@ -111,9 +93,6 @@ def ray_spread(models: Path, bundle, robots: int, requests: int) -> tuple[list, 
             for sid, n in scraped.items():  # the load is over: a replica's counts no longer move
                 counts[sid] = max(counts.get(sid, 0.0), n)
         return sorted(counts.values(), reverse=True), wall
-    finally:
-        serve.shutdown()
-        ray.shutdown()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -157,7 +136,6 @@ def main(argv: list[str] | None = None) -> int:
             f"{r['requests_per_s']:>7.1f}"
         )
     if a.csv:
-        a.csv.parent.mkdir(parents=True, exist_ok=True)
         write_csv_rows(rows, a.csv)
     return 0
 

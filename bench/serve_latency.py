@@ -17,7 +17,6 @@ Every loop is bounded by --n requests or --seconds.
 from __future__ import annotations
 
 import argparse
-import csv
 import http.client
 import json
 import os
@@ -36,6 +35,7 @@ from devkit.servers import request_obs
 from server.bundle import read_bundle
 from server.launch import LocalServer, free_port
 from server.runtime import OrtPolicy
+from training.outputs import write_csv_rows
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -322,11 +322,8 @@ def main():
         print(f"  {c:2d} concurrent clients       {on:10.1f}   {off:12.1f}{err}")
         rows.append(("throughput", f"{c} clients, batching on / off (chunks/s)", on, off, c, ""))
     if args.csv:
-        args.csv.parent.mkdir(parents=True, exist_ok=True)
-        with open(args.csv, "w", newline="") as f:
-            w = csv.writer(f)
-            w.writerow(["kind", "path", "p50_ms_or_on", "p99_ms_or_off", "n", "overhead_p50_ms"])
-            w.writerows(rows)
+        fields = ["kind", "path", "p50_ms_or_on", "p99_ms_or_off", "n", "overhead_p50_ms"]
+        write_csv_rows([dict(zip(fields, r)) for r in rows], args.csv)
         print(f"wrote {args.csv}")
 
 

@@ -44,7 +44,6 @@ def main(argv=None) -> int:
         cells = [r["test_all_clean"] for r in rows if r["epoch"] == epoch]
         print(f"{epoch:>5}" + "".join(f"{v:>14.4f}" for v in cells))
     if a.csv:
-        a.csv.parent.mkdir(parents=True, exist_ok=True)
         write_csv_rows(rows, a.csv)
         print(f"wrote {a.csv}")
     return 0

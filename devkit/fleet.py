@@ -1,13 +1,15 @@
-"""What the fleet test and benchmark share: Zenoh router processes, and a 10 Hz control loop driven through a
-replica's death."""
+"""What the fleet tests and benchmarks share: Zenoh router processes, a local Ray Serve cluster of the policy server,
+and a 10 Hz control loop driven through a replica's death."""
 
 from __future__ import annotations
 
+import os
 import signal
 import subprocess
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -55,6 +57,54 @@ class ZenohRouter:
 
     def __exit__(self, *exc) -> None:
         self.stop()
+
+
+@contextmanager
+def local_ray_serve(models: Path, replicas: int, cpus_per_replica: float, env: dict | None = None) -> Iterator[str]:
+    """A Ray cluster on 127.0.0.1 (2 CPUs) running ``server.ray_app``'s deployment with ``replicas`` replicas of
+    ``models``, Serve's proxy on a free loopback port; yields its URL; shut down on exit."""
+    import ray
+    from ray import serve
+
+    # Serve's proxy must report ready within 5 s by default, which a loaded 2-core machine misses
+    os.environ.setdefault("RAY_SERVE_PROXY_READY_CHECK_TIMEOUT_S", "120")
+    env_vars = {"DPAG_MODELS_DIR": str(models), "DPAG_ZENOH": "0", **(env or {})}
+    ray.init(
+        num_cpus=2,
+        include_dashboard=False,
+        _node_ip_address="127.0.0.1",
+        runtime_env={"env_vars": env_vars},
+        configure_logging=False,
+    )
+    try:
+        port = free_port()
+        serve.start(http_options={"host": "127.0.0.1", "port": port})
+        from server.ray_app import PolicyServer
+
+        deployment = PolicyServer.options(num_replicas=replicas, ray_actor_options={"num_cpus": cpus_per_replica})
+        serve.run(deployment.bind(), name=RAY_APP, route_prefix="/")
+        yield f"http://127.0.0.1:{port}"
+    finally:
+        serve.shutdown()
+        ray.shutdown()
+
+
+#: the Serve application name ``local_ray_serve`` deploys under
+RAY_APP = "dpag"
+
+
+def kill_one_ray_replica() -> None:
+    """Kill one replica actor of the policy server (no restart of that actor: Serve starts a replacement)."""
+    import ray
+
+    actor = next(a for a in ray.util.list_named_actors(all_namespaces=True) if "PolicyServer" in a["name"])
+    ray.kill(ray.get_actor(actor["name"], namespace=actor["namespace"]), no_restart=True)
+
+
+def running_ray_replicas() -> int:
+    from ray import serve
+
+    return serve.status().applications[RAY_APP].deployments["PolicyServer"].replica_states.get("RUNNING", 0)
 
 
 @dataclass(frozen=True)

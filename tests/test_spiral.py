@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 import torch
 
+from experiments.spiral import SpiralRun
 from experiments.spiral import __main__ as spiral_cli
 from experiments.spiral import next_step as spiral
 
@@ -142,7 +143,7 @@ def test_paper_protocol_data_and_a_tiny_run(tmp_path):
     assert np.all((d["sigma"] >= 0.02) & (d["sigma"] <= 0.1))
     ccw = d["clean"][~d["cw"]]  # counter-clockwise spirals are centred at (+5, 0) with r = 0.3 theta <= 0.3 * 6 pi
     assert np.all(np.linalg.norm(ccw - [5.0, 0.0], axis=-1) <= 0.3 * 6 * np.pi + 1e-4)
-    res = sp.run(seeds=1, epochs=2, out=str(tmp_path), n_spirals=40, progress=False)
+    res = sp.run(SpiralRun(seeds=1, epochs=2, n_spirals=40, progress=False), out=str(tmp_path))
     for key in ("base", "vjp"):
         r = res[key][0]
         assert all(np.isfinite(v) for v in r.values()) and r["all_clean"] < 5.0

@@ -7,8 +7,10 @@ from pathlib import Path
 
 
 def write_csv_rows(rows: list[dict], path: Path | str, fields: list[str] | None = None) -> None:
-    """Columns: ``fields``, or every key in first-seen order; floats to 6 significant digits, None empty."""
+    """Columns: ``fields``, or every key in first-seen order; floats to 6 significant digits, None empty. The
+    folder is made if missing."""
     fields = fields or list(dict.fromkeys(k for r in rows for k in r))
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
     with open(path, "w", newline="") as f:
         w = csv.DictWriter(f, fields)
         w.writeheader()

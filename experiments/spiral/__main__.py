@@ -10,7 +10,7 @@ import argparse
 
 import torch
 
-from experiments.spiral import next_step, paper
+from experiments.spiral import DEFAULT_SCHEDULE, SpiralRun, next_step, paper
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -22,13 +22,14 @@ def main(argv: list[str] | None = None) -> dict:
         help="paper: Chen et al.'s spirals, reconstruct + extrapolate, latent SDE (experiments.spiral.paper); "
         "next-step: this module's earlier one-step-ahead protocol",
     )
-    p.add_argument("--seeds", type=int, default=3, help="number of training seeds (0..seeds-1)")
-    p.add_argument("--epochs", type=int, default=100)
+    defaults = DEFAULT_SCHEDULE
+    p.add_argument("--seeds", type=int, default=defaults.seeds, help="number of training seeds (0..seeds-1)")
+    p.add_argument("--epochs", type=int, default=defaults.epochs)
     p.add_argument("--out", default="outputs/spiral", help="directory for spiral.png and results.json")
-    p.add_argument("--n-spirals", type=int, default=1000)
+    p.add_argument("--n-spirals", type=int, default=defaults.n_spirals)
     p.add_argument("--n-points", type=int, default=100)
-    p.add_argument("--data-seed", type=int, default=0)
-    p.add_argument("--gamma", type=float, default=1.0, help="VJP strength")
+    p.add_argument("--data-seed", type=int, default=defaults.data_seed)
+    p.add_argument("--gamma", type=float, default=defaults.gamma, help="VJP strength")
     p.add_argument("--kl-weight", type=float, default=1.0, help="lambda_KL")
     p.add_argument(
         "--diffusion",
@@ -39,40 +40,19 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument(
         "--clip-grad-norm", type=float, default=1.0, help="paper protocol: clip each step's gradient norm (0: off)"
     )
-    p.add_argument("--lr", type=float, default=1e-3)
-    p.add_argument("--batch-size", type=int, default=32)
+    p.add_argument("--lr", type=float, default=defaults.lr)
+    p.add_argument("--batch-size", type=int, default=defaults.batch_size)
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     p.add_argument("--no-progress", action="store_true", help="hide the tqdm bar")
     a = p.parse_args(argv)
     torch.set_num_threads(a.threads)
+    schedule = SpiralRun(
+        a.seeds, a.epochs, a.n_spirals, a.data_seed, a.gamma, a.lr, a.batch_size, progress=not a.no_progress
+    )
     if a.protocol == "paper":
         out = a.out if a.out != "outputs/spiral" else "results/spiral"
-        return paper.run(
-            a.seeds,
-            a.epochs,
-            out,
-            a.n_spirals,
-            a.data_seed,
-            a.gamma,
-            a.lr,
-            a.batch_size,
-            progress=not a.no_progress,
-            diffusion=a.diffusion,
-            clip_grad_norm=a.clip_grad_norm,
-        )
-    results = next_step.run(
-        a.seeds,
-        a.epochs,
-        a.out,
-        a.n_spirals,
-        a.n_points,
-        a.data_seed,
-        a.gamma,
-        a.kl_weight,
-        a.lr,
-        a.batch_size,
-        progress=not a.no_progress,
-    )
+        return paper.run(schedule, out, diffusion=a.diffusion, clip_grad_norm=a.clip_grad_norm)
+    results = next_step.run(schedule, a.out, n_points=a.n_points, kl_weight=a.kl_weight)
     print(results["table"])
     print(f"figure: {results['png']}")
     return results

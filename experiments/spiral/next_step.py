@@ -48,6 +48,7 @@ relative improvement is comparable.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -58,6 +59,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from experiments.spiral import DEFAULT_SCHEDULE, SpiralRun
 from training.evaluate.stats import mean_std
 from training.outputs import pyplot
 
@@ -288,22 +290,14 @@ def format_table(results: dict) -> str:
 
 
 def run(
-    seeds: int = 3,
-    epochs: int = 100,
+    schedule: SpiralRun = DEFAULT_SCHEDULE,
     out: str = "outputs/spiral",
-    n_spirals: int = 1000,
     n_points: int = 100,
-    data_seed: int = 0,
-    gamma: float = 1.0,
     kl_weight: float = 1.0,
-    lr: float = 1e-3,
-    batch_size: int = 32,
-    progress: bool = True,
 ) -> dict:
     from tqdm import tqdm
 
-    if seeds < 1 or epochs < 1:
-        raise ValueError(f"seeds and epochs must be >= 1, got seeds={seeds}, epochs={epochs}")
+    seeds, epochs, n_spirals, data_seed, gamma, lr, batch_size, progress = dataclasses.astuple(schedule)
     os.makedirs(out, exist_ok=True)
     data = make_spirals(n_spirals, n_points, data_seed)
     tensors = sequence_tensors(data)

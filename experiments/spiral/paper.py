@@ -36,6 +36,7 @@ Models (the same encoder, head and drift for both, with the same initialisation 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -45,6 +46,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from experiments.spiral import DEFAULT_SCHEDULE, SpiralRun
 from experiments.spiral.next_step import vjp_term
 from training.evaluate.stats import mean_std
 from training.outputs import write_csv_rows
@@ -206,20 +208,14 @@ def train_epoch(
 
 
 def run(
-    seeds: int = 3,
-    epochs: int = 100,
+    schedule: SpiralRun = DEFAULT_SCHEDULE,
     out: str = "results/spiral",
-    n_spirals: int = 1000,
-    data_seed: int = 0,
-    gamma: float = 1.0,
-    lr: float = 1e-3,
-    batch_size: int = 32,
-    progress: bool = True,
     diffusion: str = "constant",
     clip_grad_norm: float = 1.0,
 ) -> dict:
     from tqdm import tqdm
 
+    seeds, epochs, n_spirals, data_seed, gamma, lr, batch_size, progress = dataclasses.astuple(schedule)
     os.makedirs(out, exist_ok=True)
     d_train, d_test, scale = split(n_spirals, data_seed)
     n_train = len(d_train["x_obs"])
