@@ -113,6 +113,26 @@ def test_paired_episodes_difference_interval_and_discordant_seeds(tmp_path, caps
     assert "-42.9 points" in out and "discordant seeds: 4 only a, 1 only b" in out
 
 
+def test_paired_episodes_over_training_seeds_per_seed_mean_and_both_intervals(tmp_path, capsys):
+    from sim_robot.run import write_labelled_rows
+    from training import paired
+
+    path = tmp_path / "episodes.csv"
+    for k, (a_ok, b_ok) in enumerate([(8, 6), (7, 6), (8, 4)]):  # b - a: -20, -10, -40 points over 10 episodes
+        write_labelled_rows(str(path), [{"label": f"a_s{k}", "seed": s, "success": s < a_ok} for s in range(10)])
+        write_labelled_rows(str(path), [{"label": f"b_s{k}", "seed": s, "success": s < b_ok} for s in range(10)])
+    pairs = [paired.paired_successes(path, f"a_s{k}", f"b_s{k}")[:2] for k in range(3)]
+    lo, hi = stats.bootstrap_over_seeds_and_episodes(pairs)
+    assert -100 <= lo < -23.3 < hi <= 0  # b never beats a on any episode: the interval stays at or below 0
+    assert stats.bootstrap_over_seeds_and_episodes([(x, x) for x, _ in pairs]) == (0.0, 0.0)
+    assert paired.main([str(path), "--a", "a", "--b", "b", "--training-seeds", "0", "1", "2"]) == 0
+    out = capsys.readouterr().out
+    mean, t_lo, t_hi = stats.paired_t_interval([-20.0, -10.0, -40.0])
+    assert f"b - a over 3 training seeds: {mean:+.1f} points; 95% CI [{t_lo:+.1f}, {t_hi:+.1f}]" in out
+    with pytest.raises(SystemExit, match="no episodes labelled 'a_s3'"):
+        paired.main([str(path), "--a", "a", "--b", "b", "--training-seeds", "3"])
+
+
 def test_paired_difference_per_training_seed_at_the_last_common_checkpoint(comparison):
     runs = compare.load_runs(comparison)
     (row,) = compare.paired_rows(runs, ["dp", "dpag_paper"])

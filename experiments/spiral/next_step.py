@@ -76,6 +76,14 @@ TRAIN_FRACTION = 0.8
 PLOT_SPIRALS = 3
 
 
+def observed(t: np.ndarray, clean: np.ndarray, sigma: np.ndarray, rng: np.random.Generator, **labels) -> dict:
+    """Spirals as float32 arrays: their times, clean points and noisy observations (Gaussian noise of std ``sigma``
+    per spiral, drawn from ``rng``), with their ``labels``."""
+    obs = clean + sigma[:, None, None] * rng.standard_normal(clean.shape)
+    arrays = {"t": t, "clean": clean, "obs": obs, "sigma": sigma}
+    return {**{k: v.astype(np.float32) for k, v in arrays.items()}, **labels}
+
+
 def make_spirals(n_spirals: int = 1000, n_points: int = 100, seed: int = 0) -> dict[str, np.ndarray]:
     """Generate the irregular noisy spiral data set.
 
@@ -101,15 +109,7 @@ def make_spirals(n_spirals: int = 1000, n_points: int = 100, seed: int = 0) -> d
     radius = r0[:, None] + growth[:, None] * t
     clean = np.stack([radius * np.cos(angle), radius * np.sin(angle)], axis=-1)
     sigma = rng.uniform(*SIGMA_RANGE, size=n_spirals)
-    obs = clean + sigma[:, None, None] * rng.standard_normal(clean.shape)
-    return {
-        "t": t.astype(np.float32),
-        "clean": clean.astype(np.float32),
-        "obs": obs.astype(np.float32),
-        "sigma": sigma.astype(np.float32),
-        "omega": omega.astype(np.float32),
-        "direction": direction,
-    }
+    return observed(t, clean, sigma, rng, omega=omega.astype(np.float32), direction=direction)
 
 
 def sequence_tensors(data: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:

@@ -47,7 +47,7 @@ import torch
 from torch import nn
 
 from experiments.spiral import DEFAULT_SCHEDULE, SpiralRun
-from experiments.spiral.next_step import vjp_term
+from experiments.spiral.next_step import observed, vjp_term
 from training.evaluate.stats import mean_std
 from training.outputs import write_csv_rows
 
@@ -81,14 +81,7 @@ def chen_spirals(n_spirals: int = 1000, seed: int = 0) -> dict[str, np.ndarray]:
         idx = start + np.sort(rng.choice(WINDOW, N_POINTS, replace=False))
         clean[i] = (cw_traj if cw[i] else ccw)[idx]
         t[i] = (theta[idx] - theta[idx[0]]) / speed[i]
-    obs = clean + sigma[:, None, None] * rng.standard_normal(clean.shape)
-    return {
-        "t": t.astype(np.float32),
-        "clean": clean.astype(np.float32),
-        "obs": obs.astype(np.float32),
-        "sigma": sigma.astype(np.float32),
-        "cw": cw,
-    }
+    return observed(t, clean, sigma, rng, cw=cw)
 
 
 class Flow(nn.Module):

@@ -47,6 +47,20 @@ def bootstrap_difference(xa: np.ndarray, xb: np.ndarray, n: int = 10_000, seed: 
     return float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))
 
 
+def bootstrap_over_seeds_and_episodes(
+    pairs: list[tuple[np.ndarray, np.ndarray]], n: int = 10_000, seed: int = 0
+) -> tuple[float, float]:
+    """95% percentile interval of the mean over training seeds of mean(xb - xa), in points: each resample draws the
+    training seeds with replacement, then the episode pairs within each drawn seed with replacement."""
+    rng = np.random.default_rng(seed)
+    diffs = [xb - xa for xa, xb in pairs]
+    means = np.empty(n)
+    for i in range(n):
+        drawn = rng.integers(0, len(diffs), len(diffs))
+        means[i] = np.mean([diffs[k][rng.integers(0, len(diffs[k]), len(diffs[k]))].mean() for k in drawn])
+    return float(np.percentile(100.0 * means, 2.5)), float(np.percentile(100.0 * means, 97.5))
+
+
 def mean_std(values: Iterable[float | None]) -> tuple[float, float, int]:
     """Mean and sample standard deviation (ddof 1; 0 for a single value) over the finite values, and their count."""
     v = np.asarray([x for x in values if x is not None and np.isfinite(x)], dtype=float)
