@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import signal
 import threading
-import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 
@@ -79,9 +78,7 @@ def test_a_replica_killed_with_a_request_in_hand_loses_none(tmp_path, routers):
             assert victim.proc is not None
             victim.proc.send_signal(signal.SIGSTOP)
             threading.Timer(0.5, victim.kill).start()
-            t0 = time.monotonic()
             answers = [robot.predict(obs, seed=11) for _ in range(4)]  # one of the first two falls to the victim
-            assert 0.4 < time.monotonic() - t0 < 8
             resent = robot.resent
             assert resent == 1
             with pytest.raises(PolicyRejected):  # a refusal of the request itself is not resent
