@@ -1,5 +1,6 @@
-# Ray Serve config for the policy server (server/ray_app.py): `serve run deploy/ray_serve.yaml` on a laptop,
-# `serve deploy deploy/ray_serve.yaml` on a running cluster. Each replica is the whole `server.app` app
+# Ray Serve config for the policy server (server/ray_app.py): `serve deploy deploy/ray_serve.yaml` on a running
+# cluster whose nodes hold the models at /models and the Zenoh client config at /etc/dpag/replica.json5
+# (locally: `DPAG_MODELS_DIR=models serve run server.ray_app:app`). Each replica is the whole `server.app` app
 # (routes, batching, metrics, the openpi WebSocket); its onnxruntime threads follow `num_cpus`.
 # Sizing (docs/scaling.md): one 2-CPU replica holds about 16 robots at 10 Hz with the DDIM-16 default.
 proxy_location: EveryNode

@@ -11,7 +11,7 @@ What a replica takes from Ray (``replica_settings``):
 * onnxruntime's intra-op threads follow the CPUs Ray assigned it (``ray_actor_options.num_cpus``).
 
 ``serve run server.ray_app:app`` serves one replica of one CPU; replicas and autoscaling come from the Serve
-config (``serve run deploy/ray_serve.yaml`` or ``serve deploy deploy/ray_serve.yaml``: ``num_replicas``, or
+config (``serve deploy deploy/ray_serve.yaml`` on a cluster: ``num_replicas``, or
 ``autoscaling_config`` with ``target_ongoing_requests`` and min / max replicas). Ray is the ``ray`` extra
 (``pip install 'dpag[ray]'``); nothing else in ``server/`` imports it.
 """
