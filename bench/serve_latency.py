@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from client import wire
-from devkit.servers import request_obs
+from devkit.servers import default_bundle_dir, request_obs
 from server.bundle import read_bundle
 from server.launch import LocalServer, free_port
 from server.runtime import OrtPolicy
@@ -215,8 +215,7 @@ def throughput(port, path, bundle, steps, clients, seconds):
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    embedded = sorted(p.parent for p in (REPO / "server" / "default_models").glob("*/*/model.json"))
-    ap.add_argument("bundle", nargs="?", default=str(embedded[0]) if embedded else None)
+    ap.add_argument("bundle", nargs="?", default=str(default_bundle_dir()))
     ap.add_argument(
         "--tiny",
         action="store_true",

@@ -11,12 +11,15 @@ from pathlib import Path
 
 import numpy as np
 
-from server.launch import REPO, LocalServer
+from server.config import DEFAULT_MODELS_DIR, EMBEDDED_DEFAULT_MODEL
+from server.launch import LocalServer
+from server.registry import version_key
 
 
 def default_bundle_dir() -> Path:
     """The embedded default bundle (``server/default_models/<name>/<version>``), as the server serves it."""
-    return next(p for p in sorted((REPO / "server" / "default_models").glob("*/*")) if (p / "model.json").exists())
+    versions = (DEFAULT_MODELS_DIR / EMBEDDED_DEFAULT_MODEL).glob("*/model.json")
+    return max((p.parent for p in versions), key=lambda d: version_key(d.name))
 
 
 def request_obs(bundle, seed: int = 0, spread: float = 1.0) -> dict[str, np.ndarray]:

@@ -16,6 +16,8 @@ from pathlib import Path
 from client.protocol import DEFAULT_ZENOH_PREFIX
 
 DEFAULT_MODELS_DIR = Path(__file__).resolve().parent / "default_models"
+#: the model the embedded models dir serves on /v1/predict (its others are served by name)
+EMBEDDED_DEFAULT_MODEL = "peg_in_hole"
 
 
 #: the runtimes a bundle can run on (server.runtime.make_policy)
@@ -25,7 +27,8 @@ RUNTIMES = ("onnxruntime", "cuda", "openvino")
 @dataclass(frozen=True)
 class Settings:
     models_dir: Path = DEFAULT_MODELS_DIR
-    default_model: str | None = None  # None: the first served model by name
+    # None: EMBEDDED_DEFAULT_MODEL from the embedded models dir, else the first served model by name
+    default_model: str | None = None
     host: str = "127.0.0.1"  # used by `python -m server`; with `uvicorn server.app:app` uvicorn's --host decides
     port: int = 8000
     api_key: str | None = None
@@ -49,6 +52,10 @@ class Settings:
     zenoh_prefix: str = DEFAULT_ZENOH_PREFIX
     server_id: str = field(default_factory=lambda: f"{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:6]}")
     log_level: str = "info"
+
+    def __post_init__(self) -> None:
+        if self.default_model is None and Path(self.models_dir).resolve() == DEFAULT_MODELS_DIR:
+            object.__setattr__(self, "default_model", EMBEDDED_DEFAULT_MODEL)
 
     @classmethod
     def from_env(cls, env: Mapping[str, str] | None = None) -> Settings:

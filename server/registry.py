@@ -57,7 +57,7 @@ class ModelEntry:
         return self.bundle.name
 
 
-def _version_key(v: str):
+def version_key(v: str):
     return (1, int(v), "") if v.isdigit() else (0, 0, v)
 
 
@@ -134,7 +134,7 @@ class Registry:
         for name_dir in sorted(p for p in root.iterdir() if p.is_dir()):
             versions = sorted(
                 (p for p in name_dir.iterdir() if p.is_dir() and (p / MODEL_JSON).exists()),
-                key=lambda p: _version_key(p.name),
+                key=lambda p: version_key(p.name),
                 reverse=True,
             )
             if not versions:
@@ -183,7 +183,7 @@ class Registry:
             for name, e in old.items():
                 new = entries.get(name)
                 if (name, e.bundle.version) in failed and (
-                    new is None or _version_key(new.bundle.version) < _version_key(e.bundle.version)
+                    new is None or version_key(new.bundle.version) < version_key(e.bundle.version)
                 ):
                     if new is not None:
                         new.batcher.close(0.0)

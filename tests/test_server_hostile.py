@@ -10,11 +10,11 @@ import urllib.parse
 import httpx
 import numpy as np
 import pytest
-from conftest import REPO
 
 from client import PolicyClient, PolicyServerError, wire
 from client.protocol import accept_response
 from devkit.server_harness import ServerThread, obs_for, query_once_declared
+from devkit.servers import default_bundle_dir
 from server.bundle import read_bundle
 from server.config import Settings
 
@@ -265,7 +265,7 @@ def test_rss_stays_flat_over_reloads_under_zenoh_load(tmp_path):
     def rss_mb() -> float:
         return int(next(ln for ln in open("/proc/self/status") if ln.startswith("VmRSS")).split()[1]) / 1024
 
-    src = next((REPO / "server" / "default_models").glob("*/*"))
+    src = default_bundle_dir()
     bundle = read_bundle(src)
     copy_bundle(src, tmp_path / "models")
     port = free_port()
