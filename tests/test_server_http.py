@@ -16,8 +16,9 @@ import pytest
 
 from client import wire
 from devkit.server_harness import ServerThread, copy_bundle, obs_for
+from devkit.servers import default_bundle_dir
 from server.bundle import read_bundle
-from server.config import Settings
+from server.config import DEFAULT_MODELS_DIR, EMBEDDED_DEFAULT_MODEL, Settings
 from server.http_transport import predict_target
 from server.runtime import OrtPolicy
 
@@ -146,6 +147,22 @@ def test_info_routes_and_openapi(srv, bundle):
         assert set(body["content"]) == {"application/msgpack", "application/json"}
         assert "__ndarray__" in body["description"]
         assert "application/msgpack" in spec["paths"]["/v1/predict"]["post"]["responses"]["200"]["content"]
+
+
+def test_the_embedded_models_dir_serves_its_named_default_on_the_bare_path(tmp_path):
+    """The embedded dir serves several models; /v1/predict takes EMBEDDED_DEFAULT_MODEL, not the first by name.
+    Another dir keeps the first-by-name rule, and DPAG_DEFAULT_MODEL overrides both."""
+    assert Settings().default_model == EMBEDDED_DEFAULT_MODEL
+    assert Settings(models_dir=tmp_path).default_model is None
+    assert Settings.from_env({"DPAG_DEFAULT_MODEL": "candy_push"}).default_model == "candy_push"
+    with ServerThread(settings(DEFAULT_MODELS_DIR)) as srv, httpx.Client(base_url=srv.url, timeout=30) as c:
+        listing = c.get("/v1/models").json()
+        default = read_bundle(default_bundle_dir())
+        answer = wire.unpackb(post(c, "/v1/predict", {"obs": obs_for(default), "seed": 3}).content)
+    names = sorted(m["name"] for m in listing["models"])
+    assert names[0] != EMBEDDED_DEFAULT_MODEL and EMBEDDED_DEFAULT_MODEL in names  # the rule is not "first by name"
+    assert listing["default_model"] == EMBEDDED_DEFAULT_MODEL == default.name
+    assert answer["model"] == EMBEDDED_DEFAULT_MODEL
 
 
 def _nd(data: bytes, dtype: str, shape) -> dict:
