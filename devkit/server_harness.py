@@ -7,12 +7,11 @@ import threading
 import time
 from pathlib import Path
 
-import numpy as np
 import uvicorn
 
 from client import wire
 from server.app import create_app
-from server.bundle import Bundle, read_bundle, write_bundle
+from server.bundle import read_bundle, write_bundle
 from server.config import Settings
 from server.launch import free_port
 
@@ -27,19 +26,6 @@ def copy_bundle(src: Path, models_dir: Path, version: str | None = None) -> Path
     meta["version"] = version or b.version
     files = {f: b.path / f for f in b.meta["files"]}
     return write_bundle(Path(models_dir) / b.name / meta["version"], meta, files)
-
-
-def obs_for(bundle: Bundle, seed: int = 0) -> dict[str, np.ndarray]:
-    """A valid request obs for any bundle's spec: (n_obs_steps, *shape) per key."""
-    rng = np.random.default_rng(seed)
-    out = {}
-    for k, s in bundle.obs_spec.items():
-        shape = (bundle.n_obs_steps, *s["shape"])
-        if s["dtype"] == "uint8":
-            out[k] = rng.integers(0, 256, shape, dtype=np.uint8)
-        else:
-            out[k] = rng.uniform(-1, 1, shape).astype(np.float32)
-    return out
 
 
 def zenoh_config(path: Path, *, listen=(), connect=(), extra: dict | None = None) -> Path:

@@ -181,8 +181,8 @@ class OrtPolicy:
 class OpenVinoPolicy(OrtPolicy):
     """The same policy on OpenVINO's CPU plugin (``pip install 'dpag[openvino]'``, ``DPAG_RUNTIME=openvino``).
 
-    ``inference_precision``: None keeps fp32; "bf16" asks the CPU plugin for bfloat16 where the CPU has it
-    (AMX / AVX512-BF16), an opt-in with its own tolerance. One batcher thread per model calls it, so one
+    ``inference_precision``: None keeps fp32 (asked for explicitly: on a CPU with AMX or AVX512-BF16 the CPU
+    plugin's own default is bfloat16); "bf16" opts in to bfloat16 there, with its own tolerance. One batcher thread per model calls it, so one
     infer request per graph is enough."""
 
     def __init__(
@@ -201,9 +201,8 @@ class OpenVinoPolicy(OrtPolicy):
         config = {
             "INFERENCE_NUM_THREADS": int(intra_op_threads or default_intra_op_threads()),
             "PERFORMANCE_HINT": "LATENCY",
+            "INFERENCE_PRECISION_HINT": inference_precision or "f32",
         }
-        if inference_precision is not None:
-            config["INFERENCE_PRECISION_HINT"] = inference_precision
         try:
             core = ov.Core()
             self._enc = core.compile_model(str(b.path / OBS_ENCODER), "CPU", config).create_infer_request()

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from client import PolicyClient, PolicyRejected, jpeg, wire
-from devkit.server_harness import ServerThread, obs_for
+from devkit.server_harness import ServerThread
+from devkit.servers import request_obs
 from server.bundle import read_bundle
 from server.config import Settings
 
@@ -62,7 +63,7 @@ def test_the_server_decodes_jpeg_before_the_graph_and_refuses_a_mismatch_with_a_
     bundle = read_bundle(next(next(models_dir.iterdir()).iterdir()))
     image_key = next(k for k, s in bundle.obs_spec.items() if s["image"])
     shape = (bundle.n_obs_steps, *bundle.obs_spec[image_key]["shape"])
-    obs = obs_for(bundle)
+    obs = request_obs(bundle)
     obs[image_key] = frames(shape[0], shape[1])[..., : shape[3]]
     compressed = jpeg.compress(obs, quality=90)
     decoded = {**obs, image_key: jpeg.decode(compressed[image_key], shape)}

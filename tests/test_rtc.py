@@ -15,7 +15,8 @@ from test_server_http import metric
 
 from client import ActionChunker, ModelChanged, PolicyClient, PolicyRejected, ZenohPolicyClient, wire
 from client.protocol import prefix_rows, rows_from_newest
-from devkit.server_harness import ServerThread, free_port, obs_for, zenoh_config
+from devkit.server_harness import ServerThread, free_port, zenoh_config
+from devkit.servers import request_obs
 from server.bundle import read_bundle
 from server.config import Settings
 from server.runtime import OrtPolicy
@@ -55,7 +56,7 @@ def a_prefix(bundle, d: int, seed: int = 3) -> np.ndarray:
 
 
 def test_prefix_rows_equal_the_prefix_and_d0_is_the_plain_request(models_dir, bundle):
-    obs = obs_for(bundle, 2)
+    obs = request_obs(bundle, 2)
     rows = prefix_rows(bundle.n_obs_steps, 3)
     with ServerThread(settings(models_dir)) as srv:
         plain = post(srv.url, {"obs": obs, "seed": 9})
@@ -86,7 +87,7 @@ def test_prefix_rows_equal_the_prefix_and_d0_is_the_plain_request(models_dir, bu
 
 
 def test_inpainted_and_plain_requests_batch_together_with_solo_answers(models_dir, bundle):
-    obs = obs_for(bundle, 5)
+    obs = request_obs(bundle, 5)
     pol = OrtPolicy(bundle, intra_op_threads=1)
     steps = bundle.default_steps
     bodies = [
@@ -150,7 +151,7 @@ def test_bad_prefixes_are_422s_naming_the_field(models_dir, bundle, prefix, matc
     if isinstance(prefix, np.ndarray) and prefix.ndim == 2 and prefix.shape[1] == 2 and a != 2:
         prefix = np.full((1, a), np.nan, np.float32)
     with ServerThread(settings(models_dir)) as srv:
-        r = post(srv.url, {"obs": obs_for(bundle), "prefix_actions": prefix})
+        r = post(srv.url, {"obs": request_obs(bundle), "prefix_actions": prefix})
         assert r.status_code == 422, r.content
         err = wire.unpackb(r.content)["error"]
         assert err["code"] == "invalid_request" and err["detail"]["key"] == "prefix_actions"
@@ -182,7 +183,7 @@ def test_server_inpainting_matches_the_torch_sampler(tiny_bundle, tiny_torch_pol
 
 def test_prefix_over_both_clients_and_zenoh_streaming(models_dir, bundle, tmp_path):
     port = free_port()
-    obs = obs_for(bundle, 1)
+    obs = request_obs(bundle, 1)
     prefix = a_prefix(bundle, 2)
     rows = prefix_rows(bundle.n_obs_steps, 2)
     s = settings(

@@ -25,7 +25,8 @@ from hypothesis.extra import numpy as hnp
 from test_server_http import metric, reference
 
 from client import jpeg, wire
-from devkit.server_harness import ServerThread, free_port, obs_for, zenoh_config
+from devkit.server_harness import ServerThread, free_port, zenoh_config
+from devkit.servers import request_obs
 from server.bundle import read_bundle
 from server.config import Settings
 
@@ -150,7 +151,7 @@ def fuzz_server(tmp_path_factory, source_bundle):
 
 def still_correct(srv, bundle) -> None:
     assert httpx.get(srv.url + "/readyz", timeout=10).status_code == 200
-    obs = obs_for(bundle, 1)
+    obs = request_obs(bundle, 1)
     r = httpx.post(srv.url + "/v1/predict", content=wire.packb({"obs": obs, "seed": 3}), headers=MP, timeout=30)
     assert r.status_code == 200
     np.testing.assert_allclose(wire.unpackb(r.content)["actions"], reference(bundle, obs, 3), atol=1e-5)
@@ -256,7 +257,7 @@ def wait_queued(srv, name: str, n: int) -> None:
 @pytest.mark.parametrize("capacity, extra", [(4, 3), (8, 5)])
 def test_queue_of_capacity_n_refuses_exactly_the_k_extra_requests(models_dir, capacity, extra):
     bundle = read_bundle(next(next(models_dir.iterdir()).iterdir()))
-    obs = wire.packb({"obs": obs_for(bundle)})
+    obs = wire.packb({"obs": request_obs(bundle)})
     # a gathering window longer than the test holds every admitted request in the queue
     with (
         counted_server(models_dir, max_queue_delay_ms=3000.0, queue_capacity=capacity) as srv,
@@ -277,7 +278,7 @@ def test_queue_of_capacity_n_refuses_exactly_the_k_extra_requests(models_dir, ca
 
 def test_deadlines_give_exactly_the_expected_504s(models_dir):
     bundle = read_bundle(next(next(models_dir.iterdir()).iterdir()))
-    obs = wire.packb({"obs": obs_for(bundle)})
+    obs = wire.packb({"obs": request_obs(bundle)})
     late, on_time = 3, 2
     with counted_server(models_dir, max_queue_delay_ms=600.0) as srv, ThreadPoolExecutor(late + on_time) as ex:
         futs = [

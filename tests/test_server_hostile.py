@@ -13,8 +13,8 @@ import pytest
 
 from client import PolicyClient, PolicyServerError, wire
 from client.protocol import accept_response
-from devkit.server_harness import ServerThread, obs_for, query_once_declared
-from devkit.servers import default_bundle_dir
+from devkit.server_harness import ServerThread, query_once_declared
+from devkit.servers import default_bundle_dir, request_obs
 from server.bundle import read_bundle
 from server.config import Settings
 
@@ -45,7 +45,7 @@ def lowdim_key(bundle) -> str:
 
 @pytest.mark.parametrize("fmt", ["msgpack", "json"])
 def test_request_id_never_breaks_the_reply(srv, bundle, fmt):
-    obs = obs_for(bundle)
+    obs = request_obs(bundle)
     with httpx.Client(base_url=srv.url, timeout=30) as c:
 
         def send(rid):
@@ -72,7 +72,7 @@ def test_request_id_never_breaks_the_reply(srv, bundle, fmt):
 @pytest.mark.parametrize("fmt", ["msgpack", "json"])
 def test_huge_finite_observation_is_a_422_naming_the_key_not_nan_actions(srv, bundle, value, fmt):
     key = lowdim_key(bundle)
-    obs = obs_for(bundle)
+    obs = request_obs(bundle)
     obs[key] = np.full_like(obs[key], value)
     with httpx.Client(base_url=srv.url, timeout=30) as c:
         if fmt == "json":
@@ -85,7 +85,7 @@ def test_huge_finite_observation_is_a_422_naming_the_key_not_nan_actions(srv, bu
 
 
 def test_timeout_header_must_be_a_finite_non_negative_number(srv, bundle):
-    body = wire.packb({"obs": obs_for(bundle)})
+    body = wire.packb({"obs": request_obs(bundle)})
     with httpx.Client(base_url=srv.url, timeout=30) as c:
         for h in ("nan", "inf", "1e400", "-1", "soon"):
             r = c.post("/v1/predict", content=body, headers={**MP, "x-dpag-timeout-ms": h})
@@ -135,12 +135,12 @@ def test_policy_client_raises_instead_of_returning_nan(srv, bundle, monkeypatch)
     monkeypatch.setattr(entry.batcher.policy, "predict", lambda *a: real(*a) * np.float32("nan"))
     with PolicyClient(srv.url, timeout_s=30, max_retries=0) as pc:
         with pytest.raises(Exception) as e:
-            pc.predict(obs_for(bundle))
+            pc.predict(request_obs(bundle))
     assert getattr(e.value, "status", None) == 422 and e.value.code == "non_finite_actions"
 
 
 def test_reload_that_finds_the_served_bundle_corrupted_keeps_serving_it(models_dir, bundle):
-    obs = obs_for(bundle)
+    obs = request_obs(bundle)
     with ServerThread(settings(models_dir)) as s, httpx.Client(base_url=s.url, timeout=30) as c:
         before = wire.unpackb(c.post("/v1/predict", content=wire.packb({"obs": obs, "seed": 3}), headers=MP).content)
         onnx = bundle.path / "noise_pred.onnx"
@@ -172,7 +172,7 @@ def test_a_model_retired_by_reload_is_freed_without_a_gc_pass_after_zenoh_traffi
     port = free_port()
     cfg = zenoh_config(tmp_path / "s.json5", listen=[f"tcp/127.0.0.1:{port}"])
     ccfg = zenoh_config(tmp_path / "c.json5", connect=[f"tcp/127.0.0.1:{port}"])
-    payload = wire.packb({"obs": obs_for(bundle), "seed": 1})
+    payload = wire.packb({"obs": request_obs(bundle), "seed": 1})
     with (
         ServerThread(settings(models_dir, zenoh=True, zenoh_config=str(cfg), zenoh_prefix="leak")) as s,
         zenoh.open(zenoh.Config.from_file(str(ccfg))) as z,
@@ -276,7 +276,7 @@ def test_rss_stays_flat_over_reloads_under_zenoh_load(tmp_path):
 
         def load():
             c = ZenohPolicyClient(bundle.name, prefix="rss", connect=[f"tcp/127.0.0.1:{port}"], timeout_s=30)
-            obs = obs_for(bundle)
+            obs = request_obs(bundle)
             while not stop.is_set():
                 c.predict(obs)
             c.close()
@@ -319,7 +319,7 @@ def test_a_long_request_id_or_model_name_is_never_echoed_whole(models_dir, bundl
     cfg = zenoh_config(tmp_path / "s.json5", listen=[f"tcp/127.0.0.1:{port}"])
     ccfg = zenoh_config(tmp_path / "c.json5", connect=[f"tcp/127.0.0.1:{port}"])
     long_id, long_name = "x" * 100_000, "m" * 100_000
-    payload = wire.packb({"obs": obs_for(bundle), "request_id": long_id})
+    payload = wire.packb({"obs": request_obs(bundle), "request_id": long_id})
     with (
         ServerThread(settings(models_dir, zenoh=True, zenoh_config=str(cfg), zenoh_prefix="echo")) as s,
         zenoh.open(zenoh.Config.from_file(str(ccfg))) as z,
@@ -336,7 +336,7 @@ def test_a_long_request_id_or_model_name_is_never_echoed_whole(models_dir, bundl
         got = []
         sub = z.declare_subscriber("echo/robots/r1/actions", lambda sample: got.append(sample.payload.to_bytes()))
         for extra in ({"request_id": long_id}, {"model": long_name}):
-            z.put("echo/robots/r1/obs", wire.packb({"obs": obs_for(bundle), **extra}))
+            z.put("echo/robots/r1/obs", wire.packb({"obs": request_obs(bundle), **extra}))
         deadline = time.monotonic() + 10
         while len(got) < 2 and time.monotonic() < deadline:
             time.sleep(0.02)

@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 
 from client import wire
-from devkit.server_harness import ServerThread, copy_bundle, obs_for
-from devkit.servers import default_bundle_dir
+from devkit.server_harness import ServerThread, copy_bundle
+from devkit.servers import default_bundle_dir, request_obs
 from server.bundle import read_bundle
 from server.config import DEFAULT_MODELS_DIR, EMBEDDED_DEFAULT_MODEL, Settings
 from server.http_transport import predict_target
@@ -64,7 +64,7 @@ def bundle(models_dir):
 
 
 def test_predict_msgpack_and_json_same_seed_same_chunk(srv, bundle):
-    obs = obs_for(bundle, 1)
+    obs = request_obs(bundle, 1)
     want = reference(bundle, obs, seed=5)
     with httpx.Client(base_url=srv.url) as c:
         r = post(
@@ -103,7 +103,7 @@ def test_predict_target_names_only_the_two_predict_paths():
 
 def test_msgpack_fast_route_and_fastapi_routes_answer_alike(srv, bundle):
     """The msgpack route skips FastAPI; what it answers (chunk, errors, metrics) is the JSON route's answer."""
-    obs = obs_for(bundle, 1)
+    obs = request_obs(bundle, 1)
     with httpx.Client(base_url=srv.url) as c:
         fast = post(c, f"/v1/models/{bundle.name}/predict", {"obs": obs, "seed": 3})
         slow = c.post(
@@ -158,7 +158,7 @@ def test_the_embedded_models_dir_serves_its_named_default_on_the_bare_path(tmp_p
     with ServerThread(settings(DEFAULT_MODELS_DIR)) as srv, httpx.Client(base_url=srv.url, timeout=30) as c:
         listing = c.get("/v1/models").json()
         default = read_bundle(default_bundle_dir())
-        answer = wire.unpackb(post(c, "/v1/predict", {"obs": obs_for(default), "seed": 3}).content)
+        answer = wire.unpackb(post(c, "/v1/predict", {"obs": request_obs(default), "seed": 3}).content)
     names = sorted(m["name"] for m in listing["models"])
     assert names[0] != EMBEDDED_DEFAULT_MODEL and EMBEDDED_DEFAULT_MODEL in names  # the rule is not "first by name"
     assert listing["default_model"] == EMBEDDED_DEFAULT_MODEL == default.name
@@ -172,7 +172,7 @@ def _nd(data: bytes, dtype: str, shape) -> dict:
 def _bad_cases(b):
     """(id, path, body bytes, headers, status, needle) for every class of bad input."""
     name = b.name
-    obs = obs_for(b, 0)
+    obs = request_obs(b, 0)
     key0 = next(iter(b.obs_spec))
     fkeys = [k for k, s in b.obs_spec.items() if s["dtype"] == "float32"]
     fk = fkeys[0] if fkeys else None
@@ -339,7 +339,7 @@ def test_every_bad_input_class_is_refused_with_a_named_problem(srv, bundle):
         assert seen == {400, 404, 413, 415, 422}
         # still ready and still correct afterwards
         assert c.get("/readyz").status_code == 200
-        obs = obs_for(bundle, 3)
+        obs = request_obs(bundle, 3)
         r = post(c, "/v1/predict", {"obs": obs, "seed": 9})
         np.testing.assert_allclose(wire.unpackb(r.content)["actions"], reference(bundle, obs, 9), atol=1e-5)
         text = c.get("/metrics").text
@@ -348,7 +348,7 @@ def test_every_bad_input_class_is_refused_with_a_named_problem(srv, bundle):
 
 
 def test_auth_on(models_dir, bundle):
-    obs = obs_for(bundle)
+    obs = request_obs(bundle)
     s = settings(models_dir, api_key="k-predict", admin_key="k-admin")
     with ServerThread(s) as srv, httpx.Client(base_url=srv.url) as c:
         for headers, status in [
@@ -381,7 +381,7 @@ def test_concurrent_clients_are_batched_and_each_gets_its_unbatched_answer(model
     s = settings(models_dir, max_queue_delay_ms=20.0, max_batch_size=8)
     per_client = 4
     jobs = [(i, 1000 + i) for i in range(8 * per_client)]
-    obs = {i: obs_for(bundle, i) for i, _ in jobs}
+    obs = {i: request_obs(bundle, i) for i, _ in jobs}
     with ServerThread(s) as srv:
         barrier = threading.Barrier(8)
 
@@ -412,7 +412,7 @@ def test_concurrent_clients_are_batched_and_each_gets_its_unbatched_answer(model
 def test_reload_under_concurrent_load_drops_nothing(models_dir, bundle):
     s = settings(models_dir)
     stop = threading.Event()
-    obs = obs_for(bundle, 2)
+    obs = request_obs(bundle, 2)
     want = reference(bundle, obs, 77)
     with ServerThread(s) as srv:
 
@@ -454,7 +454,7 @@ def _wait_queued(srv, name: str, n: int) -> None:
 def test_queue_full_answers_503_with_retry_after(models_dir, bundle):
     # a long gathering window keeps the first requests queued, so the queue state is deterministic
     s = settings(models_dir, max_queue_delay_ms=1500.0, max_batch_size=16, queue_capacity=2)
-    obs = obs_for(bundle)
+    obs = request_obs(bundle)
     with ServerThread(s) as srv, ThreadPoolExecutor(2) as ex:
         futs = []
         for i in range(2):
@@ -476,7 +476,7 @@ def test_queue_full_answers_503_with_retry_after(models_dir, bundle):
 
 def test_deadline_passed_in_queue_answers_504_not_computed(models_dir, bundle):
     s = settings(models_dir, max_queue_delay_ms=400.0, max_batch_size=16)
-    obs = obs_for(bundle)
+    obs = request_obs(bundle)
     with ServerThread(s) as srv, ThreadPoolExecutor(2) as ex:
         late = ex.submit(
             lambda: httpx.post(
@@ -505,7 +505,7 @@ def test_deadline_passed_in_queue_answers_504_not_computed(models_dir, bundle):
 def test_metrics_after_traffic(srv, bundle):
     with httpx.Client(base_url=srv.url) as c:
         for i in range(3):
-            assert post(c, "/v1/predict", {"obs": obs_for(bundle), "seed": i}).status_code == 200
+            assert post(c, "/v1/predict", {"obs": request_obs(bundle), "seed": i}).status_code == 200
         assert post(c, "/v1/predict", {"obs": {}}).status_code == 422
         r = c.get("/metrics")
     assert r.status_code == 200 and r.headers["content-type"].startswith("text/plain")
@@ -537,7 +537,7 @@ def test_empty_or_missing_models_dir_starts_not_ready_then_reload_serves(tmp_pat
                 b = read_bundle(copy_bundle(source_bundle, empty))
                 assert c.post("/v1/admin/reload").json()["models"][0]["name"] == b.name
                 assert c.get("/readyz").status_code == 200
-                assert post(c, "/v1/predict", {"obs": obs_for(b)}).status_code == 200
+                assert post(c, "/v1/predict", {"obs": request_obs(b)}).status_code == 200
 
 
 def test_broken_newer_version_is_reported_and_older_one_served(models_dir, bundle):
@@ -548,5 +548,5 @@ def test_broken_newer_version_is_reported_and_older_one_served(models_dir, bundl
         assert models["models"][0]["version"] == bundle.version
         assert any("wrong sha256 of noise_pred.onnx" in e for e in models["errors"])
         assert c.get("/readyz").status_code == 200
-        r = post(c, "/v1/predict", {"obs": obs_for(bundle)})
+        r = post(c, "/v1/predict", {"obs": request_obs(bundle)})
         assert r.status_code == 200 and wire.unpackb(r.content)["version"] == bundle.version

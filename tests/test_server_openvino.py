@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from client import wire
-from devkit.server_harness import ServerThread, obs_for
+from devkit.server_harness import ServerThread
+from devkit.servers import request_obs
 from server.bundle import read_bundle
 from server.config import Settings
 from server.runtime import OpenVinoPolicy, OrtPolicy, make_policy
@@ -16,7 +17,7 @@ from server.runtime import OpenVinoPolicy, OrtPolicy, make_policy
 def test_openvino_policy_matches_onnxruntime(tiny_bundle):
     b = read_bundle(tiny_bundle)
     ort, ov = OrtPolicy(b, intra_op_threads=1), OpenVinoPolicy(b, intra_op_threads=1)
-    obs = {k: np.stack([obs_for(b, s)[k] for s in range(3)]) for k in b.obs_spec}
+    obs = {k: np.stack([request_obs(b, s)[k] for s in range(3)]) for k in b.obs_spec}
     for steps in (b.num_train_timesteps, 10):
         noise = ort.noise([1, 2, 3], steps)
         np.testing.assert_allclose(ov.predict(obs, noise, steps), ort.predict(obs, noise, steps), atol=1e-4)
@@ -26,7 +27,7 @@ def test_openvino_policy_matches_onnxruntime(tiny_bundle):
 
 def test_server_on_openvino_answers_like_onnxruntime(models_dir):
     b = read_bundle(next(next(models_dir.iterdir()).iterdir()))
-    body = wire.packb({"obs": obs_for(b), "seed": 4})
+    body = wire.packb({"obs": request_obs(b), "seed": 4})
     answers = {}
     for runtime in ("onnxruntime", "openvino"):
         s = Settings(

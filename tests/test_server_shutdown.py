@@ -13,7 +13,8 @@ import httpx
 import zenoh
 
 from client import wire
-from devkit.server_harness import REPO, free_port, obs_for, zenoh_config
+from devkit.server_harness import REPO, free_port, zenoh_config
+from devkit.servers import request_obs
 from server.bundle import read_bundle
 
 
@@ -53,7 +54,7 @@ def test_sigterm_under_load_with_zenoh_exits_cleanly_within_5s(models_dir, tmp_p
                 pass
             assert time.monotonic() < deadline, "server did not become ready"
             time.sleep(0.1)
-        body = wire.packb({"obs": obs_for(bundle), "num_inference_steps": bundle.max_steps})
+        body = wire.packb({"obs": request_obs(bundle), "num_inference_steps": bundle.max_steps})
 
         def http_load():
             with httpx.Client(base_url=url, timeout=10) as c:

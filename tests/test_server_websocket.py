@@ -15,7 +15,8 @@ from websockets.sync.client import connect
 
 from client import wire
 from client.protocol import prefix_rows
-from devkit.server_harness import ServerThread, obs_for
+from devkit.server_harness import ServerThread
+from devkit.servers import request_obs
 from server.bundle import read_bundle
 from server.config import Settings
 
@@ -70,7 +71,7 @@ def settings(models_dir, **kw) -> Settings:
 
 
 def test_openpi_style_client_gets_metadata_and_the_http_chunk(models_dir, bundle):
-    obs = obs_for(bundle, 3)
+    obs = request_obs(bundle, 3)
     with ServerThread(settings(models_dir)) as srv:
         ws_url = srv.url.replace("http://", "ws://")
         http = wire.unpackb(
@@ -106,8 +107,8 @@ def test_bad_messages_get_the_error_map_and_the_connection_stays_usable(models_d
         try:
             for bad, code in (
                 ({"x": np.zeros(2)}, "invalid_request"),
-                ({"obs": obs_for(bundle), "seed": -1}, "invalid_request"),
-                ({k: np.full_like(v, np.nan) for k, v in obs_for(bundle).items()}, "invalid_request"),
+                ({"obs": request_obs(bundle), "seed": -1}, "invalid_request"),
+                ({k: np.full_like(v, np.nan) for k, v in request_obs(bundle).items()}, "invalid_request"),
             ):
                 with pytest.raises(RuntimeError) as e:
                     c.infer(bad)
@@ -116,7 +117,7 @@ def test_bad_messages_get_the_error_map_and_the_connection_stays_usable(models_d
             for frame, code in ((b"\xc1garbage", "bad_request"), ("text, not msgpack", "bad_request")):
                 c._ws.send(frame)
                 assert json.loads(c._ws.recv())["error"]["code"] == code
-            assert c.infer(obs_for(bundle))["actions"].shape == (bundle.horizon, bundle.action_dim)
+            assert c.infer(request_obs(bundle))["actions"].shape == (bundle.horizon, bundle.action_dim)
         finally:
             c.close()
 
@@ -132,7 +133,7 @@ def test_api_key_in_openpi_or_bearer_scheme(models_dir, bundle, scheme):
             assert json.loads(e.value.response.body)["error"]["code"] == "unauthorized"
         c = OpenpiStyleClient(uri, "s3cret", scheme)
         try:
-            assert c.infer(obs_for(bundle))["actions"].shape == (bundle.horizon, bundle.action_dim)
+            assert c.infer(request_obs(bundle))["actions"].shape == (bundle.horizon, bundle.action_dim)
         finally:
             c.close()
 

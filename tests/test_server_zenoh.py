@@ -18,7 +18,8 @@ import pytest
 import zenoh
 
 from client import wire
-from devkit.server_harness import ServerThread, free_port, obs_for, query, query_once_declared, zenoh_config
+from devkit.server_harness import ServerThread, free_port, query, query_once_declared, zenoh_config
+from devkit.servers import request_obs
 from server.bundle import read_bundle, write_bundle
 from server.config import Settings
 from server.runtime import OrtPolicy
@@ -57,7 +58,7 @@ def test_zenoh_predict_stream_liveliness_and_errors(models_dir, bundle, tmp_path
     port = free_port()
     cfg = zenoh_config(tmp_path / "server.json5", listen=[f"tcp/127.0.0.1:{port}"])
     ccfg = zenoh_config(tmp_path / "client.json5", connect=[f"tcp/127.0.0.1:{port}"])
-    obs = obs_for(bundle, 4)
+    obs = request_obs(bundle, 4)
     pol = OrtPolicy(bundle, intra_op_threads=1)
     want = pol.predict(
         {k: v[None] for k, v in obs.items()}, pol.noise([21], bundle.default_steps), bundle.default_steps
@@ -135,7 +136,7 @@ def test_zenoh_reload_redeclares_queryables(models_dir, bundle, tmp_path):
     port = free_port()
     cfg = zenoh_config(tmp_path / "server.json5", listen=[f"tcp/127.0.0.1:{port}"])
     ccfg = zenoh_config(tmp_path / "client.json5", connect=[f"tcp/127.0.0.1:{port}"])
-    obs = wire.packb({"obs": obs_for(bundle)})
+    obs = wire.packb({"obs": request_obs(bundle)})
     with ServerThread(zsettings(models_dir, cfg)) as srv, zenoh.open(zenoh.Config.from_file(str(ccfg))) as z:
         assert query(z, f"dpagtest/models/{bundle.name}/predict", obs)[0] == "ok"
         # serve the same graphs under another name only
@@ -243,7 +244,7 @@ def test_zenoh_tls_and_user_password(models_dir, bundle, tmp_path):
             extra={"transport": {"link": link, "auth": {"usrpwd": {"user": "robot", "password": password}}}},
         )
 
-    payload = wire.packb({"obs": obs_for(bundle), "seed": 3})
+    payload = wire.packb({"obs": request_obs(bundle), "seed": 3})
     key = f"dpagtest/models/{bundle.name}/predict"
     with ServerThread(zsettings(models_dir, server_cfg)) as srv:
         assert httpx.get(srv.url + "/readyz").status_code == 200
@@ -269,7 +270,9 @@ def test_zenoh_that_cannot_open_leaves_http_up_but_not_ready(models_dir, bundle,
             assert r.status_code == 503 and "zenoh is not up" in r.json()["error"]["message"]
             assert "Address already in use" in r.json()["error"]["message"]
             assert c.get("/healthz").status_code == 200
-            assert c.post("/v1/predict", content=wire.packb({"obs": obs_for(bundle)}), headers=MP).status_code == 200
+            assert (
+                c.post("/v1/predict", content=wire.packb({"obs": request_obs(bundle)}), headers=MP).status_code == 200
+            )
 
 
 def test_zenoh_client_refuses_a_request_over_the_server_limit_promptly_and_unsent(models_dir, bundle, tmp_path):
@@ -281,7 +284,7 @@ def test_zenoh_client_refuses_a_request_over_the_server_limit_promptly_and_unsen
 
     port = free_port()
     cfg = zenoh_config(tmp_path / "server.json5", listen=[f"tcp/127.0.0.1:{port}"])
-    big = {**obs_for(bundle), "big": np.zeros(48_000_000, np.uint8)}
+    big = {**request_obs(bundle), "big": np.zeros(48_000_000, np.uint8)}
     with ServerThread(zsettings(models_dir, cfg, max_body_bytes=1 << 20)) as srv:
         assert httpx.get(f"{srv.url}/v1/models/{bundle.name}").json()["max_body_bytes"] == 1 << 20
         for mode in ({}, {"robot_id": "r-big"}):
@@ -292,7 +295,7 @@ def test_zenoh_client_refuses_a_request_over_the_server_limit_promptly_and_unsen
                 c.predict(big)
             # a typed 413, not the PolicyTimeout that silence above the cap would give after timeout_s
             assert e.value.status == 413 and e.value.code == "payload_too_large"
-            assert c.predict(obs_for(bundle)).shape == (bundle.horizon, bundle.action_dim)
+            assert c.predict(request_obs(bundle)).shape == (bundle.horizon, bundle.action_dim)
             c.close()
         metrics = httpx.get(srv.url + "/metrics").text
     assert 'status="413"' not in metrics  # refused at the robot, never sent
