@@ -6,7 +6,8 @@ BUNDLE_DIR defaults to the embedded default bundle (server/default_models/<name>
 hand-built bundle of devkit/tiny_bundle.py, whose inference is nearly free.  In one run:
 * latency p50/p99 at batch 1: bare onnxruntime in-process (OrtPolicy.predict with per-seed noise), over HTTP
   (msgpack, kept-alive connection), over Zenoh (a querier on tcp/127.0.0.1) and over our WebSocket against a real
-  `uvicorn server.app:app` subprocess (and over HTTP on a second server on uvicorn's pure-Python h11 + asyncio,
+  `uvicorn server.app:app` subprocess (and over HTTP and the WebSocket on a server with
+  DPAG_INLINE_LONE_REQUESTS=0, whose lone requests cross to the batcher's thread and back; over HTTP on a server on uvicorn's pure-Python h11 + asyncio,
   to show what httptools + uvloop buy, and on a --baseline checkout's server; the HTTP rows are interleaved
   request by request), and over an openpi-style WebSocket server (bench/openpi_style_server.py,
   its own process, same OrtPolicy), with the overhead each adds over bare onnxruntime;
@@ -49,9 +50,18 @@ def pct(xs):
 
 
 def server(
-    bundle, tmp: Path, *, batching: bool, zenoh: bool, threads: int, uvicorn_args: tuple = (), checkout: Path = REPO
+    bundle,
+    tmp: Path,
+    *,
+    batching: bool,
+    zenoh: bool,
+    threads: int,
+    uvicorn_args: tuple = (),
+    checkout: Path = REPO,
+    inline: bool = True,
 ) -> LocalServer:
-    """`uvicorn server.app:app` on a models dir holding only this bundle, started and ready."""
+    """`uvicorn server.app:app` on a models dir holding only this bundle, started and ready; ``inline``:
+    DPAG_INLINE_LONE_REQUESTS."""
     models = tmp / ("models-b" if batching else "models-nb")
     dst = models / bundle.name / bundle.version
     if not dst.exists():
@@ -61,6 +71,7 @@ def server(
         "DPAG_QUEUE_CAPACITY": "256",
         "DPAG_MAX_BATCH_SIZE": "16" if batching else "1",
         "DPAG_MAX_QUEUE_DELAY_MS": "2" if batching else "0",
+        "DPAG_INLINE_LONE_REQUESTS": "1" if inline else "0",
     }
     args = ("--no-access-log", *uvicorn_args)
     srv = LocalServer(models, tmp, zenoh=zenoh, env=env, uvicorn_args=args, checkout=checkout)
@@ -268,14 +279,21 @@ def main():
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         srv = server(bundle, tmp, batching=True, zenoh=True, threads=threads)
-        others = [server(bundle, tmp, batching=True, zenoh=False, threads=threads, uvicorn_args=PURE_PYTHON_UVICORN)]
+        hop = server(bundle, tmp, batching=True, zenoh=False, threads=threads, inline=False)
+        others = [
+            hop,
+            server(bundle, tmp, batching=True, zenoh=False, threads=threads, uvicorn_args=PURE_PYTHON_UVICORN),
+        ]
         if args.baseline:
             others.append(server(bundle, tmp, batching=True, zenoh=False, threads=threads, checkout=args.baseline))
         try:
-            lat_http, lat_h11, *rest = latency_http(
+            lat_http, lat_hop, lat_h11, *rest = latency_http(
                 [srv.port, *(o.port for o in others)], path, bundle, steps, args.n, args.seconds
             )
             lat_base = rest[0] if rest else None
+            lat_ws_hop = latency_ws(
+                f"ws://127.0.0.1:{hop.port}/v1/models/{bundle.name}/ws", bundle, steps, args.n, args.seconds, True
+            )
             for o in others:
                 o.stop()
             lat_zenoh = latency_zenoh(srv.zenoh_port, bundle, steps, args.n, args.seconds)
@@ -300,19 +318,21 @@ def main():
 
     b50, b99 = pct(bare)
     rows = []
-    print("\nlatency per chunk at batch 1 (ms)      p50      p99     n   overhead p50 vs bare")
-    print(f"  bare onnxruntime in-process     {b50:8.2f} {b99:8.2f} {len(bare):5d}")
+    print("\nlatency per chunk at batch 1 (ms)           p50      p99     n   overhead p50 vs bare")
+    print(f"  {'bare onnxruntime in-process':36s} {b50:8.2f} {b99:8.2f} {len(bare):5d}")
     rows.append(("latency", "bare onnxruntime in-process", b50, b99, len(bare), ""))
     for name, lat in (
         ("HTTP (msgpack, keep-alive)", lat_http),
+        ("HTTP, lone requests via the batcher", lat_hop),
         ("HTTP on uvicorn's h11 + asyncio", lat_h11),
         *([("HTTP, the --baseline checkout", lat_base)] if lat_base else []),
         ("Zenoh (query, tcp loopback)", lat_zenoh),
         ("our WebSocket (openpi protocol)", lat_ws),
+        ("our WebSocket, via the batcher", lat_ws_hop),
         ("openpi-style reference server", lat_ref),
     ):
         p50, p99 = pct(lat)
-        print(f"  {name:31s} {p50:8.2f} {p99:8.2f} {len(lat):5d}   {p50 - b50:+8.2f}")
+        print(f"  {name:36s} {p50:8.2f} {p99:8.2f} {len(lat):5d}   {p50 - b50:+8.2f}")
         rows.append(("latency", name, p50, p99, len(lat), p50 - b50))
     print("\nthroughput over HTTP (chunks/s)   batching on   batching off")
     for c in (1, 4, 16):

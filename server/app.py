@@ -20,7 +20,7 @@ from contextlib import asynccontextmanager
 from fastapi import WebSocket
 
 import client
-from server import zenoh_config
+from server import service, zenoh_config
 from server.config import Settings
 from server.http_transport import PolicyApp, add_routes
 from server.malloc import return_large_blocks_to_the_os
@@ -118,16 +118,17 @@ def create_app(settings: Settings | None = None) -> PolicyApp:
     )
     app.state.settings, app.state.registry, app.state.metrics, app.state.zenoh = s, registry, metrics, zt
 
-    add_routes(app, s, registry, metrics, zt, ZENOH_OPEN_WARNING if zenoh_open_despite_key else None)
+    lone = service.LoneRequests(s.inline_lone_requests)
+    add_routes(app, s, registry, metrics, zt, ZENOH_OPEN_WARNING if zenoh_open_despite_key else None, lone)
 
     @app.websocket("/")
     async def websocket_default(websocket: WebSocket) -> None:
         """openpi-compatible WebSocket for the default model (server.websocket_transport)."""
-        await serve_websocket(websocket, None, registry, metrics, s)
+        await serve_websocket(websocket, None, registry, metrics, s, lone)
 
     @app.websocket("/v1/models/{name}/ws")
     async def websocket_named(websocket: WebSocket, name: str) -> None:
-        await serve_websocket(websocket, name, registry, metrics, s)
+        await serve_websocket(websocket, name, registry, metrics, s, lone)
 
     return app
 

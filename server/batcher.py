@@ -1,6 +1,8 @@
 """Dynamic batching: one worker thread per served model, off the event loop.
 
-Requests for one model that are queued together (up to ``max_batch_size``, waiting at most
+A lone request may instead be computed on its caller's thread (``run_inline``: nothing queued or computing, and
+requests have not overlapped lately), which spares it the two thread switches. Requests for one model that are
+queued together (up to ``max_batch_size``, waiting at most
 ``max_queue_delay`` after the oldest arrived while requests overlap; a lone client in request-response is
 not held) and ask for the same number of denoising steps are computed as one onnxruntime batch; each keeps
 its own noise, drawn from its own seed, so its answer is
@@ -76,6 +78,7 @@ class Batcher:
         # whether requests overlapped lately (last batch > 1, or work queued while it computed): only then is
         # it worth holding a request for up to max_queue_delay; a lone client in request-response never waits
         self._overlap = True
+        self._busy = False  # a batch is being computed, by the worker or inline
         self._thread = threading.Thread(target=self._run, name=f"dpag-batcher-{name}", daemon=True)
         self._thread.start()
 
@@ -98,6 +101,22 @@ class Batcher:
             self._cv.notify()
         return job.future
 
+    def run_inline(self, job: Job) -> bool:
+        """Compute ``job`` on the calling thread, its answer set on ``job.future`` on return, when the model is
+        idle: nothing queued or computing, and requests have not overlapped lately. False: not run; submit it."""
+        with self._cv:
+            if self._closed or self._q or self._busy or self._overlap:
+                return False
+            self._busy = True
+        job.enqueued = time.monotonic()
+        try:
+            self._compute([job])
+        finally:
+            with self._cv:
+                self._busy = False
+                self._cv.notify()
+        return True
+
     @property
     def accepting(self) -> bool:
         return not self._closed
@@ -116,8 +135,8 @@ class Batcher:
     # ------------------------------------------------------------------ worker
     def _take(self) -> list[Job] | None:
         with self._cv:
-            while not self._q:
-                if self._closed:
+            while not self._q or self._busy:
+                if self._closed and not self._q:
                     return None
                 self._cv.wait()
             if self._closed and time.monotonic() >= self._drain_until:
@@ -142,6 +161,7 @@ class Batcher:
                 (batch if j.num_steps == steps and len(batch) < self.max_batch_size else rest).append(j)
             self._q = rest
             self.metrics.queue_depth.labels(self.name).set(len(rest))
+            self._busy = True
             return batch
 
     def _run(self) -> None:
@@ -150,7 +170,11 @@ class Batcher:
             if batch is None:
                 return
             if batch:
-                self._compute(batch)
+                try:
+                    self._compute(batch)
+                finally:
+                    with self._cv:
+                        self._busy = False
 
     def _compute(self, batch: list[Job]) -> None:
         now = time.monotonic()

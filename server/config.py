@@ -39,6 +39,8 @@ class Settings:
     max_batch_size: int = 16
     max_queue_delay_ms: float = 2.0
     queue_capacity: int = 64
+    # compute an HTTP / WebSocket predict on the event loop when it arrives alone on an idle model (no thread hop)
+    inline_lone_requests: bool = True
     request_timeout_ms: float = 10_000.0
     drain_timeout_s: float = 2.0
     ort_intra_threads: int | None = None  # None: half the cores, 1..4
@@ -115,6 +117,7 @@ class Settings:
                 raise ValueError(f"DPAG_{name}={v!r} must be 0/1/true/false/yes/no/on/off")
             kw[attr] = v.lower() in ("1", "true", "yes", "on")
 
+        flag("INLINE_LONE_REQUESTS", "inline_lone_requests")
         flag("ZENOH", "zenoh")
         flag("ZENOH_ALLOW_UNAUTHENTICATED", "zenoh_allow_unauthenticated")
         if (v := get("ZENOH_CONFIG")) is not None:

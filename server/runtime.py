@@ -182,8 +182,9 @@ class OpenVinoPolicy(OrtPolicy):
     """The same policy on OpenVINO's CPU plugin (``pip install 'dpag[openvino]'``, ``DPAG_RUNTIME=openvino``).
 
     ``inference_precision``: None keeps fp32 (asked for explicitly: on a CPU with AMX or AVX512-BF16 the CPU
-    plugin's own default is bfloat16); "bf16" opts in to bfloat16 there, with its own tolerance. One batcher thread per model calls it, so one
-    infer request per graph is enough."""
+    plugin's own default is bfloat16); "bf16" opts in to bfloat16 there, with its own tolerance. One thread at a
+    time calls it (the batcher's, or the event loop's for a lone request), so one infer request per graph is
+    enough."""
 
     def __init__(
         self,

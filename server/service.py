@@ -14,8 +14,9 @@ import json
 import math
 import secrets
 import time
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from concurrent.futures import Future
+from contextlib import contextmanager
 from typing import Any
 
 import numpy as np
@@ -338,12 +339,21 @@ def _prefix(value: Any, b) -> np.ndarray:
 
 
 def submit(
-    registry: Registry, name: str | None, obj: Any, transport: str, deadline: float, extra_fields: tuple[str, ...] = ()
+    registry: Registry,
+    name: str | None,
+    obj: Any,
+    transport: str,
+    deadline: float,
+    extra_fields: tuple[str, ...] = (),
+    inline: bool = False,
 ) -> tuple[ModelEntry, Job, Future]:
-    """Validate against the model served now and queue; if a reload swapped it out meanwhile, redo on the new one."""
+    """Validate against the model served now and queue; if a reload swapped it out meanwhile, redo on the new one.
+    ``inline``: compute it on this thread instead when the model is idle (``Batcher.run_inline``)."""
     for _ in range(5):
         entry = registry.get(name)
         job = build_job(obj, entry, transport, deadline, extra_fields=extra_fields)
+        if inline and entry.batcher.run_inline(job):
+            return entry, job, job.future
         fut = registry.submit(entry, job)
         if fut is not None:
             return entry, job, fut
@@ -379,5 +389,33 @@ def response(entry: ModelEntry, request_id: str, obs_timestamp: float | None, re
 
 
 async def wait(fut: Future) -> Result:
-    """Await a batcher future from the event loop (cancelling it if the caller goes away)."""
+    """Await a batcher future from the event loop (cancelling it if the caller goes away); an answer computed
+    inline is taken as it is."""
+    if fut.done():
+        return fut.result()
     return await asyncio.wrap_future(fut)
+
+
+class LoneRequests:
+    """Which event-loop predicts (HTTP and WebSocket) may be computed on the loop itself
+    (``DPAG_INLINE_LONE_REQUESTS``): one that is the loop's only predict in flight. Requests are counted from
+    their first line to their answer; ``alone`` yields once first, so that every request read in the same loop
+    iteration is counted before any of them decides, and overlapping requests still meet in the batcher."""
+
+    def __init__(self, enabled: bool) -> None:
+        self.enabled = enabled
+        self.begun = 0
+
+    @contextmanager
+    def in_flight(self) -> Iterator[None]:
+        self.begun += 1
+        try:
+            yield
+        finally:
+            self.begun -= 1
+
+    async def alone(self) -> bool:
+        if not self.enabled:
+            return False
+        await asyncio.sleep(0)
+        return self.begun == 1
