@@ -1,16 +1,18 @@
 """Per-chunk latency and throughput of the policy server, beside an openpi-style reference (prints, no asserts).
 
-    python -m bench.serve_latency [BUNDLE_DIR | --tiny] [--n 200] [--seconds 2] [--steps N] [--baseline DIR] [--csv OUT]
+    python -m bench.serve_latency [BUNDLE_DIR | --tiny] [--runs 5] [--n 200] [--seconds 2] [--steps N]
+                                  [--baseline DIR] [--csv OUT]
 
 BUNDLE_DIR defaults to the embedded default bundle (server/default_models/<name>/<version>); ``--tiny`` serves the
 hand-built bundle of devkit/tiny_bundle.py, whose inference is nearly free.  In one run:
-* latency p50/p99 at batch 1: bare onnxruntime in-process (OrtPolicy.predict with per-seed noise), over HTTP
-  (msgpack, kept-alive connection), over Zenoh (a querier on tcp/127.0.0.1) and over our WebSocket against a real
-  `uvicorn server.app:app` subprocess (and over HTTP and the WebSocket on a server with
-  DPAG_INLINE_LONE_REQUESTS=0, whose lone requests cross to the batcher's thread and back; over HTTP on a server on uvicorn's pure-Python h11 + asyncio,
-  to show what httptools + uvloop buy, and on a --baseline checkout's server; the HTTP rows are interleaved
-  request by request), and over an openpi-style WebSocket server (bench/openpi_style_server.py,
-  its own process, same OrtPolicy), with the overhead each adds over bare onnxruntime;
+* latency p50/p99 at batch 1, every path interleaved request by request (so a change in the machine's load hits
+  them alike), each server in its own process: bare onnxruntime in-process (OrtPolicy.predict with per-seed
+  noise); a real `uvicorn server.app:app` over HTTP (msgpack, kept-alive connection), Zenoh (a querier on
+  tcp/127.0.0.1) and our WebSocket; a second one with DPAG_INLINE_LONE_REQUESTS=0 (lone requests cross to the
+  batcher's thread and back) over HTTP and the WebSocket; one on uvicorn's pure-Python h11 + asyncio (what
+  httptools + uvloop buy); a --baseline checkout's server; and an openpi-style WebSocket server
+  (bench/openpi_style_server.py, same OrtPolicy). Each path's overhead is its p50 over the same run's bare p50;
+  ``--runs`` repeats the interleaved measurement and the summary gives the median over runs and their spread;
 * throughput (chunks/s) with 1, 4 and 16 concurrent HTTP clients, dynamic batching on and off.
 Every loop is bounded by --n requests or --seconds.
 """
@@ -27,6 +29,7 @@ import sys
 import tempfile
 import threading
 import time
+from contextlib import ExitStack
 from pathlib import Path
 
 import numpy as np
@@ -87,107 +90,96 @@ def http_predict(conn, path, body):
     return data
 
 
-def latency_http(ports, path, bundle, steps, n, seconds):
-    """Round trips to several HTTP servers, interleaved request by request (so a change in the machine's load
-    hits every server alike); one latency list per port."""
-    conns = [http.client.HTTPConnection("127.0.0.1", p, timeout=30) for p in ports]
+def http_round_trip(stack: ExitStack, port: int, path: str, bundle, steps: int):
+    conn = http.client.HTTPConnection("127.0.0.1", port, timeout=30)
+    stack.callback(conn.close)
     obs = request_obs(bundle)
-    lats, t_end = [[] for _ in ports], time.monotonic() + seconds * len(ports)
-    for i in range(n + 5):
-        body = wire.packb({"obs": obs, "seed": i, "num_inference_steps": steps})
-        for conn, lat in zip(conns, lats):
-            t0 = time.perf_counter()
-            wire.unpackb(http_predict(conn, path, body))
-            if i >= 5:
-                lat.append(time.perf_counter() - t0)
-        if time.monotonic() > t_end:
-            break
-    for conn in conns:
-        conn.close()
-    return lats
+
+    def one(i: int) -> None:
+        wire.unpackb(http_predict(conn, path, wire.packb({"obs": obs, "seed": i, "num_inference_steps": steps})))
+
+    return one
 
 
-def latency_zenoh(zport, bundle, steps, n, seconds):
+def zenoh_round_trip(stack: ExitStack, zport: int, bundle, steps: int):
     import zenoh
 
     cfg = zenoh.Config()
     cfg.insert_json5("mode", '"peer"')
     cfg.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{zport}"]))
     cfg.insert_json5("scouting/multicast/enabled", "false")
+    z = stack.enter_context(zenoh.open(cfg))
+    q = z.declare_querier(f"dpag/models/{bundle.name}/predict", timeout=30)
+    stack.callback(q.undeclare)
+    deadline = time.monotonic() + 10
+    while not q.matching_status.matching and time.monotonic() < deadline:
+        time.sleep(0.01)
     obs = request_obs(bundle)
-    lat = []
-    with zenoh.open(cfg) as z:
-        q = z.declare_querier(f"dpag/models/{bundle.name}/predict", timeout=30)
-        deadline = time.monotonic() + 10
-        while not q.matching_status.matching and time.monotonic() < deadline:
-            time.sleep(0.01)
-        t_end = time.monotonic() + seconds
-        for i in range(n + 5):
-            body = wire.packb({"obs": obs, "seed": i, "num_inference_steps": steps})
-            t0 = time.perf_counter()
-            replies = list(q.get(payload=body))
-            if not replies or replies[0].ok is None:
-                raise RuntimeError("zenoh predict failed")
-            wire.unpackb(replies[0].ok.payload.to_bytes())
-            if i >= 5:
-                lat.append(time.perf_counter() - t0)
-            if time.monotonic() > t_end:
-                break
-        q.undeclare()
-    return lat
+
+    def one(i: int) -> None:
+        replies = list(q.get(payload=wire.packb({"obs": obs, "seed": i, "num_inference_steps": steps})))
+        if not replies or replies[0].ok is None:
+            raise RuntimeError("zenoh predict failed")
+        wire.unpackb(replies[0].ok.payload.to_bytes())
+
+    return one
 
 
-def latency_ws(uri, bundle, steps, n, seconds, full_request: bool):
-    """Round trips over a WebSocket: our server takes a full request (seed, steps); the openpi-style reference
-    takes the bare observation dict, as openpi-client sends it."""
+def ws_round_trip(stack: ExitStack, uri: str, bundle, steps: int, full_request: bool, wait_s: float = 0.0):
+    """Our server takes a full request (seed, steps); the openpi-style reference takes the bare observation dict,
+    as openpi-client sends it. ``wait_s``: how long to retry the connection while the server starts."""
     from websockets.sync.client import connect
 
+    deadline = time.monotonic() + wait_s
+    while True:
+        try:
+            ws = stack.enter_context(connect(uri, compression=None, max_size=None))
+            break
+        except OSError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.2)
+    wire.unpackb(ws.recv())  # the model info sent on connect
     obs = request_obs(bundle)
-    lat, t_end = [], time.monotonic() + seconds
-    with connect(uri, compression=None, max_size=None) as ws:
-        wire.unpackb(ws.recv())  # the model info sent on connect
-        for i in range(n + 5):
-            msg = {"obs": obs, "seed": i, "num_inference_steps": steps} if full_request else obs
-            body = wire.packb(msg)
-            t0 = time.perf_counter()
-            ws.send(body)
-            reply = ws.recv()
-            if isinstance(reply, str):
-                raise RuntimeError(f"websocket predict failed: {reply[:200]}")
-            wire.unpackb(reply)
-            if i >= 5:
-                lat.append(time.perf_counter() - t0)
-            if time.monotonic() > t_end:
-                break
-    return lat
+
+    def one(i: int) -> None:
+        ws.send(wire.packb({"obs": obs, "seed": i, "num_inference_steps": steps} if full_request else obs))
+        reply = ws.recv()
+        if isinstance(reply, str):
+            raise RuntimeError(f"websocket predict failed: {reply[:200]}")
+        wire.unpackb(reply)
+
+    return one
 
 
-def openpi_style_latency(bundle, steps, n, seconds, threads):
+def openpi_style_server(stack: ExitStack, bundle, threads: int) -> int:
     port = free_port()
     proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "bench.openpi_style_server",
-            str(bundle.path),
-            str(port),
-            "--threads",
-            str(threads),
-        ],
+        [sys.executable, "-m", "bench.openpi_style_server", str(bundle.path), str(port), "--threads", str(threads)],
         cwd=REPO,
     )
-    try:
-        deadline = time.monotonic() + 60
-        while True:
-            try:
-                return latency_ws(f"ws://127.0.0.1:{port}", bundle, steps, n, seconds, full_request=False)
-            except OSError:
-                if time.monotonic() > deadline or proc.poll() is not None:
-                    raise SystemExit("the openpi-style reference server did not start") from None
-                time.sleep(0.2)
-    finally:
+
+    def stop() -> None:
         proc.terminate()
         proc.wait(10)
+
+    stack.callback(stop)
+    return port
+
+
+def interleaved(paths: dict, n: int, seconds: float) -> dict[str, list[float]]:
+    """Round trips over every path in turn, request by request, after 5 warm-up rounds; seconds per path."""
+    lat: dict[str, list[float]] = {name: [] for name in paths}
+    t_end = time.monotonic() + seconds * len(paths)
+    for i in range(n + 5):
+        for name, one in paths.items():
+            t0 = time.perf_counter()
+            one(i)
+            if i >= 5:
+                lat[name].append(time.perf_counter() - t0)
+        if time.monotonic() > t_end:
+            break
+    return lat
 
 
 def throughput(port, path, bundle, steps, clients, seconds):
@@ -233,6 +225,7 @@ def main():
         help="serve the hand-built tiny bundle of tests/ instead: "
         "inference costs almost nothing, so what is left is transport, codec and framework",
     )
+    ap.add_argument("--runs", type=int, default=5, help="interleaved latency measurements; the summary is their median")
     ap.add_argument("--n", type=int, default=200, help="latency samples per path (bounded also by --seconds)")
     ap.add_argument("--seconds", type=float, default=2.0, help="time bound of each latency path / throughput cell")
     ap.add_argument("--steps", type=int, default=None, help="num_inference_steps (default: the bundle's default)")
@@ -264,84 +257,81 @@ def main():
 
     pol = OrtPolicy(bundle, intra_op_threads=threads)
     obs1 = {k: v[None] for k, v in request_obs(bundle).items()}
-    bare, t_end = [], time.monotonic() + args.seconds
-    for i in range(args.n + 5):
-        t0 = time.perf_counter()
+
+    def bare(i: int) -> None:
         pol.predict(obs1, pol.noise([i], steps), steps)
-        if i >= 5:
-            bare.append(time.perf_counter() - t0)
-        if time.monotonic() > t_end:
-            break
-    del pol
-    lat_ref = openpi_style_latency(bundle, steps, args.n, args.seconds, threads)
 
     path = f"/v1/models/{bundle.name}/predict"
-    with tempfile.TemporaryDirectory() as tmp:
+    runs: list[dict[str, list[float]]] = []
+    with tempfile.TemporaryDirectory() as tmp, ExitStack() as stack:
         tmp = Path(tmp)
+        ref_port = openpi_style_server(stack, bundle, threads)
         srv = server(bundle, tmp, batching=True, zenoh=True, threads=threads)
-        hop = server(bundle, tmp, batching=True, zenoh=False, threads=threads, inline=False)
-        others = [
-            hop,
-            server(bundle, tmp, batching=True, zenoh=False, threads=threads, uvicorn_args=PURE_PYTHON_UVICORN),
-        ]
+        stack.callback(srv.stop)
+        servers = {
+            "hop": server(bundle, tmp, batching=True, zenoh=False, threads=threads, inline=False),
+            "h11": server(bundle, tmp, batching=True, zenoh=False, threads=threads, uvicorn_args=PURE_PYTHON_UVICORN),
+        }
         if args.baseline:
-            others.append(server(bundle, tmp, batching=True, zenoh=False, threads=threads, checkout=args.baseline))
-        try:
-            lat_http, lat_hop, lat_h11, *rest = latency_http(
-                [srv.port, *(o.port for o in others)], path, bundle, steps, args.n, args.seconds
+            servers["baseline"] = server(
+                bundle, tmp, batching=True, zenoh=False, threads=threads, checkout=args.baseline
             )
-            lat_base = rest[0] if rest else None
-            lat_ws_hop = latency_ws(
-                f"ws://127.0.0.1:{hop.port}/v1/models/{bundle.name}/ws", bundle, steps, args.n, args.seconds, True
-            )
-            for o in others:
-                o.stop()
-            lat_zenoh = latency_zenoh(srv.zenoh_port, bundle, steps, args.n, args.seconds)
-            lat_ws = latency_ws(
-                f"ws://127.0.0.1:{srv.port}/v1/models/{bundle.name}/ws",
-                bundle,
-                steps,
-                args.n,
-                args.seconds,
-                full_request=True,
-            )
-            tp_on = {c: throughput(srv.port, path, bundle, steps, c, args.seconds) for c in (1, 4, 16)}
-        finally:
-            for o in others:
-                o.stop()
-            srv.stop()
-        srv = server(bundle, tmp, batching=False, zenoh=False, threads=threads)
+        for o in servers.values():
+            stack.callback(o.stop)
+        ws = f"/v1/models/{bundle.name}/ws"
+        paths = {
+            "bare onnxruntime in-process": bare,
+            "HTTP (msgpack, keep-alive)": http_round_trip(stack, srv.port, path, bundle, steps),
+            "HTTP, lone requests via the batcher": http_round_trip(stack, servers["hop"].port, path, bundle, steps),
+            "HTTP on uvicorn's h11 + asyncio": http_round_trip(stack, servers["h11"].port, path, bundle, steps),
+            **(
+                {"HTTP, the --baseline checkout": http_round_trip(stack, servers["baseline"].port, path, bundle, steps)}
+                if args.baseline
+                else {}
+            ),
+            "Zenoh (query, tcp loopback)": zenoh_round_trip(stack, srv.zenoh_port, bundle, steps),
+            "our WebSocket (openpi protocol)": ws_round_trip(
+                stack, f"ws://127.0.0.1:{srv.port}{ws}", bundle, steps, True
+            ),
+            "our WebSocket, via the batcher": ws_round_trip(
+                stack, f"ws://127.0.0.1:{servers['hop'].port}{ws}", bundle, steps, True
+            ),
+            "openpi-style reference server": ws_round_trip(
+                stack, f"ws://127.0.0.1:{ref_port}", bundle, steps, False, wait_s=60
+            ),
+        }
+        for _ in range(args.runs):
+            runs.append(interleaved(paths, args.n, args.seconds))
+        tp_on = {c: throughput(srv.port, path, bundle, steps, c, args.seconds) for c in (1, 4, 16)}
+    with tempfile.TemporaryDirectory() as tmp:
+        srv = server(bundle, Path(tmp), batching=False, zenoh=False, threads=threads)
         try:
             tp_off = {c: throughput(srv.port, path, bundle, steps, c, args.seconds) for c in (1, 4, 16)}
         finally:
             srv.stop()
 
-    b50, b99 = pct(bare)
     rows = []
-    print("\nlatency per chunk at batch 1 (ms)           p50      p99     n   overhead p50 vs bare")
-    print(f"  {'bare onnxruntime in-process':36s} {b50:8.2f} {b99:8.2f} {len(bare):5d}")
-    rows.append(("latency", "bare onnxruntime in-process", b50, b99, len(bare), ""))
-    for name, lat in (
-        ("HTTP (msgpack, keep-alive)", lat_http),
-        ("HTTP, lone requests via the batcher", lat_hop),
-        ("HTTP on uvicorn's h11 + asyncio", lat_h11),
-        *([("HTTP, the --baseline checkout", lat_base)] if lat_base else []),
-        ("Zenoh (query, tcp loopback)", lat_zenoh),
-        ("our WebSocket (openpi protocol)", lat_ws),
-        ("our WebSocket, via the batcher", lat_ws_hop),
-        ("openpi-style reference server", lat_ref),
-    ):
-        p50, p99 = pct(lat)
-        print(f"  {name:36s} {p50:8.2f} {p99:8.2f} {len(lat):5d}   {p50 - b50:+8.2f}")
-        rows.append(("latency", name, p50, p99, len(lat), p50 - b50))
+    for r, lat in enumerate(runs):
+        b50 = pct(lat["bare onnxruntime in-process"])[0]
+        for name, xs in lat.items():
+            p50, p99 = pct(xs)
+            rows.append(("latency", name, p50, p99, len(xs), p50 - b50, r))
+    print(f"\nlatency per chunk at batch 1 (ms), {len(runs)} interleaved runs: median over runs [min, max]")
+    print(f"  {'path':36s} {'p50':>22s} {'p99':>8s} {'overhead p50 vs bare':>26s}")
+    for name in paths:
+        mine = [row for row in rows if row[1] == name]
+        p50s, p99s, over = ([row[k] for row in mine] for k in (2, 3, 5))
+        spread = f"{np.median(p50s):7.2f} [{min(p50s):.2f}, {max(p50s):.2f}]"
+        extra = "" if name.startswith("bare") else f"{np.median(over):+7.2f} [{min(over):+.2f}, {max(over):+.2f}]"
+        print(f"  {name:36s} {spread:>22s} {np.median(p99s):8.2f} {extra:>26s}")
     print("\nthroughput over HTTP (chunks/s)   batching on   batching off")
     for c in (1, 4, 16):
         (on, e1), (off, e2) = tp_on[c], tp_off[c]
         err = f"   errors: {(e1 + e2)[:2]}" if e1 or e2 else ""
         print(f"  {c:2d} concurrent clients       {on:10.1f}   {off:12.1f}{err}")
-        rows.append(("throughput", f"{c} clients, batching on / off (chunks/s)", on, off, c, ""))
+        rows.append(("throughput", f"{c} clients, batching on / off (chunks/s)", on, off, c, "", ""))
     if args.csv:
-        fields = ["kind", "path", "p50_ms_or_on", "p99_ms_or_off", "n", "overhead_p50_ms"]
+        fields = ["kind", "path", "p50_ms_or_on", "p99_ms_or_off", "n", "overhead_p50_ms", "run"]
         write_csv_rows([dict(zip(fields, r)) for r in rows], args.csv)
         print(f"wrote {args.csv}")
 
