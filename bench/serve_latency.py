@@ -1,7 +1,7 @@
 """Per-chunk latency and throughput of the policy server, beside an openpi-style reference (prints, no asserts).
 
     python -m bench.serve_latency [BUNDLE_DIR | --tiny] [--runs 5] [--n 200] [--seconds 2] [--steps N]
-                                  [--baseline DIR] [--csv OUT]
+                                  [--hold-core] [--baseline DIR] [--csv OUT]
 
 BUNDLE_DIR defaults to the embedded default bundle (server/default_models/<name>/<version>); ``--tiny`` serves the
 hand-built bundle of devkit/tiny_bundle.py, whose inference is nearly free.  In one run:
@@ -230,6 +230,11 @@ def main():
     ap.add_argument("--seconds", type=float, default=2.0, help="time bound of each latency path / throughput cell")
     ap.add_argument("--steps", type=int, default=None, help="num_inference_steps (default: the bundle's default)")
     ap.add_argument("--threads", type=int, default=None, help="ORT intra-op threads (default: server default)")
+    ap.add_argument(
+        "--hold-core",
+        action="store_true",
+        help="measure while another process spins on one core, as a robot's computer or a shared server is rarely idle",
+    )
     ap.add_argument("--csv", type=Path, default=None, help="also write the figures to this CSV")
     ap.add_argument(
         "--baseline",
@@ -266,6 +271,10 @@ def main():
     with tempfile.TemporaryDirectory() as tmp, ExitStack() as stack:
         tmp = Path(tmp)
         ref_port = openpi_style_server(stack, bundle, threads)
+        if args.hold_core:
+            spinner = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+            stack.callback(spinner.wait, 10)
+            stack.callback(spinner.terminate)
         srv = server(bundle, tmp, batching=True, zenoh=True, threads=threads)
         stack.callback(srv.stop)
         servers = {
@@ -316,7 +325,8 @@ def main():
         for name, xs in lat.items():
             p50, p99 = pct(xs)
             rows.append(("latency", name, p50, p99, len(xs), p50 - b50, r))
-    print(f"\nlatency per chunk at batch 1 (ms), {len(runs)} interleaved runs: median over runs [min, max]")
+    held = ", another process spinning on one core" if args.hold_core else ""
+    print(f"\nlatency per chunk at batch 1 (ms), {len(runs)} interleaved runs{held}: median over runs [min, max]")
     print(f"  {'path':36s} {'p50':>22s} {'p99':>8s} {'overhead p50 vs bare':>26s}")
     for name in paths:
         mine = [row for row in rows if row[1] == name]

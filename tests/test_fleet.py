@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import signal
 import threading
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 
@@ -56,7 +57,11 @@ def test_replicas_behind_linked_routers_share_the_queries(tmp_path, routers):
         with _robot(robots_side, failover=True) as robot:
             assert len(robot.wait_for_replicas(2, 10)) == 2
             answers = [robot.predict(obs, seed=3) for _ in range(40)]
-            assert len(robot.health()["servers"]) == 2  # found through the routers, by liveliness
+            # found through the routers, by a liveliness query (capped at 1 s each: under load, ask again)
+            deadline = time.monotonic() + 20
+            while len(servers := robot.health()["servers"]) < 2 and time.monotonic() < deadline:
+                time.sleep(0.2)
+            assert len(servers) == 2, servers
         for a in answers[1:]:
             np.testing.assert_array_equal(a, answers[0])
         served = [r.requests_total("zenoh", "200") for r in replicas]
