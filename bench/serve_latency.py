@@ -8,11 +8,12 @@ hand-built bundle of devkit/tiny_bundle.py, whose inference is nearly free.  In 
 * latency p50/p99 at batch 1, every path interleaved request by request (so a change in the machine's load hits
   them alike), each server in its own process: bare onnxruntime in-process (OrtPolicy.predict with per-seed
   noise); a real `uvicorn server.app:app` over HTTP (msgpack, kept-alive connection), Zenoh (a querier on
-  tcp/127.0.0.1) and our WebSocket; a second one with DPAG_INLINE_LONE_REQUESTS=0 (lone requests cross to the
-  batcher's thread and back) over HTTP and the WebSocket; one on uvicorn's pure-Python h11 + asyncio (what
-  httptools + uvloop buy); a --baseline checkout's server; and an openpi-style WebSocket server
-  (bench/openpi_style_server.py, same OrtPolicy). Each path's overhead is its p50 over the same run's bare p50;
-  ``--runs`` repeats the interleaved measurement and the summary gives the median over runs and their spread;
+  tcp/127.0.0.1) and our WebSocket; a second one with DPAG_INLINE_LONE_REQUESTS=1 (a lone request computed on
+  the event loop, without the hop to the batcher's thread and back) over HTTP and the WebSocket; one on
+  uvicorn's pure-Python h11 + asyncio (what httptools + uvloop buy); a --baseline checkout's server; and an
+  openpi-style WebSocket server (bench/openpi_style_server.py, same OrtPolicy). Each path's overhead is its p50
+  over the same run's bare p50; ``--runs`` repeats the interleaved measurement and the summary gives the median
+  over runs and their spread;
 * throughput (chunks/s) with 1, 4 and 16 concurrent HTTP clients, dynamic batching on and off.
 Every loop is bounded by --n requests or --seconds.
 """
@@ -61,7 +62,7 @@ def server(
     threads: int,
     uvicorn_args: tuple = (),
     checkout: Path = REPO,
-    inline: bool = True,
+    inline: bool = False,
 ) -> LocalServer:
     """`uvicorn server.app:app` on a models dir holding only this bundle, started and ready; ``inline``:
     DPAG_INLINE_LONE_REQUESTS."""
@@ -278,7 +279,7 @@ def main():
         srv = server(bundle, tmp, batching=True, zenoh=True, threads=threads)
         stack.callback(srv.stop)
         servers = {
-            "hop": server(bundle, tmp, batching=True, zenoh=False, threads=threads, inline=False),
+            "inline": server(bundle, tmp, batching=True, zenoh=False, threads=threads, inline=True),
             "h11": server(bundle, tmp, batching=True, zenoh=False, threads=threads, uvicorn_args=PURE_PYTHON_UVICORN),
         }
         if args.baseline:
@@ -291,7 +292,7 @@ def main():
         paths = {
             "bare onnxruntime in-process": bare,
             "HTTP (msgpack, keep-alive)": http_round_trip(stack, srv.port, path, bundle, steps),
-            "HTTP, lone requests via the batcher": http_round_trip(stack, servers["hop"].port, path, bundle, steps),
+            "HTTP, lone requests inline": http_round_trip(stack, servers["inline"].port, path, bundle, steps),
             "HTTP on uvicorn's h11 + asyncio": http_round_trip(stack, servers["h11"].port, path, bundle, steps),
             **(
                 {"HTTP, the --baseline checkout": http_round_trip(stack, servers["baseline"].port, path, bundle, steps)}
@@ -302,8 +303,8 @@ def main():
             "our WebSocket (openpi protocol)": ws_round_trip(
                 stack, f"ws://127.0.0.1:{srv.port}{ws}", bundle, steps, True
             ),
-            "our WebSocket, via the batcher": ws_round_trip(
-                stack, f"ws://127.0.0.1:{servers['hop'].port}{ws}", bundle, steps, True
+            "our WebSocket, lone requests inline": ws_round_trip(
+                stack, f"ws://127.0.0.1:{servers['inline'].port}{ws}", bundle, steps, True
             ),
             "openpi-style reference server": ws_round_trip(
                 stack, f"ws://127.0.0.1:{ref_port}", bundle, steps, False, wait_s=60

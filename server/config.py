@@ -39,8 +39,9 @@ class Settings:
     max_batch_size: int = 16
     max_queue_delay_ms: float = 2.0
     queue_capacity: int = 64
-    # compute an HTTP / WebSocket predict on the event loop when it arrives alone on an idle model (no thread hop)
-    inline_lone_requests: bool = True
+    # compute an HTTP / WebSocket predict on the event loop when it arrives alone on an idle model (no thread
+    # hop); off by default: with many robots it costs more than it saves (docs/benchmarks.md)
+    inline_lone_requests: bool = False
     request_timeout_ms: float = 10_000.0
     drain_timeout_s: float = 2.0
     ort_intra_threads: int | None = None  # None: half the cores, 1..4
