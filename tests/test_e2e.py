@@ -98,20 +98,35 @@ class Recorder:
         return a
 
 
+class LoopThreadCalls:
+    """Wraps a client: counts its predicts made on the thread that wrapped it, the control loop's. ``warmup`` makes
+    one there per episode; ``act`` must make none (its requests go to the chunker's own thread), which is what
+    keeps the loop from ever waiting on the network."""
+
+    def __init__(self, policy):
+        self.policy, self.loop_thread, self.on_loop = policy, threading.get_ident(), 0
+
+    def predict(self, obs, **kw):
+        self.on_loop += threading.get_ident() == self.loop_thread
+        return self.policy.predict(obs, **kw)
+
+    def __getattr__(self, name):
+        return getattr(self.policy, name)
+
+
 def paced_loop(chunker: ActionChunker, meta: dict, ticks: int):
     """A robot loop at chunker.control_hz of wall time on synthetic tick-encoded observations."""
     period = chunker.period_s
-    executed, act_s, sources = [], [], []
+    executed, sources = [], []
     nxt = time.perf_counter()
     for t in range(ticks):
         a = chunker.act(make_obs(meta, t, stacked=False))
         executed.append(a)
-        act_s.append(chunker.last_step.act_s)
         sources.append(chunker.last_step.source)
         nxt += period
         time.sleep(max(0.0, nxt - time.perf_counter()))
         nxt = max(nxt, time.perf_counter() - period)  # an overrun restarts the schedule (no catch-up burst)
-    return executed, act_s, sources
+    return executed, sources
 
 
 def assert_no_stale_action(executed, sources, rec: Recorder, meta: dict, n_action_steps: int):
@@ -292,7 +307,7 @@ def chunker_for(policy, meta, hz: float, **kw) -> ActionChunker:
 @pytest.mark.parametrize("transport", ["http", "zenoh"])
 def test_slow_server_loop_keeps_its_period_and_executes_no_stale_action(server, meta, transport):
     """The real server behind a proxy delaying every answer by 2.5 ticks (more than a tick, less than a chunk):
-    the 10 Hz loop is never blocked beyond a tick, stale actions are dropped, none is executed."""
+    act() never calls the server from the 10 Hz loop, stale actions are dropped, none is executed."""
     hz = 10.0
     delay = 2.5 / hz
     assert delay < meta["n_action_steps"] / hz
@@ -303,15 +318,16 @@ def test_slow_server_loop_keeps_its_period_and_executes_no_stale_action(server, 
         else:
             client = zenoh_client(server, meta, port=proxy.port)
         rec = Recorder(client, meta)
-        ch = chunker_for(rec, meta, hz, prefetch_ticks=meta["n_action_steps"] - 1)
+        watch = LoopThreadCalls(rec)
+        ch = chunker_for(watch, meta, hz, prefetch_ticks=meta["n_action_steps"] - 1)
         ch.warmup(make_obs(meta, 0, stacked=False))
-        executed, act_s, sources = paced_loop(ch, meta, 30)
+        executed, sources = paced_loop(ch, meta, 30)
         s = ch.stats()
         ch.close()
         client.close()
     finally:
         proxy.close()
-    assert max(act_s) < 1.5 / hz  # structural: act() never held the loop beyond a tick
+    assert watch.on_loop == 1  # the warmup: act() never called the server from the loop
     assert s["chunks_received"] >= 3 and s["errors"] == 0
     assert s["actions_dropped_stale"] > 0  # answers came ticks after their observation...
     assert assert_no_stale_action(executed, sources, rec, meta, meta["n_action_steps"]) > 0  # ...none ran late
@@ -321,8 +337,8 @@ def test_slow_server_loop_keeps_its_period_and_executes_no_stale_action(server, 
 @pytest.mark.parametrize("transport", ["http", "zenoh"])
 def test_server_killed_mid_episode_holds_then_resumes_with_fresh_chunks(models_dir, meta, tmp_path, transport):
     """SIGKILL the real server 1 s into a 10 Hz closed-loop episode (sim_robot.rollout.run_wall_episode), keep it down
-    until the chunker has held the last target for ``held_ticks`` ticks, then restart it on the same port(s): the
-    loop never blocks beyond a tick, any reported error is typed, and the episode goes on with fresh chunks from
+    until the chunker has held the last target for ``held_ticks`` ticks, then restart it on the same port(s): act()
+    never calls the server from the loop, any reported error is typed, and the episode goes on with fresh chunks from
     the new server process and completes. The outage is decided by the chunker's state, not by how fast the
     server boots, so the test cannot pass or fail by timing."""
     from sim_robot.rollout import run_wall_episode
@@ -333,7 +349,8 @@ def test_server_killed_mid_episode_holds_then_resumes_with_fresh_chunks(models_d
         client = PolicyClient(srv.url, model=meta["name"], timeout_s=2, max_retries=2)
     else:
         client = zenoh_client(srv, meta, timeout_s=2)
-    ch = ActionChunker(client, meta["n_action_steps"], env.control_hz, n_obs_steps=meta["n_obs_steps"])
+    watch = LoopThreadCalls(client)
+    ch = ActionChunker(watch, meta["n_action_steps"], env.control_hz, n_obs_steps=meta["n_obs_steps"])
     errors: list = []
     kill_tick, held_ticks = 10, 5
     outage = {"holds": 0, "restart_tick": None}
@@ -366,7 +383,7 @@ def test_server_killed_mid_episode_holds_then_resumes_with_fresh_chunks(models_d
     assert answered_after_restart >= 1  # ...from the restarted process
     # a request in flight at the restart may be answered by the new process, so an error need not surface
     assert all(isinstance(e, (PolicyUnavailable, PolicyTimeout)) for e in errors), errors
-    assert max(res.act_s) < 1.5 / env.control_hz
+    assert watch.on_loop == 1  # the warmup: through the outage act() never called the server from the loop
 
 
 # ---------------------------------------------------------------------------------------------- closed-loop episodes
@@ -432,7 +449,8 @@ def test_closed_loop_episodes_complete_with_metrics_and_latency(server, meta, tr
         if transport == "http"
         else zenoh_client(server, meta)
     )
-    ch = ActionChunker(client, meta["n_action_steps"], env.control_hz, n_obs_steps=meta["n_obs_steps"])
+    watch = LoopThreadCalls(client)
+    ch = ActionChunker(watch, meta["n_action_steps"], env.control_hz, n_obs_steps=meta["n_obs_steps"])
     before = server.requests_total(transport, "200")
     total = LatencyStats(10_000)
     try:
@@ -446,8 +464,8 @@ def test_closed_loop_episodes_complete_with_metrics_and_latency(server, meta, tr
         assert r.ticks == round(2.5 * env.control_hz)
         assert set(r.metrics) >= {"success", "avg_jerk", "time_to_complete"} and np.isfinite(r.metrics["avg_jerk"])
         assert r.latency["round_trip_ms"]["n"] >= 1 and r.latency["inference_ms"]["n"] >= 1
-        assert max(r.act_s) < 1.5 / env.control_hz
         assert r.chunker["fresh_fraction"] > 0
+    assert watch.on_loop == len(results)  # one warmup per episode; act() never called the server from the loop
     answered = server.requests_total(transport, "200") - before
     sent = sum(r.chunker["requests"] for r in results)
     assert total.count <= answered <= sent  # every chunk the client got was counted by the server
