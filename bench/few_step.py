@@ -50,7 +50,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--csv", type=Path, default=None)
     a = p.parse_args(argv)
     teacher, student = read_bundle(a.teacher), read_bundle(a.student)
-    if student.consistency is None:
+    if student.student is None:
         p.error(f"{a.student} is not a distilled student (its scheduler is {student.meta['scheduler']['type']})")
     policies = {"teacher": OrtPolicy(teacher, intra_op_threads=1), "student": OrtPolicy(student, intra_op_threads=1)}
     rows = []

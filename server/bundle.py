@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from client.protocol import ObsSpec, check_n_action_steps
-from server.sampler import Consistency
+from server.sampler import Consistency, Progressive, Student
 
 FORMAT_VERSION = 1
 MODEL_JSON = "model.json"
@@ -36,7 +36,8 @@ NOISE_PRED = "noise_pred.onnx"
 OBS_DTYPES = ("float32", "uint8")
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]{0,127}$")
 _SHA_RE = re.compile(r"^[0-9a-f]{64}$")
-SCHEDULER_TYPES = ("ddpm", "consistency")  # ddpm: DDPM at K steps, DDIM below; consistency: a distilled student
+# ddpm: DDPM at K steps, DDIM below; consistency and progressive: distilled students (server.sampler.Student)
+SCHEDULER_TYPES = ("ddpm", "consistency", "progressive")
 
 
 class BundleError(ValueError):
@@ -111,21 +112,22 @@ class BundleMeta:
     clip_sample: bool = True
     clip_sample_range: float = 1.0
     training: Mapping[str, Any] = field(default_factory=dict)  # free-form summary: task, epochs, losses, ...
-    consistency: Consistency | None = None  # a consistency-distilled student's sampler (training.distill)
+    student: Student | None = None  # a distilled student's sampler (training.distill)
 
     def scheduler_json(self) -> dict[str, Any]:
         out: dict[str, Any] = {
-            "type": "ddpm" if self.consistency is None else "consistency",
+            "type": scheduler_type(self.student),
             "num_train_timesteps": self.num_train_timesteps,
             "beta_schedule": "squaredcos_cap_v2",
             "prediction_type": "epsilon",
             "clip_sample": self.clip_sample,
             "clip_sample_range": self.clip_sample_range,
         }
-        if self.consistency is not None:
-            out["timesteps"] = list(self.consistency.timesteps)
-            out["sigma_data"] = self.consistency.sigma_data
-            out["timestep_scaling"] = self.consistency.timestep_scaling
+        if self.student is not None:
+            out["timesteps"] = list(self.student.timesteps)
+        if isinstance(self.student, Consistency):
+            out["sigma_data"] = self.student.sigma_data
+            out["timestep_scaling"] = self.student.timestep_scaling
         return out
 
     def to_json(self) -> dict[str, Any]:
@@ -146,21 +148,29 @@ class BundleMeta:
         }
 
 
-def scheduler_consistency(sch: Mapping) -> Consistency | None:
-    """The consistency sampler a model.json scheduler section describes (None for type ddpm)."""
-    if sch.get("type") != "consistency":
+def scheduler_type(student: Student | None) -> str:
+    """model.json's scheduler.type for a policy's sampler."""
+    if student is None:
+        return "ddpm"
+    return "consistency" if isinstance(student, Consistency) else "progressive"
+
+
+def scheduler_student(sch: Mapping) -> Student | None:
+    """The distilled student's sampler a model.json scheduler section describes (None for type ddpm)."""
+    kind = sch.get("type")
+    if kind not in ("consistency", "progressive"):
         return None
     grid = _field(sch, "timesteps", "scheduler")
     if not isinstance(grid, list) or not all(isinstance(t, int) and not isinstance(t, bool) for t in grid):
         raise BundleError(f"field scheduler.timesteps must be a list of integers, got {grid!r:.80}")
     values = []
-    for key in ("sigma_data", "timestep_scaling"):
+    for key in ("sigma_data", "timestep_scaling") if kind == "consistency" else ():
         v = _field(sch, key, "scheduler")
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
             raise BundleError(f"field scheduler.{key} must be a number, got {v!r:.40}")
         values.append(float(v))
     try:
-        return Consistency(tuple(grid), *values)
+        return Consistency(tuple(grid), *values) if kind == "consistency" else Progressive(tuple(grid))
     except ValueError as e:
         raise BundleError(f"field scheduler: {e}") from None
 
@@ -212,11 +222,11 @@ def validate_meta(meta: Mapping, *, require_files: bool = True) -> None:
             )
     k = _int(sch, "num_train_timesteps", "scheduler")
     most = k
-    consistency = scheduler_consistency(sch)
-    if consistency is not None:
-        if consistency.timesteps[-1] >= k:
-            raise BundleError(f"field scheduler.timesteps must lie in [0, {k}), got {list(consistency.timesteps)}")
-        most = len(consistency.timesteps)
+    student = scheduler_student(sch)
+    if student is not None:
+        if student.timesteps[-1] >= k:
+            raise BundleError(f"field scheduler.timesteps must lie in [0, {k}), got {list(student.timesteps)}")
+        most = len(student.timesteps)
     if not isinstance(_field(sch, "clip_sample", "scheduler"), bool):
         raise BundleError("field scheduler.clip_sample must be true or false")
     cr = _field(sch, "clip_sample_range", "scheduler")
@@ -320,9 +330,9 @@ class Bundle:
         return self.meta["inference"]["default_steps"]
 
     @functools.cached_property
-    def consistency(self) -> Consistency | None:
+    def student(self) -> Student | None:
         """A distilled student's sampler, or None for DDPM / DDIM."""
-        return scheduler_consistency(self.meta["scheduler"])
+        return scheduler_student(self.meta["scheduler"])
 
     @property
     def max_steps(self) -> int:

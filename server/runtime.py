@@ -69,7 +69,7 @@ class OrtPolicy:
         b = self.bundle
         sch = b.meta["scheduler"]
         self.ac = sampler.alphas_cumprod(sch["num_train_timesteps"])
-        self.consistency = b.consistency
+        self.student = b.student
         self.clip_sample = sch["clip_sample"]
         self.clip_range = float(sch["clip_sample_range"])
         scale, offset, self.action_reference = b.action_decoding
@@ -97,7 +97,7 @@ class OrtPolicy:
         b = self.bundle
         return np.stack(
             [
-                sampler.draw_noise(s, b.horizon, b.action_dim, num_steps, b.num_train_timesteps, self.consistency)
+                sampler.draw_noise(s, b.horizon, b.action_dim, num_steps, b.num_train_timesteps, self.student)
                 for s in seeds
             ]
         )
@@ -167,7 +167,7 @@ class OrtPolicy:
         reference = self.reference(obs)
         known, mask = self.inpainting(prefixes, reference) if prefixes is not None else (None, None)
         x = sampler.sample(
-            eps_fn, noise, num_steps, self.ac, self.clip_sample, self.clip_range, known, mask, self.consistency
+            eps_fn, noise, num_steps, self.ac, self.clip_sample, self.clip_range, known, mask, self.student
         )
         if normalized:
             return x

@@ -126,6 +126,36 @@ def tiny_student(tmp_path_factory, tiny_teacher) -> Path:
 
 
 @pytest.fixture(scope="session")
+def progressive_student(tmp_path_factory, tiny_teacher) -> Path:
+    """tiny_teacher progressively distilled in one stage from DDIM-16 to 4 steps (--speedup 4)."""
+    out = tmp_path_factory.mktemp("runs") / "progressive_student"
+    run_cli(
+        "training.distill",
+        str(tiny_teacher),
+        "--out",
+        str(out),
+        "--method",
+        "progressive",
+        "--speedup",
+        "4",
+        "--epochs",
+        "8",
+        "--val-every",
+        "8",
+        *TINY_DISTILL_ARGS,
+    )
+    return out
+
+
+@pytest.fixture(scope="session")
+def progressive_bundle(tmp_path_factory, progressive_student) -> Path:
+    """progressive_student exported by training.export into <models_dir>/progressive_student/1."""
+    out = tmp_path_factory.mktemp("models") / "progressive_student" / "1"
+    run_cli("training.export", str(progressive_student), "--out", str(out))
+    return out
+
+
+@pytest.fixture(scope="session")
 def student_bundle(tmp_path_factory, tiny_student) -> Path:
     """tiny_student exported by training.export into <models_dir>/tiny_student/1."""
     out = tmp_path_factory.mktemp("models") / "tiny_student" / "1"
@@ -197,6 +227,8 @@ SLOW_FIXTURES = {
     "tiny_teacher",
     "tiny_student",
     "student_bundle",
+    "progressive_student",
+    "progressive_bundle",
     "ur5_bundle",
     "expert_episode",
     "peg_zarr",

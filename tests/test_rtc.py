@@ -359,14 +359,18 @@ def test_delayed_episode_serves_each_chunk_from_tick_k_plus_1_plus_d(d):
     assert env.actions[first_new] == 40.0 + 1 + d
 
 
-def test_a_distilled_student_inpaints_as_the_ddim_sampler_does(student_bundle, tiny_student):
-    """The consistency sampler conditions on a prefix as DDIM does: before every network call the prefix rows of
-    x_t are the prefix noised to that timestep with the request's x_T noise, and the answer's rows are the prefix."""
+@pytest.mark.parametrize(
+    "bundle_fixture, run_fixture", [("student_bundle", "tiny_student"), ("progressive_bundle", "progressive_student")]
+)
+def test_a_distilled_student_inpaints_as_the_ddim_sampler_does(request, bundle_fixture, run_fixture):
+    """The consistency and progressive samplers condition on a prefix as DDIM does: before every network call the
+    prefix rows of x_t are the prefix noised to that timestep with the request's x_T noise, and the answer's rows
+    are the prefix."""
     from training.export import load_policy
 
-    b = read_bundle(student_bundle)
+    b = read_bundle(request.getfixturevalue(bundle_fixture))
     pol = OrtPolicy(b, intra_op_threads=1)
-    policy = load_policy(tiny_student)[0]
+    policy = load_policy(request.getfixturevalue(run_fixture))[0]
     obs = example_obs(policy, 1, seed=3)
     prefix = a_prefix(b, 3)
     rows = prefix_rows(b.n_obs_steps, 3)

@@ -155,7 +155,7 @@ def _edit_meta(path, fn):
                     type="consistency", timesteps=[0, 50, 20], sigma_data=0.5, timestep_scaling=10.0
                 ),
             ),
-            "ascending integers from 0",
+            "ascending non-negative integers",
         ),
         (
             lambda p: _edit_meta(
@@ -165,6 +165,14 @@ def _edit_meta(path, fn):
                 ),
             ),
             "<= len(scheduler.timesteps) (2)",
+        ),
+        (
+            lambda p: _edit_meta(p, lambda m: m["scheduler"].update(type="progressive", timesteps=[42, 90, 90])),
+            "progressive timesteps must be ascending non-negative integers",
+        ),
+        (
+            lambda p: _edit_meta(p, lambda m: m["scheduler"].update(type="progressive", timesteps=[42, 100])),
+            "field scheduler.timesteps must lie in [0, 100)",
         ),
         (lambda p: _edit_meta(p, lambda m: m["normalizer"]["action"].update(scale=[1.0])), "normalizer.action.scale"),
         (lambda p: _edit_meta(p, lambda m: m["files"].pop("noise_pred.onnx")), "files lists no noise_pred.onnx"),

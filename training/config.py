@@ -13,7 +13,7 @@ import math
 from dataclasses import dataclass, field
 
 from client.protocol import check_n_action_steps
-from server.sampler import Consistency, max_steps
+from server.sampler import Consistency, Progressive, Student, max_steps
 
 PRESETS = ("paper", "reference")
 ALGOS = ("dp", "dpag")
@@ -90,6 +90,9 @@ class PolicyConfig:
     consistency_timesteps: tuple[int, ...] = ()
     consistency_sigma_data: float = 0.5  # the boundary scalings' sigma_data (LCM's 0.5)
     consistency_timestep_scaling: float = 10.0  # ... and timestep scaling (LCM's 10)
+    # a progressively distilled student (training.distill --method progressive): the ascending timesteps it
+    # samples DDIM at (server.sampler.Progressive); empty otherwise
+    progressive_timesteps: tuple[int, ...] = ()
     # the sampler uses sample_eps_scale * eps_theta (1: the ordinary sampler; the released DP-AG code's sampler
     # passes its noise/0.4-trained output, about 2.5 eps, to the scheduler: a lower-temperature sampler)
     sample_eps_scale: float = 1.0
@@ -174,10 +177,13 @@ class PolicyConfig:
             if getattr(self, name) not in REDUCTIONS:
                 raise ValueError(f"{name} must be one of {REDUCTIONS}, got {getattr(self, name)!r}")
         self.consistency_timesteps = tuple(self.consistency_timesteps)
-        consistency = self.consistency  # checks the grid
-        if consistency is not None and consistency.timesteps[-1] >= self.num_train_timesteps:
-            raise ValueError(f"consistency_timesteps must lie in [0, {self.num_train_timesteps})")
-        most = max_steps(self.num_train_timesteps, consistency)
+        self.progressive_timesteps = tuple(self.progressive_timesteps)
+        if self.consistency_timesteps and self.progressive_timesteps:
+            raise ValueError("a student is either a consistency or a progressive one: set one of their timesteps")
+        student = self.student  # checks the grid
+        if student is not None and student.timesteps[-1] >= self.num_train_timesteps:
+            raise ValueError(f"a student's timesteps must lie in [0, {self.num_train_timesteps})")
+        most = max_steps(self.num_train_timesteps, student)
         if not 1 <= self.num_inference_steps <= most:
             raise ValueError(f"num_inference_steps must be in [1, {most}]")
         self.down_dims = tuple(self.down_dims)
@@ -203,8 +209,10 @@ class PolicyConfig:
         return self.preset == "reference"
 
     @property
-    def consistency(self) -> Consistency | None:
-        """The student's sampler, or None for a policy that samples with DDPM / DDIM."""
+    def student(self) -> Student | None:
+        """A distilled student's sampler, or None for a policy that samples with DDPM / DDIM."""
+        if self.progressive_timesteps:
+            return Progressive(self.progressive_timesteps)
         if not self.consistency_timesteps:
             return None
         return Consistency(self.consistency_timesteps, self.consistency_sigma_data, self.consistency_timestep_scaling)

@@ -1,10 +1,10 @@
-"""DDPM noise schedule and the DDPM / DDIM / consistency samplers in torch.
+"""DDPM noise schedule and the DDPM / DDIM / distilled students' samplers in torch.
 
 The numpy twin in `server/sampler.py` runs the same arithmetic on onnxruntime outputs; export checks that the
 two agree. Conventions (diffusers' DDPMScheduler with fixed_small variance, DDIMScheduler with eta = 0,
-set_alpha_to_one and "leading" spacing, epsilon prediction, x0 clipped to [-clip, clip]; a distilled student's
-consistency function and multistep sampling) are written out in `server/sampler.py`'s docstring, which also
-owns the noise rows a request needs (`server.sampler.n_noise`) and the student's grid (`Consistency`).
+set_alpha_to_one and "leading" spacing, epsilon prediction, x0 clipped to [-clip, clip]; the distilled
+students' samplers) are written out in `server/sampler.py`'s docstring, which also owns the noise rows a
+request needs (`server.sampler.n_noise`) and the students' grids (`Consistency`, `Progressive`).
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ from collections.abc import Callable
 import numpy as np
 import torch
 
-from server.sampler import Consistency, n_noise
+from server.sampler import Consistency, Student, n_noise
 
 
 def squaredcos_cap_v2(num_train_timesteps: int, max_beta: float = 0.999) -> np.ndarray:
@@ -45,11 +45,15 @@ def _sqrt(v: float | torch.Tensor) -> float | torch.Tensor:
 
 
 def ddim_step(
-    x: torch.Tensor, eps: torch.Tensor, a_t: float | torch.Tensor, a_prev: float | torch.Tensor, clip: float
+    x: torch.Tensor, eps: torch.Tensor, a_t: float | torch.Tensor, a_prev: float | torch.Tensor, clip: float | None
 ) -> torch.Tensor:
-    """One DDIM step (eta 0) from alpha-bar ``a_t`` to ``a_prev``, x0 clipped to [-clip, clip]; the alphas are
-    floats (the sampler) or per-row tensors broadcast against ``x`` (distillation's teacher step)."""
-    x0 = ((x - _sqrt(1 - a_t) * eps) / _sqrt(a_t)).clamp(-clip, clip)
+    """One DDIM step (eta 0) from alpha-bar ``a_t`` to ``a_prev``, x0 clipped to [-clip, clip] (None: unclipped,
+    as a progressive student steps); the alphas are floats (the sampler) or per-row tensors broadcast against
+    ``x`` (distillation's teacher step)."""
+    x0 = (x - _sqrt(1 - a_t) * eps) / _sqrt(a_t)
+    if clip is None:
+        return _sqrt(a_prev) * x0 + _sqrt(1 - a_prev) * eps
+    x0 = x0.clamp(-clip, clip)
     eps = (x - _sqrt(a_t) * x0) / _sqrt(1 - a_t)
     return _sqrt(a_prev) * x0 + _sqrt(1 - a_prev) * eps
 
@@ -74,10 +78,10 @@ def sample(
     clip: float = 1.0,
     known: torch.Tensor | None = None,
     mask: torch.Tensor | None = None,
-    consistency: Consistency | None = None,
+    student: Student | None = None,
 ) -> torch.Tensor:
     """Run the reverse process. `denoise(x, t_batch) -> eps`; `noise` is (B, n_noise, H, A) (see `n_noise`);
-    `consistency`: a distilled student's multistep sampling, as `server.sampler.sample` runs it.
+    `student`: a distilled student's sampling, as `server.sampler.sample` runs it.
 
     `known` (B, H, A) and `mask` (B, H, 1) bool inpaint rows as `server.sampler.sample` does: before every
     network call the masked rows of x_t are `known` noised to that step's level with the request's x_T noise,
@@ -91,18 +95,18 @@ def sample(
         level = known if a_t >= 1.0 else math.sqrt(a_t) * known + math.sqrt(1 - a_t) * x_t_noise
         return torch.where(mask, level, v)
 
-    rows = n_noise(num_steps, k, consistency)
+    rows = n_noise(num_steps, k, student)
     if noise.shape[1] != rows:
         raise ValueError(f"noise has {noise.shape[1]} rows, {rows} needed for {num_steps} steps")
     x = noise[:, 0]
     b = x.shape[0]
-    if consistency is not None:
-        visited = consistency.visited(num_steps)
+    if isinstance(student, Consistency):
+        visited = student.visited(num_steps)
         for i, t in enumerate(visited):
             x = impose(x, float(ac[t]))
             eps = denoise(x, torch.full((b,), t, dtype=torch.long, device=x.device))
             a_t = float(ac[t])
-            c_skip, c_out = consistency.scalings(t)
+            c_skip, c_out = student.scalings(t)
             x0 = (c_skip * x + c_out * ((x - math.sqrt(1 - a_t) * eps) / math.sqrt(a_t))).clamp(-clip, clip)
             if i + 1 < len(visited):
                 a_next = float(ac[visited[i + 1]])
@@ -110,6 +114,14 @@ def sample(
             else:
                 x = x0
         return impose(x, 1.0)
+    if student is not None:
+        visited = student.visited(num_steps)
+        for i, t in enumerate(visited):
+            x = impose(x, float(ac[t]))
+            eps = denoise(x, torch.full((b,), t, dtype=torch.long, device=x.device))
+            a_next = float(ac[visited[i + 1]]) if i + 1 < len(visited) else 1.0
+            x = ddim_step(x, eps, float(ac[t]), a_next, None)
+        return impose(x.clamp(-clip, clip), 1.0)
     if num_steps == k:
         for t in range(k - 1, -1, -1):
             x = impose(x, float(ac[t]))

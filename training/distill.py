@@ -1,7 +1,9 @@
-"""Distil a trained DP or DP-AG policy into a few-step consistency student.
+"""Distil a trained DP or DP-AG policy into a few-step student.
 
     python -m training.distill RUN_DIR --out RUN_DIR_student [--epochs 20] [--teacher-steps 16] [--method kd] [--resume]
-    python -m training.export RUN_DIR_student --out models/NAME/VERSION      # serves 1 step by default
+    python -m training.distill RUN_DIR --out RUN_DIR_8 --method progressive            # 16 steps -> 8
+    python -m training.distill RUN_DIR_8 --out RUN_DIR_4 --method progressive          # 8 -> 4
+    python -m training.export RUN_DIR_student --out models/NAME/VERSION      # serves the student's default steps
 
 The method is consistency distillation (Song et al., "Consistency Models", ICML 2023, Algorithm 2), as
 Consistency Policy (Prasad et al., RSS 2024) applies it to Diffusion Policy, in the discrete-time, epsilon-
@@ -27,9 +29,21 @@ regressed onto the teacher's DDIM chunk from the same x_T, which is the 1-step s
 its validation gap to the teacher. It needs a teacher's whole chain per batch (N network calls without
 gradient), and the student's other grid timesteps keep the teacher's x0 estimate.
 
-OUT receives config.json (the student's PolicyConfig: the teacher's, plus its consistency grid), metrics.csv
-(loss; val_action_mse of 1-step chunks against the demonstrations; val_teacher_mse against the teacher's
-DDIM chunk from the same x_T), loss_curve.png and checkpoints/{latest,epoch_NNNN}.pt, in training.train's
+``--method progressive`` is progressive distillation (Salimans & Ho, "Progressive Distillation for Fast Sampling
+of Diffusion Models", ICLR 2022, Algorithm 2): the student samples DDIM at every ``--speedup``-th timestep of its
+teacher's sampler (from the top), and each student step is fitted to that many teacher steps. A batch noises
+demonstrated chunks to a random student timestep, runs the teacher's steps from there without gradient, and
+regresses the student's x0 estimate onto the x0 whose one DDIM step lands where the teacher's did, with the
+paper's truncated-SNR weight max(SNR_t, 1). A progressive student is a teacher for the next stage, so halving
+twice turns DDIM-16 into 4 steps. Kept from the paper: the target, the weighting, the initialisation from the
+teacher, stage by stage. Changed: epsilon prediction instead of v (the teacher's network; the top timestep's
+alpha-bar is 0.02, not 0), the teacher's DDIM-16 grid instead of a continuous-time one, the observation
+encoder frozen at the teacher's, and the student's x0 left unclipped until the answer
+(`server.sampler.Progressive`).
+
+OUT receives config.json (the student's PolicyConfig: the teacher's, plus its grid), metrics.csv (loss;
+val_action_mse of the student's chunks at its default steps against the demonstrations; val_teacher_mse against
+its teacher's chunk from the same x_T), loss_curve.png and checkpoints/{latest,epoch_NNNN}.pt, in training.train's
 format, so ``--resume``, ``training.export`` and ``training.learning_curve`` take it as they take a run.
 """
 
@@ -49,7 +63,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from server.sampler import Consistency
+from server.sampler import Consistency, Progressive
 from server.sampler import timesteps as sampler_timesteps
 from training import data as data_lib
 from training import diffusion
@@ -68,8 +82,9 @@ from training.train import (
 METRIC_FIELDS = ["epoch", "step", "lr", "loss", "val_action_mse", "val_teacher_mse", "seconds"]
 #: consistency: consistency distillation (the default, above); kd: knowledge distillation (Luhman & Luhman,
 #: "Knowledge Distillation in Iterative Generative Models for Improved Sampling Speed", 2021): the student's
-#: one-step map f(x_T, t_top) regressed onto the teacher's whole DDIM chunk from the same x_T ~ N(0, I)
-METHODS = ("consistency", "kd")
+#: one-step map f(x_T, t_top) regressed onto the teacher's whole DDIM chunk from the same x_T ~ N(0, I);
+#: progressive: progressive distillation (Salimans & Ho 2022), DDIM at every speedup-th teacher timestep
+METHODS = ("consistency", "kd", "progressive")
 
 
 @dataclass
@@ -81,6 +96,7 @@ class DistillConfig:
     warmup_steps: int = 100
     weight_decay: float = 1e-6
     teacher_steps: int = 16  # the grid: the teacher's DDIM-N timesteps (16: the teacher's serving default)
+    speedup: int = 2  # progressive: the teacher's steps each student step is fitted to (the paper halves: 2)
     target_ema: float = 0.95  # the target network's EMA decay (LCM's 0.95)
     sigma_data: float = 0.5  # the boundary scalings' constants (LCM's)
     timestep_scaling: float = 10.0
@@ -90,7 +106,8 @@ class DistillConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        for name in ("epochs", "batch_size", "teacher_steps", "val_every", "val_batches", "checkpoint_every"):
+        counts = ("epochs", "batch_size", "teacher_steps", "speedup", "val_every", "val_batches", "checkpoint_every")
+        for name in counts:
             if getattr(self, name) < (0 if name == "epochs" else 1):
                 raise ValueError(f"{name} must be a positive integer, got {getattr(self, name)}")
         if self.teacher_steps < 2:
@@ -103,29 +120,54 @@ class DistillConfig:
             raise ValueError(f"lr must be a positive number, got {self.lr}")
 
 
+def teacher_path(teacher: PolicyConfig, dcfg: DistillConfig) -> list[int]:
+    """The timesteps the teacher's sampler visits, first to last: its DDIM-``teacher_steps`` grid, or a
+    progressive student's own timesteps."""
+    if isinstance(teacher.student, Progressive):
+        return teacher.student.visited(len(teacher.student.timesteps))
+    return sampler_timesteps(dcfg.teacher_steps, teacher.num_train_timesteps)
+
+
 def student_config(teacher: PolicyConfig, dcfg: DistillConfig) -> PolicyConfig:
-    """The teacher's config with the consistency grid of its DDIM-``teacher_steps`` sampler; 1 step by default."""
-    if teacher.consistency is not None:
-        raise SystemExit("the teacher is already a consistency student; distil from a DDPM-trained run")
-    grid = tuple(sorted(sampler_timesteps(dcfg.teacher_steps, teacher.num_train_timesteps)))
+    """The teacher's config with the student's sampler: the consistency grid of the teacher's DDIM (1 step by
+    default), or every ``speedup``-th timestep of the teacher's path (progressive; all of them by default)."""
+    if teacher.student is not None and not (dcfg.method == "progressive" and isinstance(teacher.student, Progressive)):
+        raise SystemExit(
+            f"the teacher is already a {type(teacher.student).__name__.lower()} student; distil from a DDPM-trained"
+            " run (a progressive student teaches only the next progressive stage)"
+        )
+    path = teacher_path(teacher, dcfg)
     d = dataclasses.asdict(teacher)
-    d.update(
-        consistency_timesteps=grid,
-        consistency_sigma_data=dcfg.sigma_data,
-        consistency_timestep_scaling=dcfg.timestep_scaling,
-        num_inference_steps=1,
-    )
+    if dcfg.method == "progressive":
+        if len(path) % dcfg.speedup:
+            raise SystemExit(f"--speedup {dcfg.speedup} must divide the teacher's {len(path)} steps")
+        mine = tuple(sorted(path[:: dcfg.speedup]))
+        d.update(progressive_timesteps=mine, num_inference_steps=len(mine))
+    else:
+        d.update(
+            consistency_timesteps=tuple(sorted(path)),
+            consistency_sigma_data=dcfg.sigma_data,
+            consistency_timestep_scaling=dcfg.timestep_scaling,
+            num_inference_steps=1,
+        )
     return PolicyConfig.from_dict(d)
+
+
+def alphas_to_clean(policy: DiffusionPolicy) -> torch.Tensor:
+    """alpha-bar per timestep, with index num_train_timesteps standing for the clean chunk (alpha-bar 1)."""
+    return torch.cat([policy.alphas_cumprod, torch.ones(1, dtype=policy.alphas_cumprod.dtype)])
 
 
 def teacher_ddim_step(
     teacher: DiffusionPolicy, x: torch.Tensor, t_hi: torch.Tensor, t_lo: torch.Tensor, cond: torch.Tensor
 ) -> torch.Tensor:
-    """One DDIM step (eta 0, x0 clipped as the teacher's sampler clips it) of the teacher from t_hi to t_lo."""
+    """One step of the teacher's sampler from t_hi to t_lo (per row; num_train_timesteps: the clean chunk): DDIM
+    with x0 clipped as its sampler clips it, or a progressive student's unclipped step."""
     cfg = teacher.cfg
-    ac = teacher.alphas_cumprod.to(x.dtype)
+    ac = alphas_to_clean(teacher).to(x.dtype)
+    clip = None if isinstance(cfg.student, Progressive) else cfg.clip_sample_range
     eps = cfg.sample_eps_scale * teacher.unet(x, t_hi, cond)
-    return diffusion.ddim_step(x, eps, ac[t_hi].view(-1, 1, 1), ac[t_lo].view(-1, 1, 1), cfg.clip_sample_range)
+    return diffusion.ddim_step(x, eps, ac[t_hi].view(-1, 1, 1), ac[t_lo].view(-1, 1, 1), clip)
 
 
 def consistency_output(
@@ -143,8 +185,8 @@ def distillation_loss(
     generator: torch.Generator,
 ) -> torch.Tensor:
     """Consistency distillation on one batch: || f_student(x_{t_n+1}) - f_target(DDIM_teacher(x_{t_n+1})) ||^2."""
-    consistency = student.cfg.consistency
-    assert consistency is not None
+    consistency = student.cfg.student
+    assert isinstance(consistency, Consistency)
     grid = torch.tensor(consistency.timesteps, dtype=torch.long)
     with torch.no_grad():
         teacher.obs_encoder.train()  # the teacher's augmentation (random crop, observation noise), frozen weights
@@ -165,8 +207,8 @@ def kd_loss(
     student: DiffusionPolicy, teacher: DiffusionPolicy, batch: dict, generator: torch.Generator, teacher_steps: int
 ) -> torch.Tensor:
     """Knowledge distillation on one batch: || f_student(x_T, t_top) - DDIM-N_teacher(x_T) ||^2, x_T ~ N(0, I)."""
-    consistency = student.cfg.consistency
-    assert consistency is not None
+    consistency = student.cfg.student
+    assert isinstance(consistency, Consistency)
     cfg = teacher.cfg
     with torch.no_grad():
         teacher.obs_encoder.train()
@@ -183,6 +225,43 @@ def kd_loss(
     return ((consistency_output(student, x_t, top, cond, consistency) - goal) ** 2).mean()
 
 
+def progressive_loss(
+    student: DiffusionPolicy, teacher: DiffusionPolicy, batch: dict, generator: torch.Generator, path: list[int]
+) -> torch.Tensor:
+    """Progressive distillation on one batch: max(SNR_t, 1) || x0_student(x_t) - x0~ ||^2, x0~ being the x0 whose
+    DDIM step from x_t lands on the teacher's ``speedup`` steps' x_next: (x_next - s x_t) / (sqrt(a_next) -
+    s sqrt(a_t)), s = sqrt((1 - a_next) / (1 - a_t)); at the last step (a_next = 1) x0~ is the teacher's chunk."""
+    cfg = teacher.cfg
+    mine = student.cfg.student
+    assert isinstance(mine, Progressive)
+    speedup = len(path) // len(mine.timesteps)
+    clean = cfg.num_train_timesteps
+    along = torch.tensor([*path, clean], dtype=torch.long)
+    with torch.no_grad():
+        teacher.obs_encoder.train()
+        cond = teacher.global_cond(batch["obs"])
+        teacher.obs_encoder.eval()
+        a0 = teacher.encode_action(batch["action"], batch["obs"])
+        ac = alphas_to_clean(teacher).to(a0.dtype)
+        first = torch.randint(0, len(mine.timesteps), (len(a0),), generator=generator) * speedup
+        t = along[first]
+        noise = torch.randn(a0.shape, generator=generator).to(a0)
+        x_t = diffusion.add_noise(a0, noise, t, ac)
+        x = x_t
+        for i in range(speedup):
+            x = teacher_ddim_step(teacher, x, along[first + i], along[first + i + 1], cond)
+        t_next = along[first + speedup]
+        landed = t_next.eq(clean).view(-1, 1, 1)
+        x = torch.where(landed, x.clamp(-cfg.clip_sample_range, cfg.clip_sample_range), x)
+        a_t, a_next = ac[t].view(-1, 1, 1), ac[t_next].view(-1, 1, 1)
+        s = ((1 - a_next) / (1 - a_t)).sqrt()
+        goal = (x - s * x_t) / (a_next.sqrt() - s * a_t.sqrt())
+        weight = (a_t / (1 - a_t)).clamp(min=1.0)
+    eps = student.cfg.sample_eps_scale * student.unet(x_t, t, cond)
+    x0 = (x_t - (1 - a_t).sqrt() * eps) / a_t.sqrt()
+    return (weight * (x0 - goal) ** 2).mean()
+
+
 @torch.no_grad()
 def teacher_gap(
     student: DiffusionPolicy,
@@ -193,7 +272,7 @@ def teacher_gap(
     student_steps: int,
     teacher_steps: int,
 ) -> float:
-    """MSE (normalised units) between the student's chunk and the teacher's DDIM chunk from the same x_T, on
+    """MSE (normalised units) between the student's chunk and its teacher's chunk from the same x_T, on
     fixed held-out windows."""
     if len(dataset) == 0:
         return float("nan")
@@ -203,7 +282,7 @@ def teacher_gap(
     errs = []
     for chunk in idx.split(batch_size):
         obs = dataset.batch(chunk.numpy())["obs"]
-        rows = diffusion.n_noise(student_steps, cfg.num_train_timesteps, cfg.consistency)
+        rows = diffusion.n_noise(student_steps, cfg.num_train_timesteps, cfg.student)
         noise = torch.randn(len(chunk), rows, cfg.horizon, cfg.action_dim, generator=gen)
         mine = student.predict_action(obs, noise=noise, num_steps=student_steps, normalized=True)
         theirs = teacher.predict_action(obs, noise=noise[:, :1], num_steps=teacher_steps, normalized=True)
@@ -234,6 +313,8 @@ def main(argv: list[str] | None = None) -> int:
     else:
         dcfg = DistillConfig(**{k: v for k, v in overrides.items() if v is not None})
     scfg = student_config(teacher.cfg, dcfg)
+    path = teacher_path(teacher.cfg, dcfg)
+    student_steps = scfg.num_inference_steps
     data_info = tconfig["data"]
     data, ends = data_lib.read_demonstrations(data_info["path"], list(scfg.obs_spec), data_info.get("rename"))
     ttrain = tconfig["train"]
@@ -271,7 +352,8 @@ def main(argv: list[str] | None = None) -> int:
         with open(metrics_path, "w", newline="") as f:
             csv.writer(f).writerow(METRIC_FIELDS)
     print(
-        f"distilling {args.teacher} ({teacher.cfg.algo}) on a {len(scfg.consistency_timesteps)}-timestep grid: "
+        f"distilling {args.teacher} ({teacher.cfg.algo}, {len(path)} steps) into a {dcfg.method} student of"
+        f" {student_steps} steps by default: "
         f"{len(train_set)} windows, {steps_per_epoch} steps/epoch",
         flush=True,
     )
@@ -287,6 +369,8 @@ def main(argv: list[str] | None = None) -> int:
             batch = train_set.batch(idx.numpy())
             if dcfg.method == "kd":
                 loss = kd_loss(student, teacher, batch, gen, dcfg.teacher_steps)
+            elif dcfg.method == "progressive":
+                loss = progressive_loss(student, teacher, batch, gen, path)
             else:
                 loss = distillation_loss(student, target.model, teacher, batch, gen)
             opt.zero_grad(set_to_none=True)
@@ -299,9 +383,11 @@ def main(argv: list[str] | None = None) -> int:
         row = {"epoch": epoch, "step": step, "lr": sched.get_last_lr()[0], "loss": total / max(count, 1)}
         if (epoch + 1) % dcfg.val_every == 0 or epoch + 1 == dcfg.epochs:
             cpu = torch.device("cpu")
-            row["val_action_mse"] = validation_mse(target.model, val_set, dcfg.batch_size, dcfg.val_batches, 1, cpu)
+            row["val_action_mse"] = validation_mse(
+                target.model, val_set, dcfg.batch_size, dcfg.val_batches, student_steps, cpu
+            )
             row["val_teacher_mse"] = teacher_gap(
-                target.model, teacher, val_set, dcfg.batch_size, dcfg.val_batches, 1, dcfg.teacher_steps
+                target.model, teacher, val_set, dcfg.batch_size, dcfg.val_batches, student_steps, len(path)
             )
         row["seconds"] = time.time() - t0
         with open(metrics_path, "a", newline="") as f:
@@ -315,7 +401,7 @@ def main(argv: list[str] | None = None) -> int:
     plot_losses(
         metrics_path,
         out / "loss_curve.png",
-        f"consistency distillation of {args.teacher.name}",
+        f"{dcfg.method} distillation of {args.teacher.name}",
         loss_keys=("loss",),
         val_keys=("val_action_mse", "val_teacher_mse"),
     )

@@ -130,16 +130,16 @@ def parity(policy: DiffusionPolicy, ort_policy: OrtPolicy, steps: list[int]) -> 
 
 
 def sampler_name(cfg: PolicyConfig, num_steps: int) -> str:
-    if cfg.consistency is not None:
-        return "consistency"
+    if cfg.student is not None:
+        return bundle_lib.scheduler_type(cfg.student)
     return "DDPM" if num_steps == cfg.num_train_timesteps else "DDIM"
 
 
 def parity_steps(cfg: PolicyConfig, default_steps: int) -> list[int]:
     """The samplers export checks: DDPM and a DDIM (the default's when it is one), or a student's 1 step, its
     default and its most."""
-    if cfg.consistency is not None:
-        return sorted({1, default_steps, len(cfg.consistency.timesteps)})
+    if cfg.student is not None:
+        return sorted({1, default_steps, len(cfg.student.timesteps)})
     return [cfg.num_train_timesteps, default_steps if default_steps < cfg.num_train_timesteps else 10]
 
 
@@ -178,8 +178,8 @@ def bundle_meta(
         num_train_timesteps=cfg.num_train_timesteps,
         clip_sample_range=cfg.clip_sample_range,
         default_steps=default_steps,
-        max_steps=max_steps(cfg.num_train_timesteps, cfg.consistency),
-        consistency=cfg.consistency,
+        max_steps=max_steps(cfg.num_train_timesteps, cfg.student),
+        student=cfg.student,
         normalizer=policy.normalizer_stats(),
         training={
             "task": extra.get("task", ""),

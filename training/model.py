@@ -449,12 +449,12 @@ class DiffusionPolicy(nn.Module):
         num_steps = num_steps or cfg.num_inference_steps
         cond = self.global_cond(obs)
         if noise is None:
-            n = diffusion.n_noise(num_steps, cfg.num_train_timesteps, cfg.consistency)
+            n = diffusion.n_noise(num_steps, cfg.num_train_timesteps, cfg.student)
             noise = torch.randn(cond.shape[0], n, cfg.horizon, cfg.action_dim, device=cond.device)
         ac = self.alphas_cumprod.double().cpu().numpy()
         scale = cfg.sample_eps_scale
         eps = (lambda x, t: self.unet(x, t, cond)) if scale == 1.0 else (lambda x, t: scale * self.unet(x, t, cond))
-        x = diffusion.sample(eps, noise, num_steps, ac, cfg.clip_sample_range, known, mask, cfg.consistency)
+        x = diffusion.sample(eps, noise, num_steps, ac, cfg.clip_sample_range, known, mask, cfg.student)
         return x if normalized else self.decode_action(x, obs)
 
 

@@ -126,7 +126,7 @@ def validation_mse(
     for chunk in idx.split(batch_size):
         b = to_device(dataset.batch(chunk.numpy()), device)
         cfg = policy.cfg
-        n = diffusion.n_noise(steps, cfg.num_train_timesteps, cfg.consistency)
+        n = diffusion.n_noise(steps, cfg.num_train_timesteps, cfg.student)
         noise = torch.randn(len(chunk), n, cfg.horizon, cfg.action_dim, generator=gen).to(device)
         pred = policy.predict_action(b["obs"], noise=noise, num_steps=steps, normalized=True)
         target = policy.encode_action(b["action"], b["obs"])
