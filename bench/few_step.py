@@ -70,7 +70,13 @@ def main(argv: list[str] | None = None) -> int:
         base = statistics.median(times[cells[0]])
         for who, n in cells:
             med = statistics.median(times[(who, n)])
-            kind = "consistency" if who == "student" else "DDIM" if n < teacher.num_train_timesteps else "DDPM"
+            kind = (
+                student.meta["scheduler"]["type"]
+                if who == "student"
+                else "DDIM"
+                if n < teacher.num_train_timesteps
+                else "DDPM"
+            )
             rows.append(
                 {
                     "batch": b,
