@@ -75,12 +75,17 @@ def tiny_run(tmp_path_factory, reaching_zarr) -> Path:
     return out
 
 
+def exported(tmp_path_factory, run: Path, name: str) -> Path:
+    """run exported by training.export into <models_dir>/<name>/1 (models_dir = the bundle's grandparent)."""
+    out = tmp_path_factory.mktemp("models") / name / "1"
+    run_cli("training.export", str(run), "--out", str(out))
+    return out
+
+
 @pytest.fixture(scope="session")
 def tiny_bundle(tmp_path_factory, tiny_run) -> Path:
-    """tiny_run exported by training.export into <models_dir>/tiny/1 (models_dir = the bundle's grandparent)."""
-    out = tmp_path_factory.mktemp("models") / "tiny" / "1"
-    run_cli("training.export", str(tiny_run), "--out", str(out))
-    return out
+    """tiny_run exported into <models_dir>/tiny/1."""
+    return exported(tmp_path_factory, tiny_run, "tiny")
 
 
 #: training.distill's flags for the tiny teacher: enough steps on the reaching data to move the student
@@ -107,60 +112,46 @@ def tiny_teacher(tmp_path_factory, reaching_zarr) -> Path:
     return out
 
 
-@pytest.fixture(scope="session")
-def tiny_student(tmp_path_factory, tiny_teacher) -> Path:
-    """tiny_teacher distilled by training.distill into a consistency student (1 step by default)."""
-    out = tmp_path_factory.mktemp("runs") / "tiny_student"
+def distilled(tmp_path_factory, teacher: Path, name: str, *method_args: str) -> Path:
+    """teacher distilled by training.distill for 8 epochs into runs/<name>."""
+    out = tmp_path_factory.mktemp("runs") / name
     run_cli(
         "training.distill",
-        str(tiny_teacher),
+        str(teacher),
         "--out",
         str(out),
         "--epochs",
         "8",
         "--val-every",
         "8",
+        *method_args,
         *TINY_DISTILL_ARGS,
     )
     return out
+
+
+@pytest.fixture(scope="session")
+def tiny_student(tmp_path_factory, tiny_teacher) -> Path:
+    """tiny_teacher distilled by training.distill into a consistency student (1 step by default)."""
+    return distilled(tmp_path_factory, tiny_teacher, "tiny_student")
 
 
 @pytest.fixture(scope="session")
 def progressive_student(tmp_path_factory, tiny_teacher) -> Path:
     """tiny_teacher progressively distilled in one stage from DDIM-16 to 4 steps (--speedup 4)."""
-    out = tmp_path_factory.mktemp("runs") / "progressive_student"
-    run_cli(
-        "training.distill",
-        str(tiny_teacher),
-        "--out",
-        str(out),
-        "--method",
-        "progressive",
-        "--speedup",
-        "4",
-        "--epochs",
-        "8",
-        "--val-every",
-        "8",
-        *TINY_DISTILL_ARGS,
-    )
-    return out
+    return distilled(tmp_path_factory, tiny_teacher, "progressive_student", "--method", "progressive", "--speedup", "4")
 
 
 @pytest.fixture(scope="session")
 def progressive_bundle(tmp_path_factory, progressive_student) -> Path:
     """progressive_student exported by training.export into <models_dir>/progressive_student/1."""
-    out = tmp_path_factory.mktemp("models") / "progressive_student" / "1"
-    run_cli("training.export", str(progressive_student), "--out", str(out))
-    return out
+    return exported(tmp_path_factory, progressive_student, "progressive_student")
 
 
 @pytest.fixture(scope="session")
 def student_bundle(tmp_path_factory, tiny_student) -> Path:
     """tiny_student exported by training.export into <models_dir>/tiny_student/1."""
-    out = tmp_path_factory.mktemp("models") / "tiny_student" / "1"
-    run_cli("training.export", str(tiny_student), "--out", str(out))
-    return out
+    return exported(tmp_path_factory, tiny_student, "tiny_student")
 
 
 @pytest.fixture(scope="session")
