@@ -14,7 +14,9 @@ tokens (``<prefix>/servers/*``), sends each request to one live replica's own ke
 (``<prefix>/replicas/<server_id>/models/<model>/predict``), taking them in turn so that many robots spread over
 them, and when that replica's token goes away (the process died or closed) before it answered, or it answered
 that it did not compute the request (``client.errors.worth_another_replica``), resends the same request, seed
-included, to the next one; the caller sees one answer. Otherwise nothing is resent once sent. Before sending,
+included, to the next one; the caller sees one answer. A replica whose query ended unanswered while its token
+still shows is passed over for ``_GONE_REPLICA_SKIP_S`` (its token's removal is on its way). Otherwise nothing
+is resent once sent. Before sending,
 the client checks that a server matches the key (Zenoh's matching status): while none does, it waits (bounded
 by ``timeout_s``) and then raises ``PolicyUnavailable`` — nothing was sent, so waiting for a server to
 (re)appear is safe.
@@ -59,6 +61,9 @@ if TYPE_CHECKING:
     import zenoh
 
 _POLL_S = 0.01
+#: failover: how long a replica whose queryable went away, while its liveliness token still shows, is passed
+#: over (the token's removal follows through the routers, later under load; a live replica comes back after)
+_GONE_REPLICA_SKIP_S = 2.0
 
 
 def _import_zenoh():
@@ -157,6 +162,7 @@ class ZenohPolicyClient(BasePolicyClient):
         self._cv = threading.Condition()
         self.failover = failover
         self._replicas: list[str] = []  # live server ids, in the order their tokens appeared
+        self._skip_until: dict[str, float] = {}  # replicas that went away before their token did: until when
         self._turn = int.from_bytes(os.urandom(2), "little")  # robots start their rounds at different replicas
         self._liveliness = None
         try:
@@ -302,6 +308,7 @@ class ZenohPolicyClient(BasePolicyClient):
     def _on_token(self, sample) -> None:
         server_id = str(sample.key_expr).rsplit("/", 1)[-1]
         with self._cv:
+            self._skip_until.pop(server_id, None)
             if sample.kind == self._zenoh.SampleKind.PUT and server_id not in self._replicas:
                 self._replicas.append(server_id)
             elif sample.kind == self._zenoh.SampleKind.DELETE and server_id in self._replicas:
@@ -318,8 +325,10 @@ class ZenohPolicyClient(BasePolicyClient):
                         f"no live server replica under {zenoh_server_token(self.prefix, '*')}", code="unreachable"
                     )
                 self._cv.wait(left)
+            now = time.monotonic()
+            in_turn = [r for r in self._replicas if self._skip_until.get(r, 0.0) <= now] or self._replicas
             self._turn += 1
-            return self._replicas[self._turn % len(self._replicas)]
+            return in_turn[self._turn % len(in_turn)]
 
     def _query_replicas(self, payload: bytes, deadline: float) -> Any:
         """Send to one replica; resend to the next when it dies or declines before answering, until the deadline."""
@@ -368,6 +377,9 @@ class ZenohPolicyClient(BasePolicyClient):
         if got:
             return self._error_reply(got[0][1], key)
         if replica not in self._replicas or finished.is_set() and time.monotonic() < deadline:
+            with self._cv:
+                if replica in self._replicas:
+                    self._skip_until[replica] = time.monotonic() + _GONE_REPLICA_SKIP_S
             raise PolicyUnavailable(f"replica {replica} went away before answering {key}", code="connection_lost")
         raise PolicyTimeout(f"no reply on {key} within {self.timeout_s:.3f} s", code="client_timeout")
 

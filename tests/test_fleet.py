@@ -14,9 +14,12 @@ from contextlib import contextmanager
 
 import numpy as np
 import pytest
+import zenoh
 
 from client import ZenohPolicyClient
 from client.errors import PolicyRejected
+from client.protocol import DEFAULT_ZENOH_PREFIX, zenoh_server_token
+from client.zenoh_client import make_config
 from devkit.fleet import ZenohRouter, drive_through_kill
 from devkit.tiny_bundle import make_tiny_bundle, random_obs
 from server.launch import LocalServer
@@ -93,6 +96,28 @@ def test_a_replica_killed_with_a_request_in_hand_loses_none(tmp_path, routers):
         for a in answers:
             np.testing.assert_array_equal(a, want)
         assert victim.proc.poll() is not None
+
+
+def test_a_replica_whose_token_outlives_its_queryable_costs_one_resend_not_one_per_round(tmp_path, routers):
+    """After a kill, the token's removal can reach the robot later than the queryable's (through two routers,
+    under load): meanwhile the gone replica is passed over, not tried again on each of its turns. The ghost here
+    is a token with no queryable behind it, so it stays "gone but listed" for the whole test."""
+    servers_side, robots_side = routers
+    with (
+        _replicas(tmp_path, servers_side, {}) as (replica,),
+        zenoh.open(make_config(connect=[servers_side.endpoint], mode="client")) as ghost,
+    ):
+        token = ghost.liveliness().declare_token(zenoh_server_token(DEFAULT_ZENOH_PREFIX, "ghost"))
+        obs = random_obs()
+        with _robot(robots_side, failover=True) as robot:
+            assert len(robot.wait_for_replicas(2, 10)) == 2
+            answers = [robot.predict(obs, seed=5) for _ in range(6)]
+            assert robot.resent == 1
+            assert "ghost" in robot.replicas  # passed over, not forgotten: its token still shows
+        token.undeclare()
+        for a in answers[1:]:
+            np.testing.assert_array_equal(a, answers[0])
+        assert replica.requests_total("zenoh", "200") == 6
 
 
 def test_a_10hz_loop_never_holds_when_one_of_two_replicas_dies(tmp_path, routers):
