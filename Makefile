@@ -13,13 +13,18 @@ $(STAMP): pyproject.toml
 
 venv: $(STAMP)
 
+# LeRobot's own loader, in a venv of its own, for a slow test (devkit/lerobot_venv.py)
+LEROBOT_STATUS := .venv-lerobot/install-status
+$(LEROBOT_STATUS): | $(STAMP)
+	$(PY) -m devkit.lerobot_venv
+
 demo: $(STAMP)
 	MUJOCO_GL=$${MUJOCO_GL:-egl} $(PY) -m sim_robot.demo
 
 # one pytest worker per core (at most 4); a file's tests stay on one worker, so its fixtures are built once there
 PYTEST_WORKERS := -n auto --maxprocesses=4 --dist loadfile
 
-test: $(STAMP)
+test: $(STAMP) $(LEROBOT_STATUS)
 	MUJOCO_GL=$${MUJOCO_GL:-egl} $(PY) -m pytest -q $(PYTEST_WORKERS)
 
 test-fast: $(STAMP)

@@ -7,7 +7,6 @@ import ctypes.util
 import json
 import os
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -17,6 +16,7 @@ import pytest
 from conftest import REPO, TINY_TRAIN_ARGS, run_cli
 
 from client.lerobot_names import INDEX_FEATURES, feature_key
+from devkit import lerobot_venv
 from sim_robot.lerobot_dataset import write_lerobot
 from training import data as data_lib
 from training.lerobot_dataset import decode_video, read_lerobot
@@ -272,33 +272,21 @@ def test_collect_writes_the_same_demonstrations_as_lerobot_and_as_zarr(tmp_path)
     assert data_lib.collection_attrs(str(tmp_path / "lr")) == data_lib.collection_attrs(str(tmp_path / "d.zarr"))
 
 
-LEROBOT_VENV = REPO / ".venv-lerobot"
-#: LeRobot's standalone dataset package and what its loader imports; torch and torchvision from this machine's
-#: disk (pip's local wheels), torchcodec for its video backend (torchvision 0.29 dropped the one `pyav` used)
-LEROBOT_PACKAGES = ["torch==2.14.1", "torchvision==0.29.1", "lerobot-dataset==0.4.4", "torchcodec==1.0.0"]
-
-
 def lerobot_python() -> Path:
-    """The interpreter of a venv beside ours that holds LeRobot's loader (made on first use)."""
-    python = LEROBOT_VENV / "bin/python"
-    if not (LEROBOT_VENV / ".ready").exists():
-        subprocess.run([sys.executable, "-m", "venv", "--clear", str(LEROBOT_VENV)], check=True)
-        pip = subprocess.run(
-            [str(python), "-m", "pip", "install", "-q", *LEROBOT_PACKAGES], capture_output=True, text=True, timeout=900
+    """The interpreter of the venv that holds LeRobot's loader (``make test`` makes it first)."""
+    failure = lerobot_venv.install_failure()
+    if failure is not None:
+        pytest.skip(
+            f"LeRobot's loader does not install here ({failure}); the layout is checked against the published v3.0 "
+            "schema in test_the_v30_layout_follows_lerobots_published_schema"
         )
-        if pip.returncode:
-            pytest.skip(
-                f"LeRobot's loader does not install here ({pip.stderr.strip()[-400:]}); the layout is checked "
-                "against the published v3.0 schema in test_the_v30_layout_follows_lerobots_published_schema"
-            )
-        (LEROBOT_VENV / ".ready").touch()
     if ctypes.util.find_library("avcodec") is None:
         pytest.skip(
             "torchcodec, LeRobot's video backend, needs the system's FFmpeg libraries (Debian: libavcodec59 "
             "and its siblings, which .ci/run installs); the layout is checked against the published v3.0 "
             "schema in test_the_v30_layout_follows_lerobots_published_schema"
         )
-    return python
+    return lerobot_venv.PYTHON
 
 
 @pytest.mark.slow
