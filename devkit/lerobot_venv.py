@@ -26,11 +26,16 @@ READY = "ready"
 def install_failure() -> str | None:
     """Make the venv unless a status is on record; None when it is ready, else why it could not be installed."""
     if not STATUS.exists():
-        subprocess.run([sys.executable, "-m", "venv", "--clear", str(VENV)], check=True)
-        pip = subprocess.run(
-            [str(PYTHON), "-m", "pip", "install", "-q", *PACKAGES], capture_output=True, text=True, timeout=900
-        )
-        STATUS.write_text(READY if pip.returncode == 0 else pip.stderr.strip()[-400:] or f"pip exit {pip.returncode}")
+        try:
+            subprocess.run([sys.executable, "-m", "venv", "--clear", str(VENV)], check=True, capture_output=True)
+            pip = subprocess.run(
+                [str(PYTHON), "-m", "pip", "install", "-q", *PACKAGES], capture_output=True, text=True, timeout=900
+            )
+            status = READY if pip.returncode == 0 else pip.stderr.strip()[-400:] or f"pip exit {pip.returncode}"
+        except (subprocess.CalledProcessError, subprocess.TimeoutExpired) as e:
+            status = f"{e}"
+        VENV.mkdir(exist_ok=True)
+        STATUS.write_text(status)
     status = STATUS.read_text()
     return None if status == READY else status
 
