@@ -14,16 +14,19 @@ from .base import UR5Env
 from .candy_push import CandyPushDynamicEnv, CandyPushEnv
 from .painting import PaintingEnv
 from .peg_in_hole import PegInHoleEnv
+from .pusht import DynamicPushTTask, PushTTask
 
-TASKS: dict[str, type[UR5Env]] = {
+TASKS: dict[str, type[UR5Env] | type[PushTTask]] = {
     "painting": PaintingEnv,
     "candy_push": CandyPushEnv,
     "candy_push_dynamic": CandyPushDynamicEnv,
     "peg_in_hole": PegInHoleEnv,
+    "pusht": PushTTask,
+    "dynamic_pusht": DynamicPushTTask,
 }
 
 
-def make(task: str, images: bool = False, **kwargs: Any) -> UR5Env:
+def make(task: str, images: bool = False, **kwargs: Any) -> UR5Env | PushTTask:
     """Build a task env by name: images, image_size, control_hz, physics_hz, record_hz, time_limit."""
     if task not in TASKS:
         raise ValueError(f"unknown task {task!r}; available: {sorted(TASKS)}")

@@ -42,6 +42,7 @@ import sim_robot
 from client import ActionChunker, LatencyStats, PolicyClient, PolicyError, ZenohPolicyClient
 from client.chunker import FALLBACKS
 from client.protocol import DEFAULT_ZENOH_ENDPOINT, DEFAULT_ZENOH_PREFIX, ObsSpec
+from sim_robot import ledger
 from sim_robot.render import write_video
 from sim_robot.rollout import LoopResult, run_episode, run_wall_episode
 
@@ -74,6 +75,7 @@ def format_rows(rows: list[dict]) -> str:
         ("success", "{}"),
         ("avg_jerk", "{:.3f}"),
         ("iou", "{:.3f}"),
+        ("coverage", "{:.3f}"),
         ("time_to_complete", "{:.2f}"),
         ("ticks", "{:d}"),
         ("fresh_%", "{:.1f}"),
@@ -113,6 +115,8 @@ def episode_row(
         "iou": metrics.get("iou", float("nan")),
         "time_to_complete": metrics.get("time_to_complete"),
     }
+    if "coverage" in metrics:  # Push-T's coverage score
+        row["coverage"] = metrics["coverage"]
     if loop is not None:
         row.update(
             ticks=loop.ticks,
@@ -147,6 +151,8 @@ def summary_row(rows: list[dict], latency: LatencyStats) -> dict:
         "iou": mean("iou"),
         "time_to_complete": mean("time_to_complete"),
     }
+    if any("coverage" in r for r in rows):
+        out["coverage"] = mean("coverage")
     s = latency.summary()
     out.update(
         rtt_p50_ms=s["round_trip_ms"]["p50"],
@@ -227,6 +233,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--csv", default=None, metavar="OUT.csv", help="add the summary as one row of this CSV")
     p.add_argument("--label", default=None, help="the --csv row's label (default: the model's name)")
+    p.add_argument(
+        "--rescore",
+        default=None,
+        metavar="REASON",
+        help="score a bundle on the final seeds again (the ledger refuses a second scoring without a reason, "
+        "records this one with REASON, and the first scoring stays the one that counts)",
+    )
     p.add_argument(
         "--episodes-csv", default=None, metavar="OUT.csv", help="add one row per episode under --label to this CSV"
     )
@@ -365,9 +378,16 @@ def main(argv: list[str] | None = None) -> int:
                     jpeg_quality=args.jpeg_quality,
                     failover=args.failover,
                 )
+        manifest = ledger.served_manifest((policy if zenoh_only else http).info(), meta.name)
     except (PolicyError, ValueError) as e:
         print(f"cannot get the model's metadata from {args.server or 'Zenoh'}: {e}", file=sys.stderr)
         return 1
+    seed_set = ledger.seed_set_of(args.seed, args.episodes)
+    try:
+        ledger.check_scoring(manifest, seed_set, args.rescore)
+    except ledger.LedgerRefusal as e:
+        print(f"refused: {e}", file=sys.stderr)
+        return 2
     images = [k for k, s in meta.obs_spec.items() if s.image]
     env_kw = {}
     if args.control_hz is not None:
@@ -446,6 +466,20 @@ def main(argv: list[str] | None = None) -> int:
             http.close()
         env.close()
     print()
+    label = args.label or meta.name
+    where = ledger.record(
+        {
+            "manifest_sha256": manifest,
+            "model": f"{meta.name}/{meta.version}",
+            "task": args.task,
+            "seed_set": seed_set,
+            "seeds": f"{args.seed}-{args.seed + len(rows) - 1}",
+            "episodes": len(rows),
+            "label": label,
+            "rescore": args.rescore or "",
+        }
+    )
+    print(f"scoring recorded in {where} (seed set {seed_set})")
     s = summary_row(rows, latency)
     print("summary: " + ", ".join(f"{k} {v:.3g}" if isinstance(v, float) else f"{k} {v}" for k, v in s.items()))
     print(latency.table(f"client latency over {len(latency)} requests ({args.transport}):"))
@@ -466,7 +500,6 @@ def main(argv: list[str] | None = None) -> int:
         write_summary_row(args.csv, {**head, **s})
         print(f"wrote a row of {args.csv}")
     if args.episodes_csv:
-        label = args.label or meta.name
         write_labelled_rows(args.episodes_csv, [{"label": label, "task": args.task, **r} for r in rows])
         print(f"wrote {len(rows)} episode rows of {args.episodes_csv} (label {label})")
     if args.json:

@@ -6,16 +6,20 @@ import contextlib
 import importlib
 import io
 import os
+import tempfile
 from pathlib import Path
 
 import pytest
 
 from devkit.datasets import write_reaching_zarr
+from sim_robot.ledger import LEDGER_ENV
 
 REPO = Path(__file__).resolve().parents[1]
 os.environ.setdefault("MUJOCO_GL", "egl")
 # 2 cores shared by pytest, servers and trainers: one intra-op thread each avoids spin-wait oversubscription
 os.environ.setdefault("OMP_NUM_THREADS", "1")
+# the suite's scorings go to a ledger of its own, never results/ledger.csv (servers and CLIs inherit this)
+os.environ[LEDGER_ENV] = os.path.join(tempfile.mkdtemp(prefix="dpag-test-ledger-"), "ledger.csv")
 
 
 def run_cli(module: str, *args: str) -> None:

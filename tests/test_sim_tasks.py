@@ -28,7 +28,7 @@ def env(request):
 def test_make_rejects_unknown_task():
     with pytest.raises(ValueError, match="unknown task 'sorting'"):
         sim_robot.make("sorting")
-    assert set(sim_robot.TASKS) == set(TASKS)
+    assert set(sim_robot.TASKS) == {*TASKS, "pusht", "dynamic_pusht"}  # Push-T: tests/test_pusht.py
 
 
 def test_spec_and_observations_agree(env):

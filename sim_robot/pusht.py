@@ -1,0 +1,247 @@
+"""Push-T (Diffusion Policy's benchmark) on gym-pusht's own environment, and the DP-AG paper's Dynamic Push-T.
+
+`PushTTask` drives `gym_pusht.envs.PushTEnv` unchanged (pymunk physics, PD-controlled agent, 10 Hz control,
+100 Hz physics, coverage reward) behind the API every sim_robot task has, so the server's clients, the
+collector and the runner treat it as any other task:
+
+  observation, images=False ("kp"): environment_state (16,) the T's 8 keypoints x, y (gym-pusht's
+      `environment_state_agent_pos`, LeRobot's pusht_keypoints), agent_pos (2,) the end effector
+  observation, images=True ("img"): pixels (96, 96, 3) uint8, agent_pos (2,)
+  action (2,): the end effector's target position, in [0, 512]^2
+  time limit: 300 steps (30 s), gym-pusht's registration and Diffusion Policy's runner; the episode ends when
+      coverage first exceeds 0.95 (gym-pusht's `terminated`)
+
+Metrics, as Diffusion Policy's runner and the paper report them: `coverage`, the coverage score, the episode's
+maximum of gym-pusht's reward min(coverage / 0.95, 1); `success`, coverage > 0.95 at some step; `avg_jerk` of the
+agent's position at the physics rate (100 Hz, env units / s^3) and `time_to_complete`.
+
+`DynamicPushTTask` is the paper's Dynamic Push-T (Appendix, "Dynamic Push-T"): an orange ball travelling at
+100 units/s inside the workspace, bouncing off the walls and the end effector and striking the T. It is a
+pymunk body added to gym-pusht's space after each reset; its start and heading come from the episode seed.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from . import metrics as M
+
+os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
+
+WORKSPACE = 512.0
+MAX_STEPS = 300
+SUCCESS_COVERAGE = 0.95
+AGENT_RADIUS = 15.0
+BALL_RADIUS = 12.0
+BALL_SPEED = 100.0  # units per second, the paper's
+BALL_MASS = 0.5  # the T weighs 1
+BALL_COLOR = (255, 140, 0, 255)  # orange
+BALL_COLLISION_TYPE = 7  # gym-pusht's shapes are type 0
+
+
+def _gym_pusht():
+    """gym-pusht's env class (imported on first use: pygame, pymunk and shapely load only for Push-T)."""
+    from gym_pusht.envs.pusht import PushTEnv
+
+    return PushTEnv
+
+
+class PushTTask:
+    name = "pusht"
+    action_dim = 2
+    dynamic = False
+
+    def __init__(
+        self,
+        images: bool = False,
+        image_size: int = 96,
+        control_hz: float = 10.0,
+        time_limit: float | None = None,
+    ):
+        if control_hz != 10.0:
+            raise ValueError(f"{self.name} runs at gym-pusht's 10 Hz control rate, got control_hz={control_hz}")
+        self.images = bool(images)
+        self.image_size = int(image_size)
+        self.control_hz = 10.0
+        self.physics_hz = 100.0
+        self.time_limit = MAX_STEPS / self.control_hz if time_limit is None else float(time_limit)
+        if self.time_limit <= 0:
+            raise ValueError(f"time_limit must be positive, got {time_limit}")
+        self.env = _gym_pusht()(
+            obs_type="pixels_agent_pos" if self.images else "environment_state_agent_pos",
+            render_mode="rgb_array",
+            observation_width=self.image_size,
+            observation_height=self.image_size,
+        )
+        self._needs_reset = True
+        self.seed: int | None = None
+
+    # -- spec ------------------------------------------------------------------------------------
+    @property
+    def obs_spec(self) -> dict:
+        spec = {"agent_pos": {"shape": [2], "dtype": "float32", "image": False}}
+        if self.images:
+            spec["pixels"] = {"shape": [self.image_size, self.image_size, 3], "dtype": "uint8", "image": True}
+        else:
+            spec["environment_state"] = {"shape": [16], "dtype": "float32", "image": False}
+            if self.dynamic:
+                spec["ball"] = {"shape": [2], "dtype": "float32", "image": False}
+        return spec
+
+    @property
+    def action_low(self) -> np.ndarray:
+        return np.zeros(2)
+
+    @property
+    def action_high(self) -> np.ndarray:
+        return np.full(2, WORKSPACE)
+
+    # -- API ---------------------------------------------------------------------------------------
+    def reset(self, seed: int | None = None, options: dict | None = None) -> tuple[dict[str, np.ndarray], dict]:
+        self.seed = seed
+        self.env.reset(seed=seed, options=options)
+        self._after_reset(seed)
+        physics_step = self.env.space.step
+
+        def recorded_step(dt: float) -> None:  # the agent's position at the physics rate, for the jerk metric
+            physics_step(dt)
+            self._agent_log.append(tuple(self.env.agent.position))
+
+        self.env.space.step = recorded_step
+        self._agent_log: list[tuple[float, float]] = [tuple(self.env.agent.position)]
+        self.steps = 0
+        self.best_score = 0.0
+        self._success_time: float | None = None
+        self._needs_reset = False
+        return self._obs(), {"success": False, "time": 0.0}
+
+    def _after_reset(self, seed: int | None) -> None:
+        """Task additions to gym-pusht's freshly built space (Dynamic Push-T's ball)."""
+
+    def step(self, action: ArrayLike) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
+        if self._needs_reset:
+            raise RuntimeError(f"{self.name}: call reset() before step() (and after an episode ends)")
+        a = np.asarray(action, dtype=np.float64)
+        if a.shape != (self.action_dim,):
+            raise ValueError(f"{self.name}: action must have shape ({self.action_dim},), got {a.shape}")
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"{self.name}: action has non-finite values: {a}")
+        _, reward, terminated, _, info = self.env.step(np.clip(a, 0.0, WORKSPACE))
+        self.steps += 1
+        self.best_score = max(self.best_score, float(reward))
+        t = self.steps / self.control_hz
+        if terminated and self._success_time is None:
+            self._success_time = t
+        truncated = not terminated and t >= self.time_limit - 1e-9
+        out = {"success": bool(terminated), "time": t, "coverage": float(info["coverage"])}
+        if terminated or truncated:
+            out["metrics"] = self.episode_metrics()
+            self._needs_reset = True
+        return self._obs(), float(reward), bool(terminated), truncated, out
+
+    def episode_metrics(self) -> dict:
+        return M.episode_metrics(
+            np.array(self._agent_log),
+            1.0 / self.physics_hz,
+            self._success_time is not None,
+            self._success_time,
+            self.steps / self.control_hz,
+            coverage=self.best_score,
+        )
+
+    @property
+    def ee_log(self) -> np.ndarray:
+        return np.array(self._agent_log)
+
+    def _obs(self) -> dict[str, np.ndarray]:
+        raw = self.env.get_obs()
+        obs = {"agent_pos": np.asarray(raw["agent_pos"], dtype=np.float32)}
+        if self.images:
+            obs["pixels"] = np.ascontiguousarray(raw["pixels"], dtype=np.uint8)
+        else:
+            obs["environment_state"] = np.asarray(raw["environment_state"], dtype=np.float32)
+        return obs
+
+    def render(self, camera: str = "scene", size: tuple[int, int] | None = None) -> np.ndarray:
+        """RGB uint8 of the whole workspace (the last action marked), (height, width) = size (default 240 x 240)."""
+        import cv2
+
+        h, w = size if size is not None else (240, 240)
+        frame = self.env.render()
+        return cv2.resize(frame, (w, h), interpolation=cv2.INTER_AREA)
+
+    def make_expert(self, seed: int | None = None) -> Any:
+        from .pusht_expert import PushTExpert
+
+        return PushTExpert(self, seed)
+
+    def close(self) -> None:
+        self.env.close()
+
+
+class DynamicPushTTask(PushTTask):
+    name = "dynamic_pusht"
+    dynamic = True
+
+    def _after_reset(self, seed: int | None) -> None:
+        import pymunk
+
+        env = self.env
+        rng = np.random.default_rng(None if seed is None else [int(seed), 0xBA11])
+        start = ball_start(rng, env)
+        heading = rng.uniform(-math.pi, math.pi)
+        body = pymunk.Body(BALL_MASS, pymunk.moment_for_circle(BALL_MASS, 0, BALL_RADIUS))
+        body.position = tuple(start)
+        body.velocity = (BALL_SPEED * math.cos(heading), BALL_SPEED * math.sin(heading))
+        body.velocity_func = constant_speed
+        shape = pymunk.Circle(body, BALL_RADIUS)
+        shape.color = BALL_COLOR
+        shape.collision_type = BALL_COLLISION_TYPE
+        env.space.add(body, shape)
+        # every contact of the ball is elastic and frictionless; the other shapes keep gym-pusht's elasticity (0),
+        # so the T's own contacts with the walls and the agent are unchanged
+        env.space.add_wildcard_collision_handler(BALL_COLLISION_TYPE).pre_solve = elastic_contact
+        self.ball = body
+
+    def _obs(self) -> dict[str, np.ndarray]:
+        obs = super()._obs()
+        if not self.images:
+            obs["ball"] = np.asarray(self.ball.position, dtype=np.float32)
+        return obs
+
+
+def constant_speed(body: Any, gravity: Any, damping: float, dt: float) -> None:
+    """pymunk velocity update that keeps the ball at BALL_SPEED: it travels at 100 units/s between bounces and
+    leaves every bounce (off a wall, the agent or the T) at that speed."""
+    vx, vy = body.velocity
+    speed = math.hypot(vx, vy)
+    if speed < 1e-6:
+        angle = body.angle
+        vx, vy, speed = math.cos(angle), math.sin(angle), 1.0
+    body.velocity = (vx * BALL_SPEED / speed, vy * BALL_SPEED / speed)
+
+
+def elastic_contact(arbiter: Any, space: Any, data: Any) -> bool:
+    arbiter.restitution = 1.0
+    arbiter.friction = 0.0
+    return True
+
+
+def ball_start(rng: np.random.Generator, env: Any) -> np.ndarray:
+    """A start inside the walls, clear of the agent and the T (rejection sampling on the episode's stream)."""
+    from gym_pusht.envs.pusht import pymunk_to_shapely
+    from shapely.geometry import Point
+
+    block = pymunk_to_shapely(env.block, env.block.shapes)
+    agent = np.array(env.agent.position)
+    for _ in range(1000):
+        p = rng.uniform(40.0, WORKSPACE - 40.0, 2)
+        if np.linalg.norm(p - agent) > AGENT_RADIUS + BALL_RADIUS + 30 and block.distance(Point(p)) > BALL_RADIUS + 20:
+            return p
+    raise RuntimeError("no free start for the ball")  # pragma: no cover - the workspace is mostly free
