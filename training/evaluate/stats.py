@@ -39,26 +39,65 @@ def paired_t_interval(diffs: list[float]) -> tuple[float, float, float]:
     return float(d.mean()), float(d.mean() - half), float(d.mean() + half)
 
 
-def bootstrap_difference(xa: np.ndarray, xb: np.ndarray, n: int = 10_000, seed: int = 0) -> tuple[float, float]:
-    """95% percentile interval of mean(xb - xa) in points, resampling the pairs."""
+BOOTSTRAP_RESAMPLES = 100_000  # resampled intervals move by well under a point at this count (fixed generator)
+
+
+def exact_paired_bootstrap(xa: np.ndarray, xb: np.ndarray) -> tuple[float, float]:
+    """95% percentile interval of mean(xb - xa) in points for 0/1 outcomes, computed exactly: each pair's difference
+    is -1, 0 or +1, so a resample's sum is N+ - N- with (N+, N-, N0) multinomial over the observed frequencies, and
+    the bootstrap distribution is summed in closed form instead of drawn (no resampling noise)."""
+    d = np.asarray(xb, float) - np.asarray(xa, float)
+    n = len(d)
+    p_up, p_down = float((d > 0).mean()), float((d < 0).mean())
+    p_zero = 1.0 - p_up - p_down
+    pmf = np.zeros(2 * n + 1)  # index k + n holds P(N+ - N- = k)
+    log_fact = np.array([math.lgamma(i + 1) for i in range(n + 1)])
+
+    def log_p(count: int, p: float) -> float:
+        return count * math.log(p) if p > 0 else (0.0 if count == 0 else -math.inf)
+
+    for up in range(n + 1):
+        for down in range(n - up + 1):
+            lp = log_fact[n] - log_fact[up] - log_fact[down] - log_fact[n - up - down]
+            lp += log_p(up, p_up) + log_p(down, p_down) + log_p(n - up - down, p_zero)
+            if lp > -math.inf:
+                pmf[up - down + n] += math.exp(lp)
+    cdf = np.cumsum(pmf) / pmf.sum()
+    values = 100.0 * (np.arange(2 * n + 1) - n) / n
+    lo = values[int(np.searchsorted(cdf, 0.025 - 1e-12))]
+    hi = values[int(np.searchsorted(cdf, 0.975 - 1e-12))]
+    return float(lo), float(hi)
+
+
+def bootstrap_difference(
+    xa: np.ndarray, xb: np.ndarray, n: int = BOOTSTRAP_RESAMPLES, seed: int = 0
+) -> tuple[float, float]:
+    """95% percentile interval of mean(xb - xa) in points (x 100), resampling the pairs: exact for 0/1 outcomes
+    (:func:`exact_paired_bootstrap`), else ``n`` resamples from a fixed generator."""
+    xa, xb = np.asarray(xa, float), np.asarray(xb, float)
+    if np.isin(xa, (0.0, 1.0)).all() and np.isin(xb, (0.0, 1.0)).all():
+        return exact_paired_bootstrap(xa, xb)
     d = xb - xa
-    idx = np.random.default_rng(seed).integers(0, len(d), (n, len(d)))
-    means = 100.0 * d[idx].mean(axis=1)
-    return float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))
+    rng = np.random.default_rng(seed)
+    means = np.concatenate([d[rng.integers(0, len(d), (10_000, len(d)))].mean(axis=1) for _ in range(n // 10_000)])
+    return float(np.percentile(100.0 * means, 2.5)), float(np.percentile(100.0 * means, 97.5))
 
 
 def bootstrap_over_seeds_and_episodes(
-    pairs: list[tuple[np.ndarray, np.ndarray]], n: int = 10_000, seed: int = 0
+    pairs: list[tuple[np.ndarray, np.ndarray]], n: int = BOOTSTRAP_RESAMPLES, seed: int = 0
 ) -> tuple[float, float]:
     """95% percentile interval of the mean over training seeds of mean(xb - xa), in points: each resample draws the
     training seeds with replacement, then the episode pairs within each drawn seed with replacement."""
     rng = np.random.default_rng(seed)
-    diffs = [xb - xa for xa, xb in pairs]
-    means = np.empty(n)
-    for i in range(n):
-        drawn = rng.integers(0, len(diffs), len(diffs))
-        means[i] = np.mean([diffs[k][rng.integers(0, len(diffs[k]), len(diffs[k]))].mean() for k in drawn])
-    return float(np.percentile(100.0 * means, 2.5)), float(np.percentile(100.0 * means, 97.5))
+    diffs = [np.asarray(xb, float) - np.asarray(xa, float) for xa, xb in pairs]
+    total = np.zeros(n)
+    for _ in diffs:  # one drawn seed a position; its episodes resampled independently of every other position
+        drawn = rng.integers(0, len(diffs), n)
+        for k, d in enumerate(diffs):
+            rows = np.flatnonzero(drawn == k)
+            total[rows] += d[rng.integers(0, len(d), (len(rows), len(d)))].mean(axis=1)
+    means = 100.0 * total / len(diffs)
+    return float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))
 
 
 def mean_std(values: Iterable[float | None]) -> tuple[float, float, int]:

@@ -1,0 +1,77 @@
+"""training.report: every marked figure in the README and docs/ is what the per-episode CSVs give."""
+
+from __future__ import annotations
+
+import csv
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from training import report
+from training.evaluate import stats
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_every_figure_in_the_docs_matches_its_csvs():
+    assert report.check(REPO) == []
+
+
+def test_every_figure_is_placed_in_some_doc():
+    text = "".join((REPO / rel).read_text() for rel in report.DOCS)
+    placed = {m["name"] for m in report.MARKER.finditer(text)}
+    assert placed == set(report.FIGURES)
+
+
+@pytest.fixture
+def checkout(tmp_path):
+    for rel in report.DOCS:
+        (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy(REPO / rel, tmp_path / rel)
+    shutil.copytree(REPO / "results", tmp_path / "results")
+    return tmp_path
+
+
+def flip_one_success(path: Path, label: str) -> None:
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    row = next(r for r in rows if r["label"] == label)
+    row["success"] = "False" if row["success"] == "True" else "True"
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+
+
+def test_editing_one_success_in_a_csv_fails_the_check_naming_the_figure(checkout):
+    flip_one_success(checkout / "results/image/dp_vs_dpag_episodes.csv", "dpag_s1")
+    problems = report.check(checkout)
+    assert "docs/results.md: figure image_dp_vs_dpag differs from its CSVs" in problems
+    assert "README.md: figure image_dp_vs_dpag_headline differs from its CSVs" in problems
+    assert not any("jpeg_vs_raw" in p or "few_step" in p for p in problems)
+    assert report.main(["--check", "--root", str(checkout)]) == 1
+    assert report.main(["--root", str(checkout)]) == 0  # regenerated: the docs follow the CSVs again
+    assert report.check(checkout) == []
+
+
+def test_an_unknown_figure_name_is_refused(checkout):
+    readme = checkout / "README.md"
+    readme.write_text(readme.read_text() + "\n<!--report:no_such_figure--><!--/report:no_such_figure-->\n")
+    with pytest.raises(KeyError, match="unknown figure 'no_such_figure'"):
+        report.check(checkout)
+
+
+def test_the_exact_paired_bootstrap_matches_a_large_resampling():
+    rng = np.random.default_rng(3)
+    xa = (rng.random(40) < 0.7).astype(float)
+    xb = (rng.random(40) < 0.6).astype(float)
+    lo, hi = stats.exact_paired_bootstrap(xa, xb)
+    d = xb - xa
+    means = 100 * d[rng.integers(0, 40, (200_000, 40))].mean(axis=1)
+    assert abs(lo - np.percentile(means, 2.5)) <= 2.5 and abs(hi - np.percentile(means, 97.5)) <= 2.5
+    assert lo < 100 * d.mean() < hi
+    assert stats.exact_paired_bootstrap(xa, xa) == (0.0, 0.0)
+    # one discordant pair in 50: N- ~ Binomial(50, 0.02), whose 97.5% quantile is 3 (-6 points) and 2.5% is 0
+    assert stats.bootstrap_difference(np.r_[np.ones(48), 1, 0], np.r_[np.ones(48), 0, 0]) == (-6.0, 0.0)
