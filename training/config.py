@@ -20,6 +20,9 @@ ALGOS = ("dp", "dpag")
 LOWDIM_ENCODERS = ("mlp", "identity")
 REDUCTIONS = ("sum", "mean")
 RELATIVE_ORDERS = ("index", "nearest")
+STATIC_LATENTS = ("mean", "sample")
+POSTERIOR_INPUTS = ("feature", "feature_action")
+CONTRASTIVE_NEGATIVES = ("any_step", "same_step")
 
 
 @dataclass
@@ -117,6 +120,17 @@ class PolicyConfig:
     # KL over the latent: "sum" over its dims (Eq. 16) or "mean" over elements (released code); None: the preset's
     kl_reduction: str | None = None
     kl_stop_prior_grad: bool = False  # ablation: the paper preset's prior mean N(h, I) as a stop-gradient
+    # Where this implementation departs from the paper's equations, each as a flag (docs/training.md, preset table):
+    # the static path's latent: "mean" conditions eps_k on the encoder's feature h (both presets, as the released
+    # code does); "sample" draws z_t = mu + sigma * eps (Eq. 2) in training and conditions on mu when serving
+    static_latent: str = "mean"
+    # what the posterior heads (mu, sigma of the evolved latent) read: "feature", h alone; "feature_action", h and
+    # the noisy action chunk a^k, as Eq. 14's q(z~ | z_t, a^k) does
+    posterior_input: str = "feature"
+    # the InfoNCE's negatives: "any_step", the mini-batch's other samples, each at its own diffusion step; "same_step",
+    # one diffusion step k drawn for the whole mini-batch, so L_cont compares predictions at one k as the paper
+    # defines it
+    contrastive_negatives: str = "any_step"
 
     def __post_init__(self):
         if self.algo not in ALGOS:
@@ -127,6 +141,18 @@ class PolicyConfig:
             raise ValueError(f"preset must be one of {PRESETS}, got {self.preset!r}")
         if not self.obs_spec:
             raise ValueError("obs_spec is empty: a policy needs at least one observation key")
+        for name, choices in (
+            ("static_latent", STATIC_LATENTS),
+            ("posterior_input", POSTERIOR_INPUTS),
+            ("contrastive_negatives", CONTRASTIVE_NEGATIVES),
+        ):
+            if getattr(self, name) not in choices:
+                raise ValueError(f"{name} must be one of {choices}, got {getattr(self, name)!r}")
+        if self.static_latent == "sample" and self.posterior_input == "feature_action":
+            raise ValueError(
+                "static_latent 'sample' serves the posterior mean, which posterior_input 'feature_action' makes depend"
+                " on the noisy action chunk a policy does not have when serving: set one of them"
+            )
         check_n_action_steps(self.n_action_steps, self.horizon, self.n_obs_steps)
         for k, std in self.obs_noise.items():
             if k not in self.obs_spec or self.obs_spec[k]["image"]:

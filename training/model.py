@@ -343,8 +343,9 @@ class DiffusionPolicy(nn.Module):
             torch.tensor(diffusion.alphas_cumprod(cfg.num_train_timesteps, cfg.beta_schedule), dtype=torch.float32),
         )
         # DP-AG posterior heads, created last so that DP and DP-AG with one seed share every other weight
-        self.logvar_head = nn.Linear(feat, feat) if cfg.algo == "dpag" else None
-        self.mu_head = nn.Linear(feat, feat) if cfg.algo == "dpag" and not cfg.reference else None
+        head_in = feat + (cfg.horizon * cfg.action_dim if cfg.posterior_input == "feature_action" else 0)
+        self.logvar_head = nn.Linear(head_in, feat) if cfg.algo == "dpag" else None
+        self.mu_head = nn.Linear(head_in, feat) if cfg.algo == "dpag" and not cfg.reference else None
 
     def set_normalizer(self, stats: dict) -> None:
         """stats: {"action": {...}, <low-dim key>: {...}} as made by `limits_stats`, and with
@@ -391,8 +392,13 @@ class DiffusionPolicy(nn.Module):
         if cfg.algo == "dpag" and not h.requires_grad:
             h = h.requires_grad_()  # identity low-dim features: the VJP still needs d eps / d h
         noise = torch.randn_like(a0)
-        t = torch.randint(0, cfg.num_train_timesteps, (a0.shape[0],), device=a0.device)
+        same_step = cfg.algo == "dpag" and cfg.contrastive_negatives == "same_step"
+        t = torch.randint(0, cfg.num_train_timesteps, (1 if same_step else a0.shape[0],), device=a0.device)
+        t = t.expand(a0.shape[0])
         a_k = diffusion.add_noise(a0, noise, t, self.alphas_cumprod)
+        if cfg.algo == "dpag" and cfg.static_latent == "sample":  # Eq. 2: z_t = mu + sigma * eps
+            mu0, logvar0 = self.posterior(h, a_k)
+            h = mu0 + torch.exp(0.5 * logvar0) * torch.randn_like(mu0)
         eps_k = self.unet(a_k, t, h.flatten(1))
         target = cfg.target_scale * noise
         loss_dp = chunk_mse(eps_k, target, cfg.dp_reduction)
@@ -401,8 +407,7 @@ class DiffusionPolicy(nn.Module):
             return loss_dp, terms
 
         ref = cfg.reference
-        logvar = self.logvar_head(h).clamp(*cfg.logvar_clamp)
-        mu = h if ref else self.mu_head(h)
+        mu, logvar = self.posterior(h, a_k)
         g = losses.vjp(eps_k, h, create_graph=not ref)
         if ref:
             g = F.normalize(g.detach(), dim=-1)
@@ -430,8 +435,20 @@ class DiffusionPolicy(nn.Module):
                 loss = loss + weight * terms[name]
         return loss, terms
 
+    def posterior(self, h: torch.Tensor, a_k: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+        """The posterior heads' mean and clamped log-variance from the features h (B, To, F), and with
+        ``posterior_input`` "feature_action" the noisy chunk a_k (B, H, A) beside each step's feature."""
+        x = h
+        if self.cfg.posterior_input == "feature_action":
+            x = torch.cat([h, a_k.flatten(1)[:, None, :].expand(-1, h.shape[1], -1)], dim=-1)
+        logvar = self.logvar_head(x).clamp(*self.cfg.logvar_clamp)
+        return (h if self.cfg.reference else self.mu_head(x)), logvar
+
     def global_cond(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
-        return self.obs_encoder(obs).flatten(1)
+        h = self.obs_encoder(obs)
+        if self.cfg.algo == "dpag" and self.cfg.static_latent == "sample":
+            h = self.posterior(h, None)[0]  # serving conditions on the static posterior's mean
+        return h.flatten(1)
 
     @torch.no_grad()
     def predict_action(

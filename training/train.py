@@ -30,7 +30,17 @@ from tqdm import tqdm
 
 from training import data as data_lib
 from training import diffusion
-from training.config import ALGOS, LOWDIM_ENCODERS, PRESETS, REDUCTIONS, PolicyConfig, TrainConfig
+from training.config import (
+    ALGOS,
+    CONTRASTIVE_NEGATIVES,
+    LOWDIM_ENCODERS,
+    POSTERIOR_INPUTS,
+    PRESETS,
+    REDUCTIONS,
+    STATIC_LATENTS,
+    PolicyConfig,
+    TrainConfig,
+)
 from training.model import EMA, DiffusionPolicy
 from training.outputs import pyplot
 
@@ -233,6 +243,18 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         default=None,
         help="ablation: the paper preset's KL prior mean as a stop-gradient",
     )
+    for name, choices in (
+        ("static_latent", STATIC_LATENTS),
+        ("posterior_input", POSTERIOR_INPUTS),
+        ("contrastive_negatives", CONTRASTIVE_NEGATIVES),
+    ):
+        p.add_argument(
+            "--" + name.replace("_", "-"),
+            choices=choices,
+            default=None,
+            help="a departure from the paper's equations (docs/training.md, preset table); default: "
+            + getattr(PolicyConfig, name),
+        )
     p.add_argument("--down-dims", type=int, nargs="+", default=None)
     p.add_argument(
         "--lowdim-encoder",
@@ -363,6 +385,9 @@ def build_configs(args: argparse.Namespace, obs_spec: dict, action_dim: int) -> 
             "obs_relative_order",
             "obs_relative_range",
             "action_relative_to",
+            "static_latent",
+            "posterior_input",
+            "contrastive_negatives",
         )
         if getattr(args, k) is not None
     }
