@@ -11,6 +11,8 @@ raw arrays are.
 
 from __future__ import annotations
 
+import os
+import sys
 from typing import Any
 
 import numpy as np
@@ -18,6 +20,19 @@ import numpy as np
 from .protocol import is_frame_stack
 
 FIELD = "jpeg"
+
+
+PIXEL_LIMIT_ENV = "OPENCV_IO_MAX_IMAGE_PIXELS"  # OpenCV reads it once, when it is imported
+
+
+def limit_decode_pixels(pixels: int) -> bool:
+    """Make OpenCV itself refuse to decode an image of more than ``pixels`` pixels, whatever its header claims, so
+    that a frame the header check misjudged still costs at most this much. It takes effect only when OpenCV is not
+    imported yet in this process; returns whether it did."""
+    if "cv2" in sys.modules:
+        return False
+    os.environ[PIXEL_LIMIT_ENV] = str(int(pixels))
+    return True
 
 
 def _cv2() -> Any:
@@ -66,24 +81,46 @@ def compress(obs: dict, quality: int | dict[str, int]) -> dict:
     return out
 
 
+# start-of-frame markers (ITU T.81 Table B.1): baseline, extended, progressive, lossless, in Huffman or arithmetic
+# coding; C4 (DHT), C8 (JPG, reserved) and CC (DAC) share the range but carry no frame size
+SOF_MARKERS = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
+STANDALONE_MARKERS = frozenset({0x01, *range(0xD0, 0xD8)})  # TEM and RST0-7: no length field
+SOS, EOI = 0xDA, 0xD9
+
+
 def frame_size(data: bytes) -> tuple[int, int] | None:
-    """(height, width) from a JPEG's start-of-frame header, without decoding it; None if there is none."""
+    """(height, width) from a JPEG's start-of-frame header, without decoding it; None when it cannot be read
+    before decoding: no SOI, a scan or the end before any frame header, a height of 0 (defined later by a DNL
+    segment), or a segment that runs past the data. Fill bytes (0xFF runs before a marker) are skipped, as libjpeg
+    skips them, so the size read here is the size the decoder will use."""
     if data[:2] != b"\xff\xd8":
         return None
     i = 2
-    while i + 4 <= len(data):
+    while i < len(data):
         if data[i] != 0xFF:
             return None
-        marker = data[i + 1]
-        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
-            i += 2
+        while i < len(data) and data[i] == 0xFF:  # fill bytes
+            i += 1
+        if i >= len(data):
+            return None
+        marker = data[i]
+        i += 1
+        if marker in STANDALONE_MARKERS:
             continue
-        length = int.from_bytes(data[i + 2 : i + 4], "big")
-        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
-            if i + 9 > len(data):
+        if marker in (0x00, 0xD8, SOS, EOI):  # a stuffed byte, a second SOI, or entropy data before any frame
+            return None
+        if i + 2 > len(data):
+            return None
+        length = int.from_bytes(data[i : i + 2], "big")
+        if length < 2 or i + length > len(data):
+            return None
+        if marker in SOF_MARKERS:
+            if length < 8:
                 return None
-            return int.from_bytes(data[i + 5 : i + 7], "big"), int.from_bytes(data[i + 7 : i + 9], "big")
-        i += 2 + length
+            height = int.from_bytes(data[i + 3 : i + 5], "big")
+            width = int.from_bytes(data[i + 5 : i + 7], "big")
+            return (height, width) if height and width else None
+        i += length
     return None
 
 

@@ -20,6 +20,7 @@ from contextlib import asynccontextmanager
 from fastapi import WebSocket
 
 import client
+from client import jpeg
 from server import service, zenoh_config
 from server.config import Settings
 from server.http_transport import PolicyApp, add_routes
@@ -48,6 +49,16 @@ def _setup_logging(level: str) -> None:
         log.propagate = False
 
 
+# OpenCV's decode limit (client.jpeg.limit_decode_pixels): the largest frame a served spec takes, and at least this,
+# so that models reloaded later with larger cameras still decode (a 2048 x 2048 RGB frame is 12.6 MB)
+MIN_DECODE_PIXEL_LIMIT = 2048 * 2048
+
+
+def spec_pixels(bundle) -> int:
+    """The largest frame, in pixels, that a bundle's image keys take."""
+    return max([s["shape"][0] * s["shape"][1] for s in bundle.obs_spec.values() if s["image"]] or [0])
+
+
 def create_app(settings: Settings | None = None) -> PolicyApp:
     s = settings or Settings.from_env()
     metrics = Metrics(s.server_id)
@@ -68,6 +79,8 @@ def create_app(settings: Settings | None = None) -> PolicyApp:
                 log.error("%s", refused)
                 raise SystemExit(refused)
         await asyncio.to_thread(registry.load)
+        pixel_limit = max([MIN_DECODE_PIXEL_LIMIT, *(spec_pixels(e.bundle) for e in registry.entries.values())])
+        pixel_limit_set = jpeg.limit_decode_pixels(pixel_limit)
         if zt is not None:
             await asyncio.to_thread(zt.open)
             registry.listeners.append(zt.sync)
@@ -97,6 +110,17 @@ def create_app(settings: Settings | None = None) -> PolicyApp:
         )
         if zenoh_open_despite_key:
             log.warning("WARNING: %s", ZENOH_OPEN_WARNING)
+        if zenoh_access is not None and zenoh_access.open_to_the_network and s.zenoh_allow_unauthenticated:
+            log.warning(
+                "Zenoh is open without authentication on %s (DPAG_ZENOH_ALLOW_UNAUTHENTICATED=1): any host that "
+                "reaches it can query and stream observations",
+                ", ".join(zenoh_access.exposed),
+            )
+        log.info(
+            "JPEG frames: OpenCV decodes at most %d pixels a frame%s",
+            pixel_limit,
+            "" if pixel_limit_set else " (not applied: OpenCV was imported before the server started)",
+        )
         for err in summ["errors"]:
             log.warning("model load problem: %s", err)
         try:

@@ -39,6 +39,10 @@ class Settings:
     max_batch_size: int = 16
     max_queue_delay_ms: float = 2.0
     queue_capacity: int = 64
+    # requests carrying JPEG frames are decoded and validated on these threads, off the event loop and off Zenoh's
+    # callback threads; at most decode_queue wait for one, beyond that a 503 with Retry-After (service.DecodePool)
+    decode_workers: int = 2
+    decode_queue: int = 16
     # compute an HTTP / WebSocket predict on the event loop when it arrives alone on an idle model (no thread
     # hop); off by default: with many robots it costs more than it saves (docs/benchmarks.md)
     inline_lone_requests: bool = False
@@ -97,6 +101,8 @@ class Settings:
         num("MAX_BATCH_SIZE", int, 1, "max_batch_size")
         num("MAX_QUEUE_DELAY_MS", float, 0.0, "max_queue_delay_ms")
         num("QUEUE_CAPACITY", int, 1, "queue_capacity")
+        num("DECODE_WORKERS", int, 1, "decode_workers")
+        num("DECODE_QUEUE", int, 1, "decode_queue")
         num("REQUEST_TIMEOUT_MS", float, 1.0, "request_timeout_ms")
         num("DRAIN_TIMEOUT_S", float, 0.0, "drain_timeout_s")
         num("ORT_INTRA_THREADS", int, 1, "ort_intra_threads")

@@ -22,6 +22,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import Response
 from starlette.datastructures import Headers
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.requests import ClientDisconnect
 from starlette.types import Receive, Scope, Send
 
 from client import wire
@@ -36,6 +37,7 @@ from server.zenoh_transport import ZenohTransport
 
 log = logging.getLogger("dpag.server")
 
+CLIENT_CLOSED = 499  # nginx's status for a request whose client closed the connection before the answer
 MSGPACK_TYPES = frozenset({MSGPACK, "application/x-msgpack", "application/vnd.msgpack"})
 
 
@@ -231,8 +233,7 @@ def add_routes(
                     else await asyncio.to_thread(service.decode, body, fmt, s)
                 )
                 rid = service.early_request_id(obj)
-                inline = await lone.alone()
-                entry, job, fut = service.submit(registry, name, obj, "http", deadline, inline=inline)
+                entry, job, fut = await service.submit_from_loop(registry, name, obj, "http", deadline, lone)
                 rid = job.request_id
                 res = await service.wait(fut)
             resp = _encode(
@@ -246,6 +247,11 @@ def add_routes(
         except asyncio.CancelledError:
             metrics.observe_request(model_label, "http", "cancelled", time.perf_counter() - t0)
             raise
+        except ClientDisconnect:  # the client went away mid-body: nobody to answer, and not the server's fault
+            dt = time.perf_counter() - t0
+            metrics.observe_request(model_label, "http", CLIENT_CLOSED, dt)
+            log.info("http predict model=%s: the client left mid-request (%.1f ms)", model_label, dt * 1e3)
+            return Response(status_code=CLIENT_CLOSED)
         except Exception as e:  # noqa: BLE001 - a bug must still answer in the error shape
             log.exception("predict failed")
             resp, status = _error(ApiError("internal", f"internal error: {type(e).__name__}"), fmt, rid), 500

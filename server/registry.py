@@ -19,6 +19,7 @@ from pathlib import Path
 from server.batcher import Batcher, Job
 from server.bundle import MODEL_JSON, Bundle, BundleError, read_bundle
 from server.config import Settings
+from server.decode_pool import DecodePool
 from server.errors import ApiError, shown
 from server.metrics import Metrics
 from server.runtime import OrtPolicy, make_policy
@@ -71,6 +72,7 @@ class Registry:
         self.errors: list[str] = []
         self.loaded = False
         self.listeners: list[Callable[[dict[str, ModelEntry]], None]] = []
+        self.decoder = DecodePool(settings.decode_workers, settings.decode_queue)
 
     # ------------------------------------------------------------------ reading
     @property
@@ -212,6 +214,7 @@ class Registry:
                 e.batcher.close(drain_s)
         for e in entries:
             e.batcher.join(drain_s + 1.0)
+        self.decoder.close()
 
     def summary(self) -> dict:
         return {

@@ -338,6 +338,12 @@ def _prefix(value: Any, b) -> np.ndarray:
     return np.ascontiguousarray(prefix)
 
 
+def carries_jpeg(obj: Any) -> bool:
+    """Whether a decoded request holds JPEG frames, whose decoding is real work (server.decode_pool)."""
+    obs = obj.get("obs") if isinstance(obj, dict) else None
+    return isinstance(obs, dict) and any(jpeg.is_jpeg(v) for v in obs.values())
+
+
 def submit(
     registry: Registry,
     name: str | None,
@@ -358,6 +364,16 @@ def submit(
         if fut is not None:
             return entry, job, fut
     raise ApiError("not_ready", "the model set is being reloaded; try again", retry_after_s=1)
+
+
+async def submit_from_loop(
+    registry: Registry, name: str | None, obj: Any, transport: str, deadline: float, lone: LoneRequests
+) -> tuple[ModelEntry, Job, Future]:
+    """:func:`submit` for the event loop's transports (HTTP, WebSocket): a request with JPEG frames is validated on
+    the decode pool (``registry.decoder``), any other here (inline when ``lone`` says it is alone)."""
+    if carries_jpeg(obj):
+        return await asyncio.wrap_future(registry.decoder.run(submit, registry, name, obj, transport, deadline))
+    return submit(registry, name, obj, transport, deadline, inline=await lone.alone())
 
 
 def model_info(entry: ModelEntry, s: Settings) -> dict:

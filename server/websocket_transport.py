@@ -71,8 +71,7 @@ async def serve(
                     obj = {"obs": obj}  # openpi-client sends the bare observation dict
                 rid = service.early_request_id(obj)
                 deadline = time.monotonic() + s.request_timeout_ms / 1000.0
-                inline = await lone.alone()
-                entry, job, fut = service.submit(registry, name, obj, TRANSPORT, deadline, inline=inline)
+                entry, job, fut = await service.submit_from_loop(registry, name, obj, TRANSPORT, deadline, lone)
                 model_label, rid = entry.name, job.request_id
                 res = await service.wait(fut)
             reply = wire.packb(service.response(entry, job.request_id, job.obs_timestamp, res, t0))

@@ -145,9 +145,24 @@ class ZenohTransport:
 
     def _on_query(self, name: str, key: str, query) -> None:
         t0 = time.perf_counter()
-        rid = None
+        obj = None
         try:
             obj = self._decode(query.payload)
+            if service.carries_jpeg(obj):  # decoded on the decode pool: this callback thread serves other peers
+                self.registry.decoder.run(self._answer_query, name, key, query, obj, t0)
+                return
+        except ApiError as e:
+            self._finish_err(query, e, name, service.early_request_id(obj), t0)
+            return
+        except Exception as e:  # noqa: BLE001 - never leave a query hanging
+            log.exception("zenoh query on %s failed", key)
+            self._finish_err(query, ApiError("internal", f"internal error: {type(e).__name__}"), name, None, t0)
+            return
+        self._answer_query(name, key, query, obj, t0)
+
+    def _answer_query(self, name: str, key: str, query, obj: object, t0: float) -> None:
+        rid = None
+        try:
             rid = service.early_request_id(obj)
             entry, job, fut = service.submit(self.registry, name, obj, "zenoh", self._deadline())
         except ApiError as e:
@@ -202,10 +217,28 @@ class ZenohTransport:
         t0 = time.perf_counter()
         robot = str(sample.key_expr).split("/")[-2]
         out_key = protocol.zenoh_actions_key(self.prefix, robot)
+        obj = None
+        try:
+            obj = self._decode(sample.payload)
+            if service.carries_jpeg(obj):  # decoded on the decode pool, as a query is
+                self.registry.decoder.run(self._answer_obs, robot, out_key, obj, t0)
+                return
+        except ApiError as e:
+            rid = service.early_request_id(obj)
+            self._publish(out_key, e.body(rid))
+            self._record("_unknown", e.status, t0, rid, e.message)
+            return
+        except Exception as e:  # noqa: BLE001 - a bug must still answer in the error shape
+            log.exception("zenoh observation on %s failed", sample.key_expr)
+            self._publish(out_key, ApiError("internal", f"internal error: {type(e).__name__}").body(None))
+            self._record("_unknown", 500, t0, None)
+            return
+        self._answer_obs(robot, out_key, obj, t0)
+
+    def _answer_obs(self, robot: str, out_key: str, obj: object, t0: float) -> None:
         rid = None
         name = None
         try:
-            obj = self._decode(sample.payload)
             rid = service.early_request_id(obj)
             if isinstance(obj, dict):
                 name = obj.pop("model", None)
@@ -217,8 +250,9 @@ class ZenohTransport:
             self._record(self._label(name), e.status, t0, rid, e.message)
             return
         except Exception as e:  # noqa: BLE001 - a bug must still answer in the error shape
-            log.exception("zenoh observation on %s failed", sample.key_expr)
+            log.exception("zenoh observation for robot %s failed", robot)
             self._publish(out_key, ApiError("internal", f"internal error: {type(e).__name__}").body(rid))
+            self._record(self._label(name), 500, t0, rid)
             return
         with self._lock:
             prev = self._latest.get(robot)
