@@ -37,14 +37,27 @@ def message_cap(settings: Settings) -> int:
     return 2 * settings.max_body_bytes
 
 
-def builtin_config(settings: Settings, listen: list[str] | None = None) -> dict:
+def usrpwd(dictionary_file: Path) -> dict:
+    """Zenoh's user/password authentication from a dictionary file (one ``user:password`` a line): peers must
+    present one of its pairs, and the server presents the first when it connects out."""
+    lines = [ln.strip() for ln in Path(dictionary_file).read_text().splitlines() if ln.strip()]
+    user, sep, password = (lines[0] if lines else "").partition(":")
+    if not (user and sep and password):
+        raise ValueError(f"{dictionary_file}: a Zenoh usrpwd dictionary needs 'user:password' lines")
+    return {"user": user, "password": password, "dictionary_file": str(Path(dictionary_file).resolve())}
+
+
+def builtin_config(settings: Settings, listen: list[str] | None = None, users: Path | None = None) -> dict:
     """The server's own config as JSON: a peer on ``listen`` (default the loopback endpoint), no multicast
-    scouting, the message cap."""
+    scouting, the message cap, and with ``users`` (a usrpwd dictionary file) user/password authentication."""
+    transport: dict = {"link": {"rx": {"max_message_size": message_cap(settings)}}}
+    if users is not None:
+        transport["auth"] = {"usrpwd": usrpwd(users)}
     return {
         "mode": "peer",
         "listen": {"endpoints": list(listen or [DEFAULT_ZENOH_ENDPOINT])},
         "scouting": {"multicast": {"enabled": False}},
-        "transport": {"link": {"rx": {"max_message_size": message_cap(settings)}}},
+        "transport": transport,
     }
 
 
@@ -131,8 +144,19 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m server.zenoh_config", description=__doc__.split("\n\n")[0])
     p.add_argument("--listen", action="append", required=True, help="a listen endpoint (repeatable)")
     p.add_argument("--out", required=True, help="the JSON5 file to write")
+    p.add_argument(
+        "--usrpwd",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="require user/password authentication: FILE has one user:password a line (the server uses the first)",
+    )
     a = p.parse_args(argv)
-    Path(a.out).write_text(json.dumps(builtin_config(Settings.from_env(), a.listen), indent=2) + "\n")
+    try:
+        cfg = builtin_config(Settings.from_env(), a.listen, a.usrpwd)
+    except (OSError, ValueError) as e:
+        p.error(str(e))
+    Path(a.out).write_text(json.dumps(cfg, indent=2) + "\n")
     return 0
 
 

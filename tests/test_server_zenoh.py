@@ -299,3 +299,34 @@ def test_zenoh_client_refuses_a_request_over_the_server_limit_promptly_and_unsen
             c.close()
         metrics = httpx.get(srv.url + "/metrics").text
     assert 'status="413"' not in metrics  # refused at the robot, never sent
+
+
+def test_the_config_generator_with_usrpwd_refuses_a_peer_without_the_credentials(models_dir, bundle, tmp_path):
+    from server import zenoh_config as zc
+
+    users = tmp_path / "users.txt"
+    users.write_text("robot:s3cret\n")
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    cfg = tmp_path / "server.json5"
+    assert zc.main(["--listen", ep, "--usrpwd", str(users), "--out", str(cfg)]) == 0
+    assert zc.access(zenoh.Config.from_file(str(cfg))).authentication is not None
+    payload = wire.packb({"obs": request_obs(bundle), "seed": 3})
+    key = f"dpagtest/models/{bundle.name}/predict"
+    with ServerThread(zsettings(models_dir, cfg)):
+        good = {"transport": {"auth": {"usrpwd": {"user": "robot", "password": "s3cret"}}}}
+        with zenoh.open(
+            zenoh.Config.from_file(str(zenoh_config(tmp_path / "good.json5", connect=[ep], extra=good)))
+        ) as z:
+            assert query_once_declared(z, key, payload)[0] == "ok"
+        for name, extra in (
+            ("none", None),
+            ("wrong", {"transport": {"auth": {"usrpwd": {"user": "robot", "password": "guess"}}}}),
+        ):
+            with zenoh.open(
+                zenoh.Config.from_file(str(zenoh_config(tmp_path / f"{name}.json5", connect=[ep], extra=extra)))
+            ) as z:
+                assert query(z, key, payload, timeout=1.0) is None
+                assert list(z.info.peers_zid()) == []
+    users.write_text("no password here\n")
+    with pytest.raises(SystemExit):
+        zc.main(["--listen", ep, "--usrpwd", str(users), "--out", str(cfg)])
