@@ -1,5 +1,6 @@
 """The whole product in one command (`make demo`): serve the embedded default bundle, drive the simulated UR5
-through it over HTTP and over Zenoh, print both tables, stop the server.
+through it over HTTP and over Zenoh, print both tables, stop the server. ``--task pusht`` drives gym-pusht through
+the embedded Push-T policy instead.
 
     python -m sim_robot.demo [--episodes 3] [--task TASK] [--models-dir DIR]
 
@@ -26,7 +27,12 @@ DEFAULT_MODELS = Path(__file__).resolve().parents[1] / "server" / "default_model
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m sim_robot.demo", description=__doc__.split("\n\n")[0])
     p.add_argument("--episodes", type=int, default=3, help="episodes per transport")
-    p.add_argument("--task", default=None, help="default: the task the served model was trained on")
+    p.add_argument(
+        "--task",
+        default=None,
+        help="default: the task the default model was trained on; another task runs the served model trained on it "
+        "(--task pusht: the embedded Push-T policy)",
+    )
     p.add_argument("--models-dir", type=Path, default=Path(os.environ.get("DPAG_MODELS_DIR", DEFAULT_MODELS)))
     p.add_argument(
         "--seed",
@@ -47,10 +53,14 @@ def main(argv: list[str] | None = None) -> int:
                 info.close()
             models = listing["models"]
             default = next(m for m in models if m["name"] == listing["default_model"])
-            task = a.task or default.get("training", {}).get("task")
+            trained_on = {m["name"]: m.get("training", {}).get("task") for m in models}
+            task = a.task or trained_on[default["name"]]
+            # the model that learned the task (the default when it did): --task pusht serves the Push-T bundle
+            model = next((n for n, t in trained_on.items() if t == task and n == default["name"]), None)
+            model = model or next((n for n, t in trained_on.items() if t == task), default["name"])
             print(
                 f"server ready at {server.url}, Zenoh at {server.zenoh_endpoint}; serving "
-                f"{', '.join(m['name'] + '/' + m['version'] for m in models)}; task {task}\n",
+                f"{', '.join(m['name'] + '/' + m['version'] for m in models)}; task {task} with model {model}\n",
                 flush=True,
             )
             rc, wins = 0, {}
@@ -69,6 +79,8 @@ def main(argv: list[str] | None = None) -> int:
                         transport,
                         "--task",
                         task,
+                        "--model",
+                        model,
                         "--episodes",
                         str(a.episodes),
                         "--seed",

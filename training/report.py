@@ -236,6 +236,128 @@ def pusht_expert(root: Path) -> str:
     return markdown(header, rows)
 
 
+PUSHT_FINAL = "results/pusht/pusht_kp_episodes.csv"
+PUSHT_VALIDATION = "results/pusht/pusht_kp_validation_episodes.csv"
+PUSHT_SEEDS = (0, 1, 2)
+PUSHT_METHODS = {"dp": "DP", "dpag_paper": "DP-AG `paper`", "dpag_reference": "DP-AG `reference`"}
+PAPER_KP = {"dp": "0.95", "dpag_paper": "0.99", "dpag_reference": "0.99"}  # the paper's Table 1, Push-T kp
+
+
+def seed_means(table: dict, method: str, key: str) -> list[float]:
+    out = []
+    for k in PUSHT_SEEDS:
+        rows = table[f"{method}_s{k}"]
+        v = column(rows, sorted(rows), key)
+        out.append(float(np.nanmean(v)) if key != "time_to_complete" or np.isfinite(v).any() else float("nan"))
+    return out
+
+
+@figure("pusht_kp_table")
+def pusht_kp_table(root: Path) -> str:
+    final, val = episodes(root, PUSHT_FINAL), episodes(root, PUSHT_VALIDATION)
+    rows = []
+    for m, name in PUSHT_METHODS.items():
+        cov, ok = seed_means(final, m, "coverage"), seed_means(final, m, "success")
+        rows.append(
+            [
+                name,
+                PAPER_KP[m],
+                f"**{np.mean(cov):.3f}** +- {np.std(cov, ddof=1):.3f}",
+                " / ".join(f"{c:.3f}" for c in cov),
+                f"{100 * np.mean(ok):.1f}",
+                f"{np.mean(seed_means(final, m, 'avg_jerk')):.0f}",
+                f"{np.nanmean(seed_means(final, m, 'time_to_complete')):.1f}",
+                f"{np.mean(seed_means(val, m, 'coverage')):.3f}",
+            ]
+        )
+    header = [
+        "method",
+        "paper (kp)",
+        "coverage score, final seeds (mean +- sd over 3 training seeds)",
+        "per training seed",
+        "success %",
+        "avg jerk",
+        "time to complete s",
+        "validation coverage (1000-1099)",
+    ]
+    return markdown(header, rows)
+
+
+def pusht_pairs(root: Path, method: str, key: str) -> list[tuple[np.ndarray, np.ndarray]]:
+    final = episodes(root, PUSHT_FINAL)
+    return [pair(final, f"dp_s{k}", f"{method}_s{k}", key) for k in PUSHT_SEEDS]
+
+
+@figure("pusht_kp_paired")
+def pusht_kp_paired(root: Path) -> str:
+    rows = []
+    for m in ("dpag_paper", "dpag_reference"):
+        for key, what in (("coverage", "coverage score"), ("success", "success")):
+            pairs = pusht_pairs(root, m, key)
+            per_seed = "; ".join(paired(a, b, 1) for a, b in pairs)
+            mean, t_ci, b_ci = over_seeds(pairs)
+            rows.append([f"{PUSHT_METHODS[m]} - DP", what, per_seed, f"**{mean}** {t_ci}", b_ci])
+    header = [
+        "difference",
+        "of",
+        "per training seed 0; 1; 2 [paired bootstrap over episodes]",
+        "over seeds [paired t]",
+        "[bootstrap over seeds and episodes]",
+    ]
+    return markdown(header, rows)
+
+
+@figure("pusht_kp_headline")
+def pusht_kp_headline(root: Path) -> str:
+    final = episodes(root, PUSHT_FINAL)
+    dp = np.mean(seed_means(final, "dp", "coverage"))
+    paper = np.mean(seed_means(final, "dpag_paper", "coverage"))
+    mean, t_ci, _ = over_seeds(pusht_pairs(root, "dpag_paper", "coverage"))
+    return f"coverage score DP {dp:.3f}, DP-AG `paper` {paper:.3f}: **{mean} points** {t_ci} (paired t over 3 seeds)"
+
+
+@figure("pusht_preset_choice")
+def pusht_preset_choice(root: Path) -> str:
+    val = episodes(root, PUSHT_VALIDATION)
+    scores = {m: np.mean(seed_means(val, m, "coverage")) for m in ("dpag_paper", "dpag_reference")}
+    best = max(scores, key=scores.get)
+    return (
+        f"on the validation seeds the `paper` preset scores {scores['dpag_paper']:.3f} and `reference` "
+        f"{scores['dpag_reference']:.3f}, so the image runs would use **{best.removeprefix('dpag_')}**"
+    )
+
+
+def plot_pusht(root: Path) -> None:
+    """results/pusht/pusht_kp.png (coverage per training seed and method) and pusht_kp_convergence.png (validation
+    action MSE per epoch of every run), from the same CSVs as the figures."""
+    from training.outputs import pyplot
+
+    plt = pyplot()
+    final = episodes(root, PUSHT_FINAL)
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(11, 4))
+    for i, (m, name) in enumerate(PUSHT_METHODS.items()):
+        cov = seed_means(final, m, "coverage")
+        ax.bar(np.arange(len(PUSHT_SEEDS)) + 0.27 * (i - 1), cov, 0.27, label=name.replace("`", ""))
+        for k in PUSHT_SEEDS:
+            with open(root / f"results/pusht/runs/{m}_s{k}.metrics.csv", newline="") as f:
+                curve = [
+                    (int(r["epoch"]) + 1, float(r["val_action_mse"])) for r in csv.DictReader(f) if r["val_action_mse"]
+                ]
+            bx.plot(*zip(*curve), color=f"C{i}", alpha=0.8, label=name.replace("`", "") if k == 0 else None)
+    ax.set_xticks(range(len(PUSHT_SEEDS)), [f"seed {k}" for k in PUSHT_SEEDS])
+    ax.set_ylabel("coverage score, seeds 2050-2099")
+    ax.set_ylim(0, 1)
+    ax.legend()
+    bx.set_xlabel("epoch")
+    bx.set_ylabel("validation action MSE (sampled chunks)")
+    bx.set_yscale("log")
+    bx.legend()
+    fig.suptitle("Push-T kp: DP against DP-AG (gym-pusht, scripted-expert demonstrations)")
+    fig.tight_layout()
+    fig.savefig(root / "results/pusht/pusht_kp.png", dpi=110)
+    plt.close(fig)
+
+
 # ---------------------------------------------------------------------------------------------- the CLI
 def render(text: str, root: Path) -> tuple[str, dict[str, str]]:
     """The markdown with every figure regenerated, and name -> the new text of each figure it holds."""
@@ -280,6 +402,9 @@ def main(argv: list[str] | None = None) -> int:
         new, made = render(path.read_text(), args.root)
         path.write_text(new)
         print(f"{rel}: {len(made)} figure(s) written" + (f" ({', '.join(sorted(made))})" if made else ""))
+    if (args.root / PUSHT_FINAL).exists():
+        plot_pusht(args.root)
+        print("results/pusht/pusht_kp.png written")
     return 0
 
 
