@@ -8,8 +8,7 @@ hand-built bundle of devkit/tiny_bundle.py, whose inference is nearly free.  In 
 * latency p50/p99 at batch 1, every path interleaved request by request (so a change in the machine's load hits
   them alike), each server in its own process: bare onnxruntime in-process (OrtPolicy.predict with per-seed
   noise); a real `uvicorn server.app:app` over HTTP (msgpack, kept-alive connection), Zenoh (a querier on
-  tcp/127.0.0.1) and our WebSocket; a second one with DPAG_INLINE_LONE_REQUESTS=1 (a lone request computed on
-  the event loop, without the hop to the batcher's thread and back) over HTTP and the WebSocket; one on
+  tcp/127.0.0.1) and our WebSocket; one on
   uvicorn's pure-Python h11 + asyncio (what httptools + uvloop buy); a --baseline checkout's server; and an
   openpi-style WebSocket server (bench/openpi_style_server.py, same OrtPolicy). Each path's overhead is its p50
   over the same run's bare p50; ``--runs`` repeats the interleaved measurement and the summary gives the median
@@ -62,10 +61,8 @@ def server(
     threads: int,
     uvicorn_args: tuple = (),
     checkout: Path = REPO,
-    inline: bool = False,
 ) -> LocalServer:
-    """`uvicorn server.app:app` on a models dir holding only this bundle, started and ready; ``inline``:
-    DPAG_INLINE_LONE_REQUESTS."""
+    """`uvicorn server.app:app` on a models dir holding only this bundle, started and ready."""
     models = tmp / ("models-b" if batching else "models-nb")
     dst = models / bundle.name / bundle.version
     if not dst.exists():
@@ -75,7 +72,6 @@ def server(
         "DPAG_QUEUE_CAPACITY": "256",
         "DPAG_MAX_BATCH_SIZE": "16" if batching else "1",
         "DPAG_MAX_QUEUE_DELAY_MS": "2" if batching else "0",
-        "DPAG_INLINE_LONE_REQUESTS": "1" if inline else "0",
     }
     args = ("--no-access-log", *uvicorn_args)
     srv = LocalServer(models, tmp, zenoh=zenoh, env=env, uvicorn_args=args, checkout=checkout)
@@ -279,7 +275,6 @@ def main():
         srv = server(bundle, tmp, batching=True, zenoh=True, threads=threads)
         stack.callback(srv.stop)
         servers = {
-            "inline": server(bundle, tmp, batching=True, zenoh=False, threads=threads, inline=True),
             "h11": server(bundle, tmp, batching=True, zenoh=False, threads=threads, uvicorn_args=PURE_PYTHON_UVICORN),
         }
         if args.baseline:
@@ -292,7 +287,6 @@ def main():
         paths = {
             "bare onnxruntime in-process": bare,
             "HTTP (msgpack, keep-alive)": http_round_trip(stack, srv.port, path, bundle, steps),
-            "HTTP, lone requests inline": http_round_trip(stack, servers["inline"].port, path, bundle, steps),
             "HTTP on uvicorn's h11 + asyncio": http_round_trip(stack, servers["h11"].port, path, bundle, steps),
             **(
                 {"HTTP, the --baseline checkout": http_round_trip(stack, servers["baseline"].port, path, bundle, steps)}
@@ -302,9 +296,6 @@ def main():
             "Zenoh (query, tcp loopback)": zenoh_round_trip(stack, srv.zenoh_port, bundle, steps),
             "our WebSocket (openpi protocol)": ws_round_trip(
                 stack, f"ws://127.0.0.1:{srv.port}{ws}", bundle, steps, True
-            ),
-            "our WebSocket, lone requests inline": ws_round_trip(
-                stack, f"ws://127.0.0.1:{servers['inline'].port}{ws}", bundle, steps, True
             ),
             "openpi-style reference server": ws_round_trip(
                 stack, f"ws://127.0.0.1:{ref_port}", bundle, steps, False, wait_s=60

@@ -21,7 +21,7 @@ from fastapi import WebSocket
 
 import client
 from client import jpeg
-from server import service, zenoh_config
+from server import zenoh_config
 from server.config import Settings
 from server.http_transport import PolicyApp, add_routes
 from server.malloc import return_large_blocks_to_the_os
@@ -142,17 +142,16 @@ def create_app(settings: Settings | None = None) -> PolicyApp:
     )
     app.state.settings, app.state.registry, app.state.metrics, app.state.zenoh = s, registry, metrics, zt
 
-    lone = service.LoneRequests(s.inline_lone_requests)
-    add_routes(app, s, registry, metrics, zt, ZENOH_OPEN_WARNING if zenoh_open_despite_key else None, lone)
+    add_routes(app, s, registry, metrics, zt, ZENOH_OPEN_WARNING if zenoh_open_despite_key else None)
 
     @app.websocket("/")
     async def websocket_default(websocket: WebSocket) -> None:
         """openpi-compatible WebSocket for the default model (server.websocket_transport)."""
-        await serve_websocket(websocket, None, registry, metrics, s, lone)
+        await serve_websocket(websocket, None, registry, metrics, s)
 
     @app.websocket("/v1/models/{name}/ws")
     async def websocket_named(websocket: WebSocket, name: str) -> None:
-        await serve_websocket(websocket, name, registry, metrics, s, lone)
+        await serve_websocket(websocket, name, registry, metrics, s)
 
     return app
 

@@ -1,7 +1,6 @@
 """Dynamic batching: one worker thread per served model, off the event loop.
 
-A lone request may instead be computed on its caller's thread (``run_inline``: nothing queued or computing, and
-requests have not overlapped lately), which spares it the two thread switches. Requests for one model that are
+Requests for one model that are
 queued together (up to ``max_batch_size``, waiting at most
 ``max_queue_delay`` after the oldest arrived while requests overlap; a lone client in request-response is
 not held) and ask for the same number of denoising steps are computed as one onnxruntime batch; each keeps
@@ -78,7 +77,7 @@ class Batcher:
         # whether requests overlapped lately (last batch > 1, or work queued while it computed): only then is
         # it worth holding a request for up to max_queue_delay; a lone client in request-response never waits
         self._overlap = True
-        self._busy = False  # a batch is being computed, by the worker or inline
+        self._busy = False  # a batch is being computed
         self._thread = threading.Thread(target=self._run, name=f"dpag-batcher-{name}", daemon=True)
         self._thread.start()
 
@@ -100,22 +99,6 @@ class Batcher:
             self.metrics.queue_depth.labels(self.name).set(len(self._q))
             self._cv.notify()
         return job.future
-
-    def run_inline(self, job: Job) -> bool:
-        """Compute ``job`` on the calling thread, its answer set on ``job.future`` on return, when the model is
-        idle: nothing queued or computing, and requests have not overlapped lately. False: not run; submit it."""
-        with self._cv:
-            if self._closed or self._q or self._busy or self._overlap:
-                return False
-            self._busy = True
-        job.enqueued = time.monotonic()
-        try:
-            self._compute([job])
-        finally:
-            with self._cv:
-                self._busy = False
-                self._cv.notify()
-        return True
 
     @property
     def accepting(self) -> bool:

@@ -43,9 +43,6 @@ class Settings:
     # callback threads; at most decode_queue wait for one, beyond that a 503 with Retry-After (service.DecodePool)
     decode_workers: int = 2
     decode_queue: int = 16
-    # compute an HTTP / WebSocket predict on the event loop when it arrives alone on an idle model (no thread
-    # hop); off by default: with many robots it costs more than it saves (docs/benchmarks.md)
-    inline_lone_requests: bool = False
     request_timeout_ms: float = 10_000.0
     drain_timeout_s: float = 2.0
     ort_intra_threads: int | None = None  # None: half the cores, 1..4
@@ -124,7 +121,6 @@ class Settings:
                 raise ValueError(f"DPAG_{name}={v!r} must be 0/1/true/false/yes/no/on/off")
             kw[attr] = v.lower() in ("1", "true", "yes", "on")
 
-        flag("INLINE_LONE_REQUESTS", "inline_lone_requests")
         flag("ZENOH", "zenoh")
         flag("ZENOH_ALLOW_UNAUTHENTICATED", "zenoh_allow_unauthenticated")
         if (v := get("ZENOH_CONFIG")) is not None:

@@ -147,10 +147,9 @@ def add_routes(
     metrics: Metrics,
     zt: ZenohTransport | None,
     zenoh_warning: str | None,
-    lone: service.LoneRequests,
 ) -> None:
     """Every HTTP route and the fast path on ``app``; ``zenoh_warning``: what ``/readyz`` says about an open
-    Zenoh beside an API key (None: nothing to say); ``lone``: the event loop's predicts in flight."""
+    Zenoh beside an API key (None: nothing to say)."""
     reload_lock = threading.Lock()
 
     @app.exception_handler(StarletteHTTPException)
@@ -206,36 +205,35 @@ def add_routes(
         fmt = _fmt(ctype, headers.get("accept", ""))
         model_label, rid = "_unknown", None
         try:
-            with lone.in_flight():
-                service.check_key(headers, s.api_key, "API")
-                entry = registry.get(name)
-                model_label = entry.name
-                if ctype not in MSGPACK_TYPES and ctype != JSON:
-                    raise ApiError(
-                        "unsupported_media_type", f"Content-Type {ctype!r} is not supported; send {MSGPACK} or {JSON}"
-                    )
-                budget = s.request_timeout_ms
-                if (h := headers.get(TIMEOUT_HEADER)) is not None:
-                    try:
-                        asked = float(h)
-                    except ValueError:
-                        raise bad_request(f"header X-DPAG-Timeout-Ms {h[:40]!r} is not a number") from None
-                    if not math.isfinite(asked) or asked < 0:
-                        raise bad_request(f"header X-DPAG-Timeout-Ms {h[:40]!r} must be a finite number of ms >= 0")
-                    budget = min(budget, asked)
-                deadline = time.monotonic() + budget / 1000.0
-                body = await _read_body(headers, stream, s.max_body_bytes)
-                # msgpack decodes at memory speed with its limits checked as it reads; JSON parsing of a large
-                # body is slow Python work, so it runs off the event loop (health checks stay prompt)
-                obj = (
-                    service.decode(body, fmt, s)
-                    if fmt == "msgpack"
-                    else await asyncio.to_thread(service.decode, body, fmt, s)
+            service.check_key(headers, s.api_key, "API")
+            entry = registry.get(name)
+            model_label = entry.name
+            if ctype not in MSGPACK_TYPES and ctype != JSON:
+                raise ApiError(
+                    "unsupported_media_type", f"Content-Type {ctype!r} is not supported; send {MSGPACK} or {JSON}"
                 )
-                rid = service.early_request_id(obj)
-                entry, job, fut = await service.submit_from_loop(registry, name, obj, "http", deadline, lone)
-                rid = job.request_id
-                res = await service.wait(fut)
+            budget = s.request_timeout_ms
+            if (h := headers.get(TIMEOUT_HEADER)) is not None:
+                try:
+                    asked = float(h)
+                except ValueError:
+                    raise bad_request(f"header X-DPAG-Timeout-Ms {h[:40]!r} is not a number") from None
+                if not math.isfinite(asked) or asked < 0:
+                    raise bad_request(f"header X-DPAG-Timeout-Ms {h[:40]!r} must be a finite number of ms >= 0")
+                budget = min(budget, asked)
+            deadline = time.monotonic() + budget / 1000.0
+            body = await _read_body(headers, stream, s.max_body_bytes)
+            # msgpack decodes at memory speed with its limits checked as it reads; JSON parsing of a large
+            # body is slow Python work, so it runs off the event loop (health checks stay prompt)
+            obj = (
+                service.decode(body, fmt, s)
+                if fmt == "msgpack"
+                else await asyncio.to_thread(service.decode, body, fmt, s)
+            )
+            rid = service.early_request_id(obj)
+            entry, job, fut = await service.submit_from_loop(registry, name, obj, "http", deadline)
+            rid = job.request_id
+            res = await service.wait(fut)
             resp = _encode(
                 service.response(entry, job.request_id, job.obs_timestamp, res, t0),
                 fmt,

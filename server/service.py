@@ -14,9 +14,8 @@ import json
 import math
 import secrets
 import time
-from collections.abc import Iterator, Mapping
+from collections.abc import Mapping
 from concurrent.futures import Future
-from contextlib import contextmanager
 from typing import Any
 
 import numpy as np
@@ -351,15 +350,11 @@ def submit(
     transport: str,
     deadline: float,
     extra_fields: tuple[str, ...] = (),
-    inline: bool = False,
 ) -> tuple[ModelEntry, Job, Future]:
-    """Validate against the model served now and queue; if a reload swapped it out meanwhile, redo on the new one.
-    ``inline``: compute it on this thread instead when the model is idle (``Batcher.run_inline``)."""
+    """Validate against the model served now and queue; if a reload swapped it out meanwhile, redo on the new one."""
     for _ in range(5):
         entry = registry.get(name)
         job = build_job(obj, entry, transport, deadline, extra_fields=extra_fields)
-        if inline and entry.batcher.run_inline(job):
-            return entry, job, job.future
         fut = registry.submit(entry, job)
         if fut is not None:
             return entry, job, fut
@@ -367,13 +362,13 @@ def submit(
 
 
 async def submit_from_loop(
-    registry: Registry, name: str | None, obj: Any, transport: str, deadline: float, lone: LoneRequests
+    registry: Registry, name: str | None, obj: Any, transport: str, deadline: float
 ) -> tuple[ModelEntry, Job, Future]:
     """:func:`submit` for the event loop's transports (HTTP, WebSocket): a request with JPEG frames is validated on
-    the decode pool (``registry.decoder``), any other here (inline when ``lone`` says it is alone)."""
+    the decode pool (``registry.decoder``), any other here."""
     if carries_jpeg(obj):
         return await asyncio.wrap_future(registry.decoder.run(submit, registry, name, obj, transport, deadline))
-    return submit(registry, name, obj, transport, deadline, inline=await lone.alone())
+    return submit(registry, name, obj, transport, deadline)
 
 
 def model_info(entry: ModelEntry, s: Settings) -> dict:
@@ -405,33 +400,5 @@ def response(entry: ModelEntry, request_id: str, obs_timestamp: float | None, re
 
 
 async def wait(fut: Future) -> Result:
-    """Await a batcher future from the event loop (cancelling it if the caller goes away); an answer computed
-    inline is taken as it is."""
-    if fut.done():
-        return fut.result()
+    """Await a batcher future from the event loop (cancelling it if the caller goes away)."""
     return await asyncio.wrap_future(fut)
-
-
-class LoneRequests:
-    """Which event-loop predicts (HTTP and WebSocket) may be computed on the loop itself
-    (``DPAG_INLINE_LONE_REQUESTS``): one that is the loop's only predict in flight. Requests are counted from
-    their first line to their answer; ``alone`` yields once first, so that every request read in the same loop
-    iteration is counted before any of them decides, and overlapping requests still meet in the batcher."""
-
-    def __init__(self, enabled: bool) -> None:
-        self.enabled = enabled
-        self.begun = 0
-
-    @contextmanager
-    def in_flight(self) -> Iterator[None]:
-        self.begun += 1
-        try:
-            yield
-        finally:
-            self.begun -= 1
-
-    async def alone(self) -> bool:
-        if not self.enabled:
-            return False
-        await asyncio.sleep(0)
-        return self.begun == 1

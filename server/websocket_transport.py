@@ -37,9 +37,7 @@ TRANSPORT = "websocket"
 KEY_SCHEMES = ("api-key", "bearer")
 
 
-async def serve(
-    ws: WebSocket, name: str | None, registry: Registry, metrics: Metrics, s: Settings, lone: service.LoneRequests
-) -> None:
+async def serve(ws: WebSocket, name: str | None, registry: Registry, metrics: Metrics, s: Settings) -> None:
     """One robot's connection, until it disconnects."""
     try:
         service.check_key(ws.headers, s.api_key, "API", KEY_SCHEMES)
@@ -60,20 +58,19 @@ async def serve(
         model_label, rid = "_unknown", None
         reply: bytes | str
         try:
-            with lone.in_flight():
-                data = msg.get("bytes")
-                if data is None:
-                    raise bad_request(
-                        "send each observation as a binary msgpack frame (openpi-client's msgpack_numpy), not text",
-                    )
-                obj = service.decode(data, "msgpack", s)
-                if isinstance(obj, dict) and "obs" not in obj:
-                    obj = {"obs": obj}  # openpi-client sends the bare observation dict
-                rid = service.early_request_id(obj)
-                deadline = time.monotonic() + s.request_timeout_ms / 1000.0
-                entry, job, fut = await service.submit_from_loop(registry, name, obj, TRANSPORT, deadline, lone)
-                model_label, rid = entry.name, job.request_id
-                res = await service.wait(fut)
+            data = msg.get("bytes")
+            if data is None:
+                raise bad_request(
+                    "send each observation as a binary msgpack frame (openpi-client's msgpack_numpy), not text",
+                )
+            obj = service.decode(data, "msgpack", s)
+            if isinstance(obj, dict) and "obs" not in obj:
+                obj = {"obs": obj}  # openpi-client sends the bare observation dict
+            rid = service.early_request_id(obj)
+            deadline = time.monotonic() + s.request_timeout_ms / 1000.0
+            entry, job, fut = await service.submit_from_loop(registry, name, obj, TRANSPORT, deadline)
+            model_label, rid = entry.name, job.request_id
+            res = await service.wait(fut)
             reply = wire.packb(service.response(entry, job.request_id, job.obs_timestamp, res, t0))
             status = 200
         except ApiError as e:
