@@ -150,3 +150,37 @@ def test_the_expert_pushes_the_t_home(task):
     assert np.mean(scores) >= 0.9, scores
     steps = np.concatenate([np.linalg.norm(np.diff(a, axis=0), axis=1) for a in actions])
     assert steps.max() < 40.0  # target points a hand could give at 10 Hz, no jumps
+
+
+@pytest.mark.slow
+def test_a_pusht_policy_is_served_scored_and_recorded_in_the_ledger(tmp_path, monkeypatch):
+    """Collect, train a tiny policy, export it, and score it through the server: the episodes CSV has the coverage
+    score, the ledger has the scoring, and a second scoring on the final seeds is refused without a reason."""
+    import csv
+
+    from sim_robot import ledger
+    from tests.conftest import TINY_TRAIN_ARGS, run_cli
+
+    book = tmp_path / "ledger.csv"
+    monkeypatch.setenv(ledger.LEDGER_ENV, str(book))
+    data, run, bundle = tmp_path / "pusht.zarr", tmp_path / "run", tmp_path / "models" / "pusht_tiny" / "1"
+    run_cli("sim_robot.collect", "--task", "pusht", "--episodes", "2", "--out", str(data), "--seed", "0")
+    run_cli("training.train", "--data", str(data), "--out", str(run), "--algo", "dp", "--epochs", "1", *TINY_TRAIN_ARGS)
+    run_cli("training.export", str(run), "--out", str(bundle))
+    episodes = tmp_path / "episodes.csv"
+    args = ["--task", "pusht", "--seed", "2050", "--episodes", "1", "--label", "tiny", "--episodes-csv", str(episodes)]
+    run_cli("sim_robot.score", str(bundle), *args)
+    (row,) = list(csv.DictReader(open(episodes)))
+    assert row["label"] == "tiny" and 0.0 <= float(row["coverage"]) <= 1.0 and row["success"] in ("True", "False")
+    (scored,) = ledger.read_ledger(book)
+    assert (scored["seed_set"], scored["seeds"], scored["task"], scored["label"]) == (
+        "final",
+        "2050-2050",
+        "pusht",
+        "tiny",
+    )
+    from sim_robot.score import main as score
+
+    assert score([str(bundle), *args]) == 2  # refused: the first scoring counts
+    run_cli("sim_robot.score", str(bundle), *args, "--rescore", "checking the refusal")
+    assert [r["rescore"] for r in ledger.read_ledger(book)] == ["", "checking the refusal"]

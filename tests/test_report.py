@@ -75,3 +75,34 @@ def test_the_exact_paired_bootstrap_matches_a_large_resampling():
     assert stats.exact_paired_bootstrap(xa, xa) == (0.0, 0.0)
     # one discordant pair in 50: N- ~ Binomial(50, 0.02), whose 97.5% quantile is 3 (-6 points) and 2.5% is 0
     assert stats.bootstrap_difference(np.r_[np.ones(48), 1, 0], np.r_[np.ones(48), 0, 0]) == (-6.0, 0.0)
+
+
+def test_the_seed_sets_are_declared_once_and_name_every_range():
+    from sim_robot import ledger
+
+    sets, final = ledger.seed_sets()
+    assert {s.name: (s.first, s.last) for s in sets} == {
+        "demonstrations": (0, 999),
+        "validation": (1000, 1099),
+        "spent": (2000, 2049),
+        "final": (2050, 2099),
+    }
+    assert final == "final"
+    assert ledger.seed_set_of(1000, 100) == "validation" and ledger.seed_set_of(1050, 51) == "other"
+    assert ledger.seed_set_of(2050, 50) == "final" and ledger.seed_set_of(2000, 50) == "spent"
+
+
+def test_the_ledger_refuses_a_second_final_scoring_without_a_reason(tmp_path):
+    from sim_robot import ledger
+
+    book = tmp_path / "ledger.csv"
+    row = {"manifest_sha256": "ab" * 32, "model": "m/1", "task": "pusht", "seeds": "2050-2099", "episodes": 50}
+    ledger.check_scoring("ab" * 32, "final", None, book)  # nothing scored yet
+    ledger.record({**row, "seed_set": "final", "label": "first"}, book)
+    ledger.record({**row, "seed_set": "validation", "label": "val"}, book)
+    with pytest.raises(ledger.LedgerRefusal, match="'first'"):
+        ledger.check_scoring("ab" * 32, "final", None, book)
+    ledger.check_scoring("ab" * 32, "final", "a reason", book)
+    ledger.check_scoring("cd" * 32, "final", None, book)  # another bundle
+    ledger.check_scoring("ab" * 32, "validation", None, book)  # validation seeds may be scored again
+    assert [r["label"] for r in ledger.read_ledger(book)] == ["first", "val"]
