@@ -106,3 +106,8 @@ def test_the_ledger_refuses_a_second_final_scoring_without_a_reason(tmp_path):
     ledger.check_scoring("cd" * 32, "final", None, book)  # another bundle
     ledger.check_scoring("ab" * 32, "validation", None, book)  # validation seeds may be scored again
     assert [r["label"] for r in ledger.read_ledger(book)] == ["first", "val"]
+
+
+def test_design_md_lines_are_reviewable():
+    lines = (REPO / "docs/DESIGN.md").read_text().splitlines()
+    assert max(len(line) for line in lines) <= 160
