@@ -85,8 +85,8 @@ class PolicyConfig:
     num_train_timesteps: int = 100
     beta_schedule: str = "squaredcos_cap_v2"
     clip_sample_range: float = 1.0
-    # default at inference; == num_train_timesteps -> DDPM, fewer -> DDIM. DDIM-16: 85% on peg_in_hole at 45 ms a
-    # chunk against DDPM-100's 75% at 234 ms (results/denoise_steps/peg_in_hole.csv, bench.denoise_steps)
+    # default at inference; == num_train_timesteps -> DDPM, fewer -> DDIM (why 16: docs/results.md, "Denoising steps
+    # against success")
     num_inference_steps: int = 16
     # a consistency-distilled student (training.distill): the ascending timestep grid it was distilled on (its
     # sampler's server.sampler.Consistency; at most len(grid) steps); empty for a DDPM-trained policy
