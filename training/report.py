@@ -327,6 +327,30 @@ def pusht_preset_choice(root: Path) -> str:
     )
 
 
+PUSHT_ABLATION = "results/pusht/pusht_kp_ablation_episodes.csv"
+ABLATIONS = {
+    "static_sample": "`--static-latent sample` (Eq. 2: z_t = mu + sigma eps)",
+    "posterior_action": "`--posterior-input feature_action` (Eq. 14: q(z~ | z_t, a^k))",
+    "same_step": "`--contrastive-negatives same_step` (L_cont at one step k)",
+}
+
+
+@figure("pusht_ablation")
+def pusht_ablation(root: Path) -> str:
+    table = episodes(root, PUSHT_ABLATION)
+    base = table["ablation_paper_e5"]
+    cov = column(base, sorted(base), "coverage")
+    rows = [["DP-AG `paper`, as shipped", f"{cov.mean():.3f}", rate(column(base, sorted(base), "success")), ""]]
+    for name, what in ABLATIONS.items():
+        label = f"ablation_{name}_e5"
+        a, b = pair(table, "ablation_paper_e5", label, "coverage")
+        rows.append(
+            [what, f"{b.mean():.3f}", rate(column(table[label], sorted(table[label]), "success")), paired(a, b, 1)]
+        )
+    header = ["DP-AG `paper` with", "coverage score", "success % [95% CI]", "minus shipped, points [paired bootstrap]"]
+    return markdown(header, rows)
+
+
 def plot_pusht(root: Path) -> None:
     """results/pusht/pusht_kp.png (coverage per training seed and method) and pusht_kp_convergence.png (validation
     action MSE per epoch of every run), from the same CSVs as the figures."""
