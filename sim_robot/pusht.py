@@ -30,19 +30,12 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from . import metrics as M
+from .pusht_space import AGENT_RADIUS, BALL_RADIUS, BALL_SPEED, WORKSPACE, add_ball
 
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
 
-WORKSPACE = 512.0
 MAX_STEPS = 300
-SUCCESS_COVERAGE = 0.95
-AGENT_RADIUS = 15.0
-BALL_RADIUS = 12.0
-BALL_SPEED = 100.0  # units per second, the paper's
-BALL_MASS = 0.5  # the T weighs 1
-BALL_COLOR = (255, 140, 0, 255)  # orange
-BALL_COLLISION_TYPE = 7  # gym-pusht's shapes are type 0
 
 
 def _gym_pusht():
@@ -190,47 +183,17 @@ class DynamicPushTTask(PushTTask):
     dynamic = True
 
     def _after_reset(self, seed: int | None) -> None:
-        import pymunk
-
-        env = self.env
         rng = np.random.default_rng(None if seed is None else [int(seed), 0xBA11])
-        start = ball_start(rng, env)
+        start = ball_start(rng, self.env)
         heading = rng.uniform(-math.pi, math.pi)
-        body = pymunk.Body(BALL_MASS, pymunk.moment_for_circle(BALL_MASS, 0, BALL_RADIUS))
-        body.position = tuple(start)
-        body.velocity = (BALL_SPEED * math.cos(heading), BALL_SPEED * math.sin(heading))
-        body.velocity_func = constant_speed
-        shape = pymunk.Circle(body, BALL_RADIUS)
-        shape.color = BALL_COLOR
-        shape.collision_type = BALL_COLLISION_TYPE
-        env.space.add(body, shape)
-        # every contact of the ball is elastic and frictionless; the other shapes keep gym-pusht's elasticity (0),
-        # so the T's own contacts with the walls and the agent are unchanged
-        env.space.add_wildcard_collision_handler(BALL_COLLISION_TYPE).pre_solve = elastic_contact
-        self.ball = body
+        velocity = (BALL_SPEED * math.cos(heading), BALL_SPEED * math.sin(heading))
+        self.ball = add_ball(self.env.space, tuple(start), velocity)
 
     def _obs(self) -> dict[str, np.ndarray]:
         obs = super()._obs()
         if not self.images:
             obs["ball"] = np.asarray(self.ball.position, dtype=np.float32)
         return obs
-
-
-def constant_speed(body: Any, gravity: Any, damping: float, dt: float) -> None:
-    """pymunk velocity update that keeps the ball at BALL_SPEED: it travels at 100 units/s between bounces and
-    leaves every bounce (off a wall, the agent or the T) at that speed."""
-    vx, vy = body.velocity
-    speed = math.hypot(vx, vy)
-    if speed < 1e-6:
-        angle = body.angle
-        vx, vy, speed = math.cos(angle), math.sin(angle), 1.0
-    body.velocity = (vx * BALL_SPEED / speed, vy * BALL_SPEED / speed)
-
-
-def elastic_contact(arbiter: Any, space: Any, data: Any) -> bool:
-    arbiter.restitution = 1.0
-    arbiter.friction = 0.0
-    return True
 
 
 def ball_start(rng: np.random.Generator, env: Any) -> np.ndarray:

@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from .experts import expert_rng
-from .pusht import AGENT_RADIUS, BALL_MASS, BALL_RADIUS, WORKSPACE, constant_speed, elastic_contact
+from .pusht_space import AGENT_RADIUS, WORKSPACE, add_ball
 
 # The T's outline in its body frame (gym-pusht's add_tee, scale 30): (start, end, outward normal) per edge.
 T_OUTLINE = [
@@ -92,17 +92,7 @@ class Shadow:
         self.env.reset(seed=0)
         self.ball = None
         if task.dynamic:
-            import pymunk
-
-            from .pusht import BALL_COLLISION_TYPE
-
-            body = pymunk.Body(BALL_MASS, pymunk.moment_for_circle(BALL_MASS, 0, BALL_RADIUS))
-            body.velocity_func = constant_speed
-            shape = pymunk.Circle(body, BALL_RADIUS)
-            shape.collision_type = BALL_COLLISION_TYPE
-            self.env.space.add(body, shape)
-            self.env.space.add_wildcard_collision_handler(BALL_COLLISION_TYPE).pre_solve = elastic_contact
-            self.ball = body
+            self.ball = add_ball(self.env.space, (0.0, 0.0), (1.0, 0.0))  # placed by load()
 
     def load(self, state: tuple) -> None:
         e = self.env

@@ -9,7 +9,7 @@ import pytest
 
 import sim_robot
 from sim_robot.collect import expert_episode
-from sim_robot.pusht import AGENT_RADIUS, BALL_RADIUS, BALL_SPEED
+from sim_robot.pusht_space import AGENT_RADIUS, BALL_RADIUS, BALL_SPEED
 
 GOAL = (256.0, 256.0, math.pi / 4)
 
