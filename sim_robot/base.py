@@ -20,6 +20,7 @@ from numpy.typing import ArrayLike  # noqa: E402
 
 from . import metrics as M  # noqa: E402
 from . import ur5  # noqa: E402
+from .actions import checked_action  # noqa: E402
 from .controller import DiffIKController, solve_ik  # noqa: E402
 
 TABLE_TOP = 0.0
@@ -215,11 +216,7 @@ class UR5Env:
     def step(self, action: ArrayLike) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
         if self._needs_reset:
             raise RuntimeError(f"{self.name}: call reset() before step() (and after an episode ends)")
-        a = np.asarray(action, dtype=np.float64)
-        if a.shape != (self.action_dim,):
-            raise ValueError(f"{self.name}: action must have shape ({self.action_dim},), got {a.shape}")
-        if not np.all(np.isfinite(a)):
-            raise ValueError(f"{self.name}: action has non-finite values: {a}")
+        a = checked_action(self.name, action, self.action_dim)
         a = np.clip(a, self.action_low, self.action_high)
         pos, yaw = self._action_to_target(a)
         self.controller.set_target(np.clip(pos, self.workspace_low, self.workspace_high), yaw)

@@ -30,6 +30,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from . import metrics as M
+from .actions import checked_action
 from .pusht_space import AGENT_RADIUS, BALL_RADIUS, BALL_SPEED, WORKSPACE, add_ball
 
 os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
@@ -120,11 +121,7 @@ class PushTTask:
     def step(self, action: ArrayLike) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
         if self._needs_reset:
             raise RuntimeError(f"{self.name}: call reset() before step() (and after an episode ends)")
-        a = np.asarray(action, dtype=np.float64)
-        if a.shape != (self.action_dim,):
-            raise ValueError(f"{self.name}: action must have shape ({self.action_dim},), got {a.shape}")
-        if not np.all(np.isfinite(a)):
-            raise ValueError(f"{self.name}: action has non-finite values: {a}")
+        a = checked_action(self.name, action, self.action_dim)
         _, reward, terminated, _, info = self.env.step(np.clip(a, 0.0, WORKSPACE))
         self.steps += 1
         self.best_score = max(self.best_score, float(reward))
