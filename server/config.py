@@ -40,7 +40,8 @@ class Settings:
     max_queue_delay_ms: float = 2.0
     queue_capacity: int = 64
     # requests carrying JPEG frames are decoded and validated on these threads, off the event loop and off Zenoh's
-    # callback threads; at most decode_queue wait for one, beyond that a 503 with Retry-After (service.DecodePool)
+    # callback threads; at most decode_queue in the pool (running or waiting), beyond that a 503 with Retry-After
+    # (server.decode_pool)
     decode_workers: int = 2
     decode_queue: int = 16
     request_timeout_ms: float = 10_000.0

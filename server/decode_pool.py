@@ -13,7 +13,8 @@ from server.errors import ApiError
 class DecodePool:
     """Where requests with JPEG frames are validated: ``workers`` threads, so a decode never holds the event loop
     (``/healthz`` and other robots' requests stay answered) nor a Zenoh callback thread, and at most ``capacity``
-    such requests waiting; one more is refused with 503 and Retry-After, as the batcher's full queue is."""
+    such requests in it, running or waiting; one more is refused with 503 and Retry-After, as the batcher's full
+    queue is."""
 
     def __init__(self, workers: int, capacity: int):
         self.capacity = capacity
@@ -39,4 +40,4 @@ class DecodePool:
             self.pending -= 1
 
     def close(self) -> None:
-        self._pool.shutdown(wait=False, cancel_futures=True)
+        self._pool.shutdown(wait=False)  # what is left still runs, and meets closed batchers: error replies

@@ -52,6 +52,9 @@ class ZenohTransport:
         self._token: zenoh.LivelinessToken | None = None
         self._lock = threading.Lock()
         self._latest: dict[str, Future] = {}
+        # robot -> the number of its newest observation (counted as they arrive): one validated on the decode pool
+        # after a newer one arrived is dropped, so a robot is never answered for a stale frame
+        self._arrived: dict[str, int] = {}
         self._closing = False
 
     @property
@@ -217,29 +220,44 @@ class ZenohTransport:
         t0 = time.perf_counter()
         robot = str(sample.key_expr).split("/")[-2]
         out_key = protocol.zenoh_actions_key(self.prefix, robot)
-        obj = None
+        obj, seq = None, None
         try:
             obj = self._decode(sample.payload)
+            with self._lock:
+                seq = self._arrived[robot] = self._arrived.get(robot, 0) + 1
             if service.carries_jpeg(obj):  # decoded on the decode pool, as a query is
-                self.registry.decoder.run(self._answer_obs, robot, out_key, obj, t0)
+                self.registry.decoder.run(self._answer_obs, robot, out_key, obj, t0, seq)
                 return
         except ApiError as e:
             rid = service.early_request_id(obj)
             self._publish(out_key, e.body(rid))
             self._record("_unknown", e.status, t0, rid, e.message)
+            if seq is not None:  # the decode pool was full
+                self._settle(robot, seq)
             return
         except Exception as e:  # noqa: BLE001 - a bug must still answer in the error shape
             log.exception("zenoh observation on %s failed", sample.key_expr)
             self._publish(out_key, ApiError("internal", f"internal error: {type(e).__name__}").body(None))
             self._record("_unknown", 500, t0, None)
             return
-        self._answer_obs(robot, out_key, obj, t0)
+        self._answer_obs(robot, out_key, obj, t0, seq)
 
-    def _answer_obs(self, robot: str, out_key: str, obj: object, t0: float) -> None:
+    def _settle(self, robot: str, seq: int) -> None:
+        """Forget the robot once its newest observation is answered (robot ids do not pile up)."""
+        with self._lock:
+            if self._arrived.get(robot) == seq:
+                del self._arrived[robot]
+
+    def _answer_obs(self, robot: str, out_key: str, obj: object, t0: float, seq: int) -> None:
         rid = None
         name = None
         try:
             rid = service.early_request_id(obj)
+            with self._lock:
+                stale = self._arrived.get(robot) != seq
+            if stale:
+                self._record(self._label(None), "superseded", t0, rid)
+                return
             if isinstance(obj, dict):
                 name = obj.pop("model", None)
                 if name is not None and not isinstance(name, str):
@@ -248,17 +266,25 @@ class ZenohTransport:
         except ApiError as e:
             self._publish(out_key, e.body(rid))
             self._record(self._label(name), e.status, t0, rid, e.message)
+            self._settle(robot, seq)
             return
         except Exception as e:  # noqa: BLE001 - a bug must still answer in the error shape
             log.exception("zenoh observation for robot %s failed", robot)
             self._publish(out_key, ApiError("internal", f"internal error: {type(e).__name__}").body(rid))
             self._record(self._label(name), 500, t0, rid)
+            self._settle(robot, seq)
             return
         with self._lock:
-            prev = self._latest.get(robot)
-            self._latest[robot] = fut
+            stale = self._arrived.get(robot) != seq  # a newer frame arrived while this one was validated
+            prev = None if stale else self._latest.get(robot)
+            if not stale:
+                self._latest[robot] = fut
         rid, ts = job.request_id, job.obs_timestamp
         del job  # the callback must not hold the job (see service.response)
+        if stale:
+            fut.cancel()
+            self._record(entry.name, "superseded", t0, rid)
+            return
         if prev is not None and prev.cancel():
             log.debug("robot %s: dropped a queued observation superseded by request %s", robot, rid)
 
@@ -275,6 +301,8 @@ class ZenohTransport:
                 self._publish(out_key, e.body(rid))
                 self._record(entry.name, e.status, t0, rid, e.message)
                 return
+            finally:
+                self._settle(robot, seq)
             self._publish(out_key, service.response(entry, rid, ts, res, t0))
             self._record(entry.name, 200, t0, rid)
 

@@ -45,9 +45,14 @@ def seed_sets(path: Path = SEEDS_FILE) -> tuple[list[SeedSet], str]:
 
 
 def seed_set_of(first: int, n: int, path: Path = SEEDS_FILE) -> str:
-    """The set that holds seeds first .. first + n - 1, or "other" when none holds them all."""
-    sets, _ = seed_sets(path)
-    return next((s.name for s in sets if s.holds(first, n)), "other")
+    """The set that holds seeds first .. first + n - 1; the final set when the range reaches into it at all (a run
+    across its edge spends it too); else "other"."""
+    sets, final = seed_sets(path)
+    held = next((s.name for s in sets if s.holds(first, n)), None)
+    if held is not None:
+        return held
+    f = next(s for s in sets if s.name == final)
+    return final if first <= f.last and first + n - 1 >= f.first else "other"
 
 
 def ledger_path() -> Path:

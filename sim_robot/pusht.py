@@ -7,7 +7,7 @@ collector and the runner treat it as any other task:
   observation, images=False ("kp"): environment_state (16,) the T's 8 keypoints x, y (gym-pusht's
       `environment_state_agent_pos`, LeRobot's pusht_keypoints), agent_pos (2,) the end effector
   observation, images=True ("img"): pixels (96, 96, 3) uint8, agent_pos (2,)
-  action (2,): the end effector's target position, in [0, 512]^2
+  action (2,): the end effector's target position (the workspace is [0, 512]^2), passed to gym-pusht as it is
   time limit: 300 steps (30 s), gym-pusht's registration and Diffusion Policy's runner; the episode ends when
       coverage first exceeds 0.95 (gym-pusht's `terminated`)
 
@@ -122,7 +122,7 @@ class PushTTask:
         if self._needs_reset:
             raise RuntimeError(f"{self.name}: call reset() before step() (and after an episode ends)")
         a = checked_action(self.name, action, self.action_dim)
-        _, reward, terminated, _, info = self.env.step(np.clip(a, 0.0, WORKSPACE))
+        _, reward, terminated, _, info = self.env.step(a)  # as gym-pusht takes it: no clipping of ours
         self.steps += 1
         self.best_score = max(self.best_score, float(reward))
         t = self.steps / self.control_hz

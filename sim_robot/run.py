@@ -251,6 +251,15 @@ def write_summary_row(path: str, row: dict) -> None:
     write_labelled_rows(path, [row])
 
 
+def labels_in(path: str) -> set[str]:
+    """The labels a per-episode CSV holds (none when it does not exist)."""
+    try:
+        with open(path, newline="") as f:
+            return {r["label"] for r in csv.DictReader(f)}
+    except FileNotFoundError:
+        return set()
+
+
 def write_labelled_rows(path: str, new: list[dict]) -> None:
     """Add ``new`` (rows sharing one ``label``) to the CSV at ``path``, replacing that label's rows."""
     try:
@@ -383,10 +392,19 @@ def main(argv: list[str] | None = None) -> int:
         print(f"cannot get the model's metadata from {args.server or 'Zenoh'}: {e}", file=sys.stderr)
         return 1
     seed_set = ledger.seed_set_of(args.seed, args.episodes)
+    label = args.label or meta.name
     try:
         ledger.check_scoring(manifest, seed_set, args.rescore)
     except ledger.LedgerRefusal as e:
         print(f"refused: {e}", file=sys.stderr)
+        policy.close()
+        return 2
+    if args.rescore and args.episodes_csv and label in labels_in(args.episodes_csv):
+        print(
+            f"refused: a rescore needs a new --label; {args.episodes_csv} keeps {label!r}'s first scoring",
+            file=sys.stderr,
+        )
+        policy.close()
         return 2
     images = [k for k, s in meta.obs_spec.items() if s.image]
     env_kw = {}
@@ -427,6 +445,19 @@ def main(argv: list[str] | None = None) -> int:
         inpaint=args.inpaint,
         fallback=args.fallback,
     )
+    # recorded before the first episode: a scoring that stops part-way has still been seen
+    where = ledger.record(
+        {
+            "manifest_sha256": manifest,
+            "model": f"{meta.name}/{meta.version}",
+            "task": args.task,
+            "seed_set": seed_set,
+            "seeds": f"{args.seed}-{args.seed + args.episodes - 1}",
+            "episodes": args.episodes,
+            "label": label,
+            "rescore": args.rescore or "",
+        }
+    )
     try:
         for i in range(args.episodes):
             seed = args.seed + i
@@ -466,19 +497,6 @@ def main(argv: list[str] | None = None) -> int:
             http.close()
         env.close()
     print()
-    label = args.label or meta.name
-    where = ledger.record(
-        {
-            "manifest_sha256": manifest,
-            "model": f"{meta.name}/{meta.version}",
-            "task": args.task,
-            "seed_set": seed_set,
-            "seeds": f"{args.seed}-{args.seed + len(rows) - 1}",
-            "episodes": len(rows),
-            "label": label,
-            "rescore": args.rescore or "",
-        }
-    )
     print(f"scoring recorded in {where} (seed set {seed_set})")
     s = summary_row(rows, latency)
     print("summary: " + ", ".join(f"{k} {v:.3g}" if isinstance(v, float) else f"{k} {v}" for k, v in s.items()))

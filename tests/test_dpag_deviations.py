@@ -57,10 +57,25 @@ def test_a_sampled_static_latent_is_served_at_its_posterior_mean():
     h = p.obs_encoder(b["obs"])
     assert torch.allclose(p.global_cond(b["obs"]), p.mu_head(h).flatten(1))
     assert torch.allclose(policy().global_cond(b["obs"]), h.flatten(1))  # the default conditions on h itself
-    torch.manual_seed(3)
-    first = p(b)[1]["loss_dp"]
-    torch.manual_seed(4)
-    assert p(b)[1]["loss_dp"] != first
+
+
+def conditions_in_training(p: DiffusionPolicy, monkeypatch, seed: int) -> torch.Tensor:
+    """The global condition of the static path's U-Net call (the first) in one training step."""
+    seen = []
+    real = p.unet.forward
+    monkeypatch.setattr(p.unet, "forward", lambda x, t, cond: seen.append(cond.detach().clone()) or real(x, t, cond))
+    torch.manual_seed(seed)
+    p(batch())
+    return seen[0]
+
+
+def test_a_sampled_static_latent_is_drawn_in_training(monkeypatch):
+    shipped, sampled = policy(), policy(static_latent="sample")
+    h = shipped.obs_encoder(batch()["obs"]).flatten(1).detach()
+    assert torch.allclose(conditions_in_training(shipped, monkeypatch, 3), h)  # h itself, whatever the seed
+    a, b = (conditions_in_training(sampled, monkeypatch, s) for s in (3, 4))
+    mean = sampled.global_cond(batch()["obs"]).detach()
+    assert not torch.allclose(a, b) and not torch.allclose(a, mean)  # z_t = mu + sigma eps, a new eps each step
 
 
 def test_a_posterior_that_reads_the_action_changes_with_the_noisy_chunk():

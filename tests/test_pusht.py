@@ -104,9 +104,10 @@ def test_the_ball_keeps_100_units_a_second_and_bounces_off_every_wall():
             hit.add("bottom" if p0[1] < 256 else "top")
     assert hit == {"left", "right", "bottom", "top"}
     # between bounces it moves 10 units a 10 Hz step, in a straight line
-    (a, va), (b, vb) = track[10], track[11]
-    if va == vb:
-        assert math.dist(a, b) == pytest.approx(BALL_SPEED / 10, rel=1e-6)
+    straight = [(a, b) for (a, va), (b, vb), (_, vc) in zip(track, track[1:], track[2:]) if va == vb == vc]
+    assert len(straight) > 300
+    # (to within pymunk's contact slop, which can nudge a ball that grazes a wall without turning it)
+    assert all(math.dist(a, b) == pytest.approx(BALL_SPEED / 10, abs=0.01) for a, b in straight)
 
 
 def test_the_ball_bounces_off_the_agent():
@@ -182,5 +183,8 @@ def test_a_pusht_policy_is_served_scored_and_recorded_in_the_ledger(tmp_path, mo
     from sim_robot.score import main as score
 
     assert score([str(bundle), *args]) == 2  # refused: the first scoring counts
-    run_cli("sim_robot.score", str(bundle), *args, "--rescore", "checking the refusal")
+    assert score([str(bundle), *args, "--rescore", "same label"]) == 2  # refused: it would replace the first's rows
+    again = [*args[:-3], "tiny_again", *args[-2:]]
+    run_cli("sim_robot.score", str(bundle), *again, "--rescore", "checking the refusal")
     assert [r["rescore"] for r in ledger.read_ledger(book)] == ["", "checking the refusal"]
+    assert {r["label"] for r in csv.DictReader(open(episodes))} == {"tiny", "tiny_again"}

@@ -70,7 +70,8 @@ def test_the_exact_paired_bootstrap_matches_a_large_resampling():
     lo, hi = stats.exact_paired_bootstrap(xa, xb)
     d = xb - xa
     means = 100 * d[rng.integers(0, 40, (200_000, 40))].mean(axis=1)
-    assert abs(lo - np.percentile(means, 2.5)) <= 2.5 and abs(hi - np.percentile(means, 97.5)) <= 2.5
+    # within half of one grid step (100 / 40 = 2.5 points) of a 200,000-draw bootstrap
+    assert abs(lo - np.percentile(means, 2.5)) < 1.25 and abs(hi - np.percentile(means, 97.5)) < 1.25
     assert lo < 100 * d.mean() < hi
     assert stats.exact_paired_bootstrap(xa, xa) == (0.0, 0.0)
     # one discordant pair in 50: N- ~ Binomial(50, 0.02), whose 97.5% quantile is 3 (-6 points) and 2.5% is 0
@@ -90,6 +91,9 @@ def test_the_seed_sets_are_declared_once_and_name_every_range():
     assert final == "final"
     assert ledger.seed_set_of(1000, 100) == "validation" and ledger.seed_set_of(1050, 51) == "other"
     assert ledger.seed_set_of(2050, 50) == "final" and ledger.seed_set_of(2000, 50) == "spent"
+    # a run across the final set's edge spends it: it is not a way around the refusal
+    assert ledger.seed_set_of(2049, 51) == "final" and ledger.seed_set_of(2000, 100) == "final"
+    assert ledger.seed_set_of(2099, 5) == "final" and ledger.seed_set_of(2100, 5) == "other"
 
 
 def test_the_ledger_refuses_a_second_final_scoring_without_a_reason(tmp_path):

@@ -330,3 +330,41 @@ def test_the_config_generator_with_usrpwd_refuses_a_peer_without_the_credentials
     users.write_text("no password here\n")
     with pytest.raises(SystemExit):
         zc.main(["--listen", ep, "--usrpwd", str(users), "--out", str(cfg)])
+
+
+def test_a_streamed_frame_decoded_after_a_newer_one_arrived_is_dropped_not_answered(
+    models_dir, bundle, tmp_path, monkeypatch
+):
+    """JPEG observations are validated on the decode pool; when a robot's older frame finishes decoding after its
+    newer one arrived, the robot is answered for the newer only, never for the stale frame."""
+    from client import jpeg
+
+    key = next(k for k, s in bundle.obs_spec.items() if s["image"])
+    obs = request_obs(bundle)
+    slow, fast = jpeg.encode(obs[key], 95), jpeg.encode(obs[key], 60)
+    real = jpeg.decode
+
+    def decode(value, shape):
+        if value == slow:
+            time.sleep(1.5)
+        return real(value, shape)
+
+    monkeypatch.setattr(jpeg, "decode", decode)
+    port = free_port()
+    cfg = zenoh_config(tmp_path / "server.json5", listen=[f"tcp/127.0.0.1:{port}"])
+    ccfg = zenoh_config(tmp_path / "client.json5", connect=[f"tcp/127.0.0.1:{port}"])
+    with ServerThread(zsettings(models_dir, cfg)) as srv, zenoh.open(zenoh.Config.from_file(str(ccfg))) as z:
+        got = []
+        sub = z.declare_subscriber(
+            "dpagtest/robots/r9/actions", lambda s: got.append(wire.unpackb(s.payload.to_bytes()))
+        )
+        pub = z.declare_publisher("dpagtest/robots/r9/obs")
+        wait_for(lambda: pub.matching_status.matching)
+        pub.put(wire.packb({"obs": {**obs, key: slow}, "request_id": "older"}))
+        time.sleep(0.2)  # the older frame is decoding
+        pub.put(wire.packb({"obs": {**obs, key: fast}, "request_id": "newer"}))
+        wait_for(lambda: got, timeout=10)
+        time.sleep(2.0)  # the older frame's decode ends meanwhile
+        assert [m["request_id"] for m in got] == ["newer"]
+        assert srv.app.state.zenoh._arrived == {}  # the robot is forgotten once answered
+        sub.undeclare()

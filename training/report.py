@@ -404,9 +404,10 @@ def check(root: Path = REPO) -> list[str]:
         text = (root / rel).read_text()
         new, _ = render(text, root)
         if new != text:
-            old = {m["name"]: m["body"] for m in MARKER.finditer(text)}
-            fresh = {m["name"]: m["body"] for m in MARKER.finditer(new)}
-            problems += [f"{rel}: figure {n} differs from its CSVs" for n in fresh if fresh[n] != old.get(n)]
+            old = [(m["name"], m["body"]) for m in MARKER.finditer(text)]
+            fresh = [(m["name"], m["body"]) for m in MARKER.finditer(new)]
+            differ = dict.fromkeys(n for (n, a), (_, b) in zip(fresh, old) if a != b)
+            problems += [f"{rel}: figure {n} differs from its CSVs" for n in differ]
     return problems
 
 
@@ -426,9 +427,9 @@ def main(argv: list[str] | None = None) -> int:
         new, made = render(path.read_text(), args.root)
         path.write_text(new)
         print(f"{rel}: {len(made)} figure(s) written" + (f" ({', '.join(sorted(made))})" if made else ""))
-    if (args.root / PUSHT_FINAL).exists():
-        plot_pusht(args.root)
-        print("results/pusht/pusht_kp.png written")
+        if "pusht_kp_table" in made:
+            plot_pusht(args.root)
+            print("results/pusht/pusht_kp.png written")
     return 0
 
 

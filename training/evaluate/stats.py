@@ -79,7 +79,8 @@ def bootstrap_difference(
         return exact_paired_bootstrap(xa, xb)
     d = xb - xa
     rng = np.random.default_rng(seed)
-    means = np.concatenate([d[rng.integers(0, len(d), (10_000, len(d)))].mean(axis=1) for _ in range(n // 10_000)])
+    chunks = [10_000] * (n // 10_000) + ([n % 10_000] if n % 10_000 else [])  # bounded memory a draw
+    means = np.concatenate([d[rng.integers(0, len(d), (m, len(d)))].mean(axis=1) for m in chunks])
     return float(np.percentile(100.0 * means, 2.5)), float(np.percentile(100.0 * means, 97.5))
 
 
