@@ -84,7 +84,7 @@ def test_image_recipe_collects_trains_and_exports_without_privileged_state(tmp_p
     )  # fmt: skip
     run_cli(
         "training.train", "--data", str(data), "--out", str(run), "--recipe", "peg_in_hole_rgb", "--epochs", "1",
-        "--crop", "28", "28", "--val-every", "1",
+        "--crop-shape", "28", "28", "--val-every", "1",
     )  # fmt: skip
     cfg = json.loads((run / "config.json").read_text())["policy"]
     assert cfg["image_width"] == 0.25 and cfg["share_image_encoder"] is True

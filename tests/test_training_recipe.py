@@ -155,12 +155,15 @@ def test_export_bakes_the_eps_scale_into_the_graph_and_passes_parity(tiny_run, t
 def test_recipe_flags_are_defaults_that_explicit_flags_override(tmp_path):
     recipe = tmp_path / "r.json"
     recipe.write_text(
-        json.dumps({"flags": {"down-dims": [8, 16, 32], "lr": 3e-4, "epochs": 7, "lowdim-encoder": "identity"}})
+        json.dumps({"flags": {"down_dims": [8, 16, 32], "lr": 3e-4, "epochs": 7, "lowdim_encoder": "identity"}})
     )
     a = train_cli.parse_args(["--data", "x.zarr", "--out", "o", "--recipe", str(recipe), "--epochs", "9"])
     assert a.down_dims == [8, 16, 32] and a.lr == 3e-4 and a.epochs == 9 and a.lowdim_encoder == "identity"
     with pytest.raises(SystemExit, match="no recipe 'nope'"):
         train_cli.parse_args(["--data", "x.zarr", "--out", "o", "--recipe", "nope"])
+    recipe.write_text(json.dumps({"flags": {"crop": [8, 8], "lr": 1e-3}}))  # a name that is no field
+    with pytest.raises(SystemExit, match=r"\['crop'\] name no field"):
+        train_cli.parse_args(["--data", "x.zarr", "--out", "o", "--recipe", str(recipe)])
     import sim_robot
 
     for shipped in sorted(train_cli.RECIPES.glob("*.json")):  # every shipped recipe builds for its task's obs
@@ -171,6 +174,27 @@ def test_recipe_flags_are_defaults_that_explicit_flags_override(tmp_path):
         assert keys is None or sorted(keys) == sorted(spec), (shipped.stem, keys, sorted(env.obs_spec))
         train_cli.build_configs(a, spec, env.action_dim)
         env.close()
+
+
+def test_every_config_field_is_a_flag_with_its_documented_default(capsys):
+    import dataclasses
+
+    from training.config import TrainConfig
+
+    with pytest.raises(SystemExit):
+        train_cli.parse_args(["--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    fields = [f for f in dataclasses.fields(PolicyConfig) if f.name not in train_cli.NOT_FLAGS]
+    fields += [f for f in dataclasses.fields(TrainConfig) if f.name != "extra"]
+    for f in fields:
+        assert f"--{f.name.replace('_', '-')}" in text, f.name
+    assert "actions predicted per chunk (default: 16)" in text  # the field's comment is its help
+    a = train_cli.parse_args(["--data", "x", "--out", "o", "--crop-shape", "40", "40", "--kl-stop-prior-grad"])
+    p, _ = train_cli.build_configs(a, SPEC, 2)
+    assert p.crop_shape == (40, 40) and p.kl_stop_prior_grad is True
+    assert train_cli.build_configs(train_cli.parse_args(["--data", "x", "--out", "o"]), SPEC, 2)[0] == PolicyConfig(
+        obs_spec=SPEC, action_dim=2
+    )  # no flag given: the dataclass's own defaults
 
 
 def test_device_defaults_to_cuda_when_available(monkeypatch):

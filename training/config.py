@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 
 from client.protocol import check_n_action_steps
 from server.sampler import Consistency, Progressive, Student, max_steps
+from training.cli import key_values, relative_groups
 
 PRESETS = ("paper", "reference")
 ALGOS = ("dp", "dpag")
@@ -37,7 +38,7 @@ class PolicyConfig:
     # --- observation encoders ---
     # low-dim keys: "mlp" (a Mish MLP per observation step) or "identity" (the normalised values themselves,
     # Diffusion Policy's low-dim policy and the released DP-AG hybrid policy)
-    lowdim_encoder: str = "mlp"
+    lowdim_encoder: str = field(default="mlp", metadata={"choices": LOWDIM_ENCODERS})
     # a low-dim dimension whose demonstrated range is narrower than this (in its own units) is normalised as if
     # it spanned this range; 0 is Diffusion Policy's limits normaliser (any range >= 1e-4 becomes [-1, 1])
     obs_min_range: float = 0.0
@@ -45,15 +46,15 @@ class PolicyConfig:
     # training only: a proprioception key that predicts the next action by itself (the copycat shortcut of
     # behaviour cloning from observation histories) is made too noisy to copy, so the action must be read
     # from the keys that set it (candy_push: the pusher's own position against the candies')
-    obs_noise: dict = field(default_factory=dict)
+    obs_noise: dict = field(default_factory=dict, metadata={"parse": key_values, "metavar": "KEY=STD"})
     # low-dim key -> [reference key, m]: also condition on each consecutive group of m of the key's coordinates minus
     # the reference's first m, computed inside the exported graph (candy_push: every candy's x, y relative to the
     # pusher's, so that "where is the candy from the pusher" is an input, not a difference the network must learn)
-    obs_relative: dict = field(default_factory=dict)
+    obs_relative: dict = field(default_factory=dict, metadata={"parse": relative_groups, "metavar": "KEY=REF:M"})
     # how each relative feature's groups are ordered: "index" (as the key lists them) or "nearest" (by distance to
     # the reference in the newest frame, nearest first; the same order in every frame: candy_push's "the candy at
     # the pusher" becomes one fixed input instead of a choice among three the network must learn)
-    obs_relative_order: str = "index"
+    obs_relative_order: str = field(default="index", metadata={"choices": RELATIVE_ORDERS})
     # > 0: relative features are normalised as value / obs_relative_range (a few cm of offset is then O(1), which
     # the limits normaliser over the whole workspace makes ~0.01); 0: the limits normaliser, as other keys
     obs_relative_range: float = 0.0
@@ -106,11 +107,12 @@ class PolicyConfig:
     # L_DP over one chunk: "sum" over horizon x action_dim (the paper's Eq. 3, ||eps_theta - eps||^2) or "mean"
     # (Diffusion Policy's and the released code's F.mse_loss); None takes the preset's reading (paper: sum,
     # reference: mean; DP alone: mean). Under Adam it only sets L_DP's weight against the DP-AG terms: H x A.
-    dp_reduction: str | None = None
+    dp_reduction: str | None = field(default=None, metadata={"choices": REDUCTIONS})
 
     # --- DP-AG ---
-    algo: str = "dpag"  # "dp" switches every DP-AG addition off
-    preset: str = "paper"
+    algo: str = field(default="dpag", metadata={"choices": ALGOS})  # "dp" switches every DP-AG addition off
+    # the paper's equations or the authors' released code where the two differ (docs/training.md, preset table)
+    preset: str = field(default="paper", metadata={"choices": PRESETS})
     gamma: float = 1.0  # VJP strength in z~ = mu + gamma * sigma * VJP
     tau: float = 0.8  # InfoNCE temperature
     lambda_cont: float = 1.0  # weight of the cycle-consistent InfoNCE loss
@@ -118,19 +120,19 @@ class PolicyConfig:
     lambda_lh: float = 0.0  # weight of the likelihood loss ||eps_theta(a^k, z~, k) - eps||^2 (Appendix H.2)
     logvar_clamp: tuple[float, float] = (-10.0, 2.0)
     # KL over the latent: "sum" over its dims (Eq. 16) or "mean" over elements (released code); None: the preset's
-    kl_reduction: str | None = None
+    kl_reduction: str | None = field(default=None, metadata={"choices": REDUCTIONS})
     kl_stop_prior_grad: bool = False  # ablation: the paper preset's prior mean N(h, I) as a stop-gradient
     # Where this implementation departs from the paper's equations, each as a flag (docs/training.md, preset table):
     # the static path's latent: "mean" conditions eps_k on the encoder's feature h (both presets, as the released
     # code does); "sample" draws z_t = mu + sigma * eps (Eq. 2) in training and conditions on mu when serving
-    static_latent: str = "mean"
+    static_latent: str = field(default="mean", metadata={"choices": STATIC_LATENTS})
     # what the posterior heads (mu, sigma of the evolved latent) read: "feature", h alone; "feature_action", h and
     # the noisy action chunk a^k, as Eq. 14's q(z~ | z_t, a^k) does
-    posterior_input: str = "feature"
+    posterior_input: str = field(default="feature", metadata={"choices": POSTERIOR_INPUTS})
     # the InfoNCE's negatives: "any_step", the mini-batch's other samples, each at its own diffusion step; "same_step",
     # one diffusion step k drawn for the whole mini-batch, so L_cont compares predictions at one k as the paper
     # defines it
-    contrastive_negatives: str = "any_step"
+    contrastive_negatives: str = field(default="any_step", metadata={"choices": CONTRASTIVE_NEGATIVES})
 
     def __post_init__(self):
         if self.algo not in ALGOS:

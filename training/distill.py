@@ -56,7 +56,7 @@ import json
 import math
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -65,8 +65,8 @@ from tqdm import tqdm
 
 from server.sampler import Consistency, Progressive
 from server.sampler import timesteps as sampler_timesteps
+from training import cli, diffusion
 from training import data as data_lib
-from training import diffusion
 from training.config import PolicyConfig
 from training.export import load_policy
 from training.model import EMA, DiffusionPolicy
@@ -90,7 +90,9 @@ METHODS = ("consistency", "kd", "progressive")
 @dataclass
 class DistillConfig:
     epochs: int = 20
-    method: str = "consistency"  # or "kd" (METHODS): what the student is trained to match
+    # what the student is trained to match: consistency distillation, knowledge distillation of the one-step map, or
+    # progressive distillation (METHODS)
+    method: str = field(default="consistency", metadata={"choices": METHODS})
     batch_size: int = 64
     lr: float = 1e-4  # AdamW; cosine decay after the warm-up
     warmup_steps: int = 100
@@ -296,8 +298,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--out", type=Path, required=True, help="the student's run directory")
     p.add_argument("--checkpoint", type=Path, default=None, help="the teacher's checkpoint (default: latest.pt)")
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoints/latest.pt")
-    for f in dataclasses.fields(DistillConfig):
-        p.add_argument("--" + f.name.replace("_", "-"), type=type(f.default), default=None, help=f"default {f.default}")
+    cli.add_fields(p, DistillConfig)
     return p.parse_args(argv)
 
 
@@ -306,12 +307,12 @@ def main(argv: list[str] | None = None) -> int:
     out, latest = args.out, args.out / "checkpoints" / "latest.pt"
     teacher, tconfig = load_policy(args.teacher, args.checkpoint)
     teacher.requires_grad_(False)
-    overrides = {f.name: getattr(args, f.name) for f in dataclasses.fields(DistillConfig)}
+    overrides = cli.overrides(args, DistillConfig)
     if args.resume:
         saved = json.loads((out / "config.json").read_text())
         dcfg = DistillConfig(**{**saved["distill"], **{k: v for k, v in overrides.items() if k == "epochs" and v}})
     else:
-        dcfg = DistillConfig(**{k: v for k, v in overrides.items() if v is not None})
+        dcfg = DistillConfig(**overrides)
     scfg = student_config(teacher.cfg, dcfg)
     path = teacher_path(teacher.cfg, dcfg)
     student_steps = scfg.num_inference_steps

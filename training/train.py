@@ -28,19 +28,9 @@ import torch
 import torch.distributed as dist
 from tqdm import tqdm
 
+from training import cli, diffusion
 from training import data as data_lib
-from training import diffusion
-from training.config import (
-    ALGOS,
-    CONTRASTIVE_NEGATIVES,
-    LOWDIM_ENCODERS,
-    POSTERIOR_INPUTS,
-    PRESETS,
-    REDUCTIONS,
-    STATIC_LATENTS,
-    PolicyConfig,
-    TrainConfig,
-)
+from training.config import PolicyConfig, TrainConfig
 from training.model import EMA, DiffusionPolicy
 from training.outputs import pyplot
 
@@ -188,6 +178,18 @@ def parse_rename(text: str) -> dict[str, str]:
     return dict(pairs)
 
 
+# PolicyConfig fields a training run does not take from its command line: the data gives the spec and the action
+# size, and a distilled student's sampler fields are training.distill's
+NOT_FLAGS = (
+    "obs_spec",
+    "action_dim",
+    "consistency_timesteps",
+    "consistency_sigma_data",
+    "consistency_timestep_scaling",
+    "progressive_timesteps",
+)
+
+
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="python -m training.train", description=__doc__.split("\n\n")[0])
     p.add_argument(
@@ -196,8 +198,6 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         help="a Diffusion Policy zarr (DESIGN.md §1), or a local LeRobotDataset directory (v3.0 or v2.1)",
     )
     p.add_argument("--out", required=True, help="run directory")
-    p.add_argument("--algo", choices=ALGOS, default="dpag")
-    p.add_argument("--preset", choices=PRESETS, default="paper")
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoints/latest.pt")
     p.add_argument("--obs-keys", default=None, help="comma-separated observation keys (default: every data/ key)")
     p.add_argument(
@@ -209,115 +209,19 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         "name without its observation.images. or observation. prefix)",
     )
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
-    for f in dataclasses.fields(TrainConfig):
-        if f.name != "extra":
-            p.add_argument(
-                "--" + f.name.replace("_", "-"),
-                type=type(f.default) if f.name != "betas" else float,
-                nargs=2 if f.name == "betas" else None,
-                default=None,
-            )
-    for name in ("horizon", "n_obs_steps", "n_action_steps", "num_inference_steps", "lowdim_hidden"):
-        p.add_argument("--" + name.replace("_", "-"), type=int, default=None)
-    for name in (
-        "gamma",
-        "tau",
-        "lambda_cont",
-        "lambda_kl",
-        "lambda_lh",
-        "obs_min_range",
-        "target_scale",
-        "sample_eps_scale",
-    ):
-        p.add_argument("--" + name.replace("_", "-"), type=float, default=None)
-    for name in ("dp_reduction", "kl_reduction"):
-        p.add_argument(
-            "--" + name.replace("_", "-"),
-            choices=REDUCTIONS,
-            default=None,
-            help="default: the preset's reading (docs/training.md, preset table)",
-        )
-    p.add_argument(
-        "--kl-stop-prior-grad",
-        action="store_true",
-        default=None,
-        help="ablation: the paper preset's KL prior mean as a stop-gradient",
-    )
-    for name, choices in (
-        ("static_latent", STATIC_LATENTS),
-        ("posterior_input", POSTERIOR_INPUTS),
-        ("contrastive_negatives", CONTRASTIVE_NEGATIVES),
-    ):
-        p.add_argument(
-            "--" + name.replace("_", "-"),
-            choices=choices,
-            default=None,
-            help="a departure from the paper's equations (docs/training.md, preset table); default: "
-            + getattr(PolicyConfig, name),
-        )
-    p.add_argument("--down-dims", type=int, nargs="+", default=None)
-    p.add_argument(
-        "--lowdim-encoder",
-        choices=LOWDIM_ENCODERS,
-        default=None,
-        help="low-dim keys through an MLP (default) or as they are (identity)",
-    )
-    p.add_argument(
-        "--obs-noise",
-        nargs="+",
-        default=None,
-        metavar="KEY=STD",
-        help="Gaussian noise (std in the key's units) on a low-dim key's observations, in training only",
-    )
-    p.add_argument(
-        "--obs-relative",
-        nargs="+",
-        default=None,
-        metavar="KEY=REF:M",
-        help="also condition on KEY's groups of M coordinates minus REF's first M (candies=ee_pos:2)",
-    )
-    p.add_argument(
-        "--obs-relative-order",
-        choices=("index", "nearest"),
-        default=None,
-        help="order of each relative feature's groups: as listed, or nearest to the reference first",
-    )
-    p.add_argument(
-        "--obs-relative-range",
-        type=float,
-        default=None,
-        metavar="R",
-        help="normalise relative features as value / R (0: the limits normaliser)",
-    )
-    p.add_argument(
-        "--action-relative-to",
-        default=None,
-        metavar="KEY",
-        help="learn the action rows relative to this low-dim key's newest observation (its first action_dim "
-        "coordinates), each row normalised on its own",
-    )
-    p.add_argument("--crop", type=int, nargs=2, default=None, help="image crop H W (default 84 84)")
-    p.add_argument(
-        "--image-width", type=float, default=None, help="ResNet-18 channel-width multiplier (default 1: full size)"
-    )
-    p.add_argument(
-        "--share-image-encoder",
-        action="store_true",
-        default=None,
-        help="one ResNet for every camera (default: one per camera)",
-    )
-    p.add_argument("--keypoints", type=int, default=None, help="spatial-softmax keypoints per camera (default 32)")
     p.add_argument("--val-steps", type=int, default=10, help="denoising steps for validation sampling (DDIM)")
     p.add_argument("--task", default=None, help="task name recorded in the bundle's training summary")
     p.add_argument(
         "--recipe",
         default=None,
-        help="a task's recipe (name in training/recipes/ or a JSON path): its flags are the defaults, "
+        help="a task's recipe (name in training/recipes/ or a JSON path): its fields are the defaults, "
         "flags given here override them",
     )
+    cli.add_fields(p.add_argument_group("policy (training/config.py, PolicyConfig)"), PolicyConfig, NOT_FLAGS)
+    cli.add_fields(p.add_argument_group("training (TrainConfig)"), TrainConfig, ("extra",))
     args = p.parse_args(argv)
     if args.recipe is not None:
-        p.set_defaults(**recipe_flags(args.recipe))
+        p.set_defaults(**recipe_flags(args.recipe, p))
         args = p.parse_args(argv)
     return args
 
@@ -325,97 +229,31 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 RECIPES = Path(__file__).resolve().parent / "recipes"
 
 
-def recipe_flags(name_or_path: str) -> dict:
-    """The ``flags`` of a recipe file, keyed by argparse dest (``down-dims`` -> ``down_dims``)."""
+def recipe_flags(name_or_path: str, parser: argparse.ArgumentParser | None = None) -> dict:
+    """The ``flags`` of a recipe file: field names (and the CLI's own options, ``obs_keys``, ``task``) -> values.
+    With ``parser``, a name it has no flag for is refused."""
     path = Path(name_or_path) if name_or_path.endswith(".json") else RECIPES / f"{name_or_path}.json"
     if not path.exists():
         known = sorted(q.stem for q in RECIPES.glob("*.json"))
         raise SystemExit(f"no recipe {name_or_path!r}: known recipes are {known} (or give a .json path)")
-    return {k.replace("-", "_"): v for k, v in json.loads(path.read_text())["flags"].items()}
-
-
-def parse_key_values(items: list[str], flag: str) -> dict[str, float]:
-    """``["ee_pos=0.005", ...]`` -> ``{"ee_pos": 0.005, ...}``."""
-    out = {}
-    for item in items:
-        key, sep, value = item.partition("=")
-        try:
-            out[key] = float(value)
-        except ValueError:
-            sep = ""
-        if not sep or not key:
-            raise SystemExit(f"{flag}: expected KEY=NUMBER, got {item!r}")
-    return out
-
-
-def parse_relative(items: list[str], flag: str = "--obs-relative") -> dict[str, list]:
-    """``["candies=ee_pos:2"]`` -> ``{"candies": ["ee_pos", 2]}``."""
-    out = {}
-    for item in items:
-        key, _, rest = item.partition("=")
-        ref, _, m = rest.partition(":")
-        if not (key and ref and m.isdigit()):
-            raise SystemExit(f"{flag}: expected KEY=REF:M, got {item!r}")
-        out[key] = [ref, int(m)]
-    return out
+    flags = json.loads(path.read_text())["flags"]
+    if parser is not None:
+        dests = {a.dest for a in parser._actions}
+        unknown = sorted(k for k in flags if k not in dests)
+        if unknown:
+            raise SystemExit(f"recipe {path.name}: {unknown} name no field or option of python -m training.train")
+    return flags
 
 
 def build_configs(args: argparse.Namespace, obs_spec: dict, action_dim: int) -> tuple[PolicyConfig, TrainConfig]:
-    overrides = {
-        k: getattr(args, k)
-        for k in (
-            "horizon",
-            "n_obs_steps",
-            "n_action_steps",
-            "num_inference_steps",
-            "lowdim_hidden",
-            "gamma",
-            "tau",
-            "lambda_cont",
-            "lambda_kl",
-            "lambda_lh",
-            "down_dims",
-            "lowdim_encoder",
-            "obs_min_range",
-            "target_scale",
-            "sample_eps_scale",
-            "dp_reduction",
-            "kl_reduction",
-            "kl_stop_prior_grad",
-            "obs_relative_order",
-            "obs_relative_range",
-            "action_relative_to",
-            "static_latent",
-            "posterior_input",
-            "contrastive_negatives",
-        )
-        if getattr(args, k) is not None
-    }
-    if args.crop is not None:
-        overrides["crop_shape"] = tuple(args.crop)
-    if args.image_width is not None:
-        overrides["image_width"] = args.image_width
-    if args.share_image_encoder is not None:
-        overrides["share_image_encoder"] = args.share_image_encoder
-    if args.keypoints is not None:
-        overrides["spatial_softmax_keypoints"] = args.keypoints
-    if args.obs_relative is not None:
-        overrides["obs_relative"] = parse_relative(args.obs_relative)
-    if args.obs_noise is not None:
-        overrides["obs_noise"] = parse_key_values(args.obs_noise, "--obs-noise")
-    pcfg = PolicyConfig(obs_spec=obs_spec, action_dim=action_dim, algo=args.algo, preset=args.preset, **overrides)
+    pcfg = PolicyConfig(obs_spec=obs_spec, action_dim=action_dim, **cli.overrides(args, PolicyConfig))
     tdefaults = {}
     if any(s["image"] for s in obs_spec.values()):
         tdefaults["batch_size"] = 64
-    tkw = {
-        f.name: getattr(args, f.name)
-        for f in dataclasses.fields(TrainConfig)
-        if f.name != "extra" and getattr(args, f.name) is not None
-    }
     demos = data_lib.collection_attrs(args.data)
     extra = {"task": args.task or demos.get("task") or Path(args.data).stem}
     extra.update({k: demos[k] for k in ("seeds_tried", "dart_std") if k in demos})
-    tcfg = TrainConfig(**{**tdefaults, **tkw}, extra=extra)
+    tcfg = TrainConfig(**{**tdefaults, **cli.overrides(args, TrainConfig)}, extra=extra)
     if isinstance(tcfg.betas, list):
         tcfg.betas = tuple(tcfg.betas)
     return pcfg, tcfg
