@@ -41,7 +41,7 @@ from numpy.typing import ArrayLike
 import sim_robot
 from client import ActionChunker, LatencyStats, PolicyClient, PolicyError, ZenohPolicyClient
 from client.chunker import FALLBACKS
-from client.protocol import DEFAULT_ZENOH_ENDPOINT, DEFAULT_ZENOH_PREFIX, ObsSpec
+from client.protocol import DEFAULT_ZENOH_ENDPOINT, DEFAULT_ZENOH_PREFIX, ModelInfo, ObsSpec
 from sim_robot import ledger
 from sim_robot.render import write_video
 from sim_robot.rollout import LoopResult, run_episode, run_wall_episode
@@ -343,71 +343,62 @@ def _jsonable(v):
     return v
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    if args.jpeg_quality is not None and not 1 <= args.jpeg_quality <= 100:
-        parser.error(f"--jpeg-quality must be in 1..100, got {args.jpeg_quality}")
-    if args.episodes < 1:
-        print("--episodes must be >= 1", file=sys.stderr)
-        return 2
-    zenoh_only = args.transport == "zenoh" and args.model is not None and args.server is None
-    if args.server is None and not zenoh_only:
-        print("--server is needed (or --transport zenoh with --model NAME)", file=sys.stderr)
-        return 2
-    http = None
+class Refused(Exception):
+    """A run that cannot start: the message says why; ``code`` is the exit status."""
+
+    def __init__(self, message: str, code: int):
+        super().__init__(message)
+        self.code = code
+
+
+def connect(args: argparse.Namespace) -> tuple[Any, Any, ModelInfo, str]:
+    """(the predict client, the HTTP client or None, the model's info, its manifest sha256). Over Zenoh with
+    ``--model`` and no ``--server``, the info comes from ``<prefix>/models/<name>/info``: no HTTP at all."""
+
+    def zenoh_client(name: str) -> ZenohPolicyClient:
+        return ZenohPolicyClient(
+            name,
+            prefix=args.zenoh_prefix,
+            timeout_s=args.timeout_s,
+            connect=args.zenoh_connect or [DEFAULT_ZENOH_ENDPOINT],
+            jpeg_quality=args.jpeg_quality,
+            failover=args.failover,
+        )
+
     try:
-        if zenoh_only:  # the model info comes from <prefix>/models/<name>/info: no HTTP at all
-            policy = ZenohPolicyClient(
-                args.model,
-                prefix=args.zenoh_prefix,
-                timeout_s=args.timeout_s,
-                connect=args.zenoh_connect or [DEFAULT_ZENOH_ENDPOINT],
-                jpeg_quality=args.jpeg_quality,
-                failover=args.failover,
-            )
+        if args.server is None:
+            policy = zenoh_client(args.model)
             meta = policy.model_info()
-        else:
-            http = PolicyClient(
-                args.server,
-                model=args.model,
-                api_key=args.api_key,
-                timeout_s=args.timeout_s,
-                jpeg_quality=args.jpeg_quality,
-                failover=args.failover,
-            )
-            meta = http.model_info()
-            policy = http
-            if args.transport == "zenoh":
-                policy = ZenohPolicyClient(
-                    meta.name,
-                    prefix=args.zenoh_prefix,
-                    timeout_s=args.timeout_s,
-                    connect=args.zenoh_connect or [DEFAULT_ZENOH_ENDPOINT],
-                    jpeg_quality=args.jpeg_quality,
-                    failover=args.failover,
-                )
-        manifest = ledger.served_manifest((policy if zenoh_only else http).info(), meta.name)
+            return policy, None, meta, ledger.served_manifest(policy.info(), meta.name)
+        http = PolicyClient(
+            args.server,
+            model=args.model,
+            api_key=args.api_key,
+            timeout_s=args.timeout_s,
+            jpeg_quality=args.jpeg_quality,
+            failover=args.failover,
+        )
+        meta = http.model_info()
+        policy = zenoh_client(meta.name) if args.transport == "zenoh" else http
+        return policy, http, meta, ledger.served_manifest(http.info(), meta.name)
     except (PolicyError, ValueError) as e:
-        print(f"cannot get the model's metadata from {args.server or 'Zenoh'}: {e}", file=sys.stderr)
-        return 1
-    seed_set = ledger.seed_set_of(args.seed, args.episodes)
-    label = args.label or meta.name
+        raise Refused(f"cannot get the model's metadata from {args.server or 'Zenoh'}: {e}", 1) from None
+
+
+def check_ledger(args: argparse.Namespace, manifest: str, seed_set: str, label: str) -> None:
+    """Refused: a second scoring on the final set without ``--rescore``, or a rescore under the first's label."""
     try:
         ledger.check_scoring(manifest, seed_set, args.rescore)
     except ledger.LedgerRefusal as e:
-        print(f"refused: {e}", file=sys.stderr)
-        policy.close()
-        return 2
+        raise Refused(f"refused: {e}", 2) from None
     if args.rescore and args.episodes_csv and label in labels_in(args.episodes_csv):
-        print(
-            f"refused: a rescore needs a new --label; {args.episodes_csv} keeps {label!r}'s first scoring",
-            file=sys.stderr,
-        )
-        policy.close()
-        return 2
+        raise Refused(f"refused: a rescore needs a new --label; {args.episodes_csv} keeps {label!r}'s first scoring", 2)
+
+
+def make_env(args: argparse.Namespace, meta: ModelInfo) -> Any:
+    """The task's env, with the cameras the model reads, cut to the observation keys it takes."""
     images = [k for k, s in meta.obs_spec.items() if s.image]
-    env_kw = {}
+    env_kw: dict[str, Any] = {}
     if args.control_hz is not None:
         env_kw["control_hz"] = args.control_hz
     if args.time_limit is not None:
@@ -417,96 +408,60 @@ def main(argv: list[str] | None = None) -> int:
     env = sim_robot.make(args.task, images=bool(images), **env_kw)
     if args.json:
         env = PathRecorder(env)
-    paths = []
     try:
         check_spec(env.obs_spec, meta.obs_spec, env.action_dim, meta.action_dim)
     except ValueError as e:
-        print(e, file=sys.stderr)
-        return 1
-    env = ModelObservations(env, meta.obs_spec)
-    n_act = args.n_action_steps or meta.n_action_steps
-    kw = {} if args.num_inference_steps is None else {"num_inference_steps": args.num_inference_steps}
-    print(
-        f"model {meta.name}: horizon {meta.horizon}, n_obs_steps {meta.n_obs_steps}, n_action_steps {n_act}; "
-        f"task {args.task} at {env.control_hz:g} Hz, pace {args.pace}, transport {args.transport}",
-        flush=True,
-    )
-    latency = LatencyStats(100_000)
-    rows, frames = [], []
-    chunk_policy = DelayedReplies(policy, args.delay_ms / 1000.0) if args.delay_ms > 0 else policy
-    chunker = ActionChunker(
-        chunk_policy,
-        n_act,
-        env.control_hz,
-        n_obs_steps=meta.n_obs_steps,
-        prefetch_ticks=args.prefetch_ticks,
-        ensemble_m=args.ensemble_m,
-        predict_kwargs=kw,
-        inpaint=args.inpaint,
-        fallback=args.fallback,
-    )
-    # recorded before the first episode: a scoring that stops part-way has still been seen
-    where = ledger.record(
-        {
-            "manifest_sha256": manifest,
-            "model": f"{meta.name}/{meta.version}",
-            "task": args.task,
-            "seed_set": seed_set,
-            "seeds": f"{args.seed}-{args.seed + args.episodes - 1}",
-            "episodes": args.episodes,
-            "label": label,
-            "rescore": args.rescore or "",
-        }
-    )
-    try:
-        for i in range(args.episodes):
-            seed = args.seed + i
-            if args.pace == "wall":
-                loop = run_wall_episode(
-                    env, chunker, seed, record_frames=bool(args.render), latency=latency, policy_stats=policy.stats
-                )
-                rows.append(episode_row(i, seed, loop.metrics, loop))
-                frames += loop.frames
-            else:
-                n0 = policy.stats.count
-                out = run_episode(
-                    env,
-                    _KwPolicy(policy, kw),
-                    seed=seed,
-                    n_obs_steps=meta.n_obs_steps,
-                    n_action_steps=n_act,
-                    record_frames=bool(args.render),
-                )
-                new = policy.stats.timings()[-(policy.stats.count - n0) :]
-                ep = LatencyStats(max(len(new), 1))
-                for t in new:
-                    ep.record(t)
-                    latency.record(t)
-                frames += out.pop("frames", [])
-                rows.append(episode_row(i, seed, out, latency=ep.summary()))
-            if args.json:
-                paths.append((env.path, loop.metrics if args.pace == "wall" else out))
-            print(format_rows(rows[-1:]).splitlines()[-1] if i else format_rows(rows), flush=True)
-    except PolicyError as e:
-        print(f"episode failed: {e}", file=sys.stderr)
-        return 1
-    finally:
-        chunker.close()
-        policy.close()
-        if http is not None and http is not policy:
-            http.close()
         env.close()
-    print()
-    print(f"scoring recorded in {where} (seed set {seed_set})")
+        raise Refused(str(e), 1) from None
+    return ModelObservations(env, meta.obs_spec)
+
+
+def run_episodes(args, env, policy, chunker, meta, n_act, kw, latency) -> tuple[list[dict], list, list]:
+    """Every episode, its row printed as it ends: (rows, rendered frames, (path, metrics) per episode)."""
+    rows, frames, paths = [], [], []
+    for i in range(args.episodes):
+        seed = args.seed + i
+        if args.pace == "wall":
+            loop = run_wall_episode(
+                env, chunker, seed, record_frames=bool(args.render), latency=latency, policy_stats=policy.stats
+            )
+            rows.append(episode_row(i, seed, loop.metrics, loop))
+            frames += loop.frames
+            metrics = loop.metrics
+        else:
+            n0 = policy.stats.count
+            metrics = run_episode(
+                env,
+                _KwPolicy(policy, kw),
+                seed=seed,
+                n_obs_steps=meta.n_obs_steps,
+                n_action_steps=n_act,
+                record_frames=bool(args.render),
+            )
+            new = policy.stats.timings()[-(policy.stats.count - n0) :]
+            ep = LatencyStats(max(len(new), 1))
+            for t in new:
+                ep.record(t)
+                latency.record(t)
+            frames += metrics.pop("frames", [])
+            rows.append(episode_row(i, seed, metrics, latency=ep.summary()))
+        if args.json:
+            paths.append((env.path, metrics))
+        print(format_rows(rows[-1:]).splitlines()[-1] if i else format_rows(rows), flush=True)
+    return rows, frames, paths
+
+
+def write_outputs(args, meta, label, n_act, rows, frames, paths, latency, control_hz) -> None:
+    """The summary and latency tables, then every file the flags ask for."""
     s = summary_row(rows, latency)
     print("summary: " + ", ".join(f"{k} {v:.3g}" if isinstance(v, float) else f"{k} {v}" for k, v in s.items()))
     print(latency.table(f"client latency over {len(latency)} requests ({args.transport}):"))
     if args.render:
-        write_video(frames, args.render, env.control_hz)
+        write_video(frames, args.render, control_hz)
         print(f"wrote {args.render} ({len(frames)} frames)")
     if args.csv:
         head = {
-            "label": args.label or meta.name,
+            "label": label,
             "task": args.task,
             "model": meta.name,
             "pace": args.pace,
@@ -534,6 +489,80 @@ def main(argv: list[str] | None = None) -> int:
         with open(args.json, "w") as f:
             json.dump(_jsonable(doc), f)
         print(f"wrote {args.json}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.jpeg_quality is not None and not 1 <= args.jpeg_quality <= 100:
+        parser.error(f"--jpeg-quality must be in 1..100, got {args.jpeg_quality}")
+    if args.episodes < 1:
+        print("--episodes must be >= 1", file=sys.stderr)
+        return 2
+    if args.server is None and not (args.transport == "zenoh" and args.model is not None):
+        print("--server is needed (or --transport zenoh with --model NAME)", file=sys.stderr)
+        return 2
+    try:
+        policy, http, meta, manifest = connect(args)
+    except Refused as e:
+        print(e, file=sys.stderr)
+        return e.code
+    seed_set = ledger.seed_set_of(args.seed, args.episodes)
+    label = args.label or meta.name
+    try:
+        check_ledger(args, manifest, seed_set, label)
+        env = make_env(args, meta)
+    except Refused as e:
+        print(e, file=sys.stderr)
+        for c in {id(policy): policy, id(http): http}.values():
+            if c is not None:
+                c.close()
+        return e.code
+    n_act = args.n_action_steps or meta.n_action_steps
+    kw = {} if args.num_inference_steps is None else {"num_inference_steps": args.num_inference_steps}
+    print(
+        f"model {meta.name}: horizon {meta.horizon}, n_obs_steps {meta.n_obs_steps}, n_action_steps {n_act}; "
+        f"task {args.task} at {env.control_hz:g} Hz, pace {args.pace}, transport {args.transport}",
+        flush=True,
+    )
+    latency = LatencyStats(100_000)
+    chunker = ActionChunker(
+        DelayedReplies(policy, args.delay_ms / 1000.0) if args.delay_ms > 0 else policy,
+        n_act,
+        env.control_hz,
+        n_obs_steps=meta.n_obs_steps,
+        prefetch_ticks=args.prefetch_ticks,
+        ensemble_m=args.ensemble_m,
+        predict_kwargs=kw,
+        inpaint=args.inpaint,
+        fallback=args.fallback,
+    )
+    # recorded before the first episode: a scoring that stops part-way has still been seen
+    where = ledger.record(
+        {
+            "manifest_sha256": manifest,
+            "model": f"{meta.name}/{meta.version}",
+            "task": args.task,
+            "seed_set": seed_set,
+            "seeds": f"{args.seed}-{args.seed + args.episodes - 1}",
+            "episodes": args.episodes,
+            "label": label,
+            "rescore": args.rescore or "",
+        }
+    )
+    try:
+        rows, frames, paths = run_episodes(args, env, policy, chunker, meta, n_act, kw, latency)
+    except PolicyError as e:
+        print(f"episode failed: {e}", file=sys.stderr)
+        return 1
+    finally:
+        chunker.close()
+        policy.close()
+        if http is not None and http is not policy:
+            http.close()
+        env.close()
+    print(f"\nscoring recorded in {where} (seed set {seed_set})")
+    write_outputs(args, meta, label, n_act, rows, frames, paths, latency, env.control_hz)
     return 0
 
 
