@@ -259,6 +259,142 @@ def build_configs(args: argparse.Namespace, obs_spec: dict, action_dim: int) -> 
     return pcfg, tcfg
 
 
+def run_configs(args: argparse.Namespace, data: dict, out: Path) -> tuple[PolicyConfig, TrainConfig]:
+    """The run's configs: from its config.json when resuming (``--epochs`` may extend it), else from the flags."""
+    if not args.resume:
+        return build_configs(args, data_lib.infer_obs_spec(data), int(data["action"].shape[-1]))
+    saved = json.loads((out / "config.json").read_text())
+    pcfg = PolicyConfig.from_dict(saved["policy"])
+    tcfg = TrainConfig(**saved["train"])
+    if args.epochs is not None:
+        tcfg.epochs = args.epochs
+    tcfg.betas = tuple(tcfg.betas)
+    return pcfg, tcfg
+
+
+def normalized_policy(pcfg: PolicyConfig, data: dict, train_set: data_lib.SequenceDataset) -> DiffusionPolicy:
+    """A fresh policy with the demonstrations' normaliser statistics."""
+    policy = DiffusionPolicy(pcfg)
+    stats = data_lib.normalizer_stats(
+        data,
+        pcfg.obs_spec,
+        pcfg.obs_min_range,
+        pcfg.relative_features,
+        pcfg.obs_relative_order,
+        pcfg.obs_relative_range,
+    )
+    if pcfg.action_relative_to:
+        stats["action_relative"] = data_lib.action_relative_stats(train_set, pcfg.action_relative_to, pcfg.action_dim)
+    policy.set_normalizer(stats)
+    return policy
+
+
+def write_run_config(out: Path, args: argparse.Namespace, pcfg, tcfg, n_episodes: int, split, world: int) -> None:
+    (out / "config.json").write_text(
+        json.dumps(
+            {
+                "policy": dataclasses.asdict(pcfg),
+                "train": dataclasses.asdict(tcfg),
+                "data": {
+                    "path": str(args.data),
+                    "rename": args.rename,
+                    "episodes": n_episodes,
+                    "train_episodes": len(split[0]),
+                    "val_episodes": len(split[1]),
+                },
+                "world_size": world,
+            },
+            indent=2,
+        )
+    )
+
+
+@dataclasses.dataclass
+class Trainer:
+    """What one epoch needs: the policy (and its DDP wrapper), its EMA, optimiser and schedule, the windows."""
+
+    policy: DiffusionPolicy
+    model: torch.nn.Module
+    ema: EMA
+    opt: torch.optim.Optimizer
+    sched: torch.optim.lr_scheduler.LambdaLR
+    train_set: data_lib.SequenceDataset
+    val_set: data_lib.SequenceDataset
+    tcfg: TrainConfig
+    device: torch.device
+    rank: int
+    world: int
+
+    @property
+    def per_rank(self) -> int:
+        return len(self.train_set) // self.world
+
+    def epoch(self, epoch: int, step: int) -> tuple[dict, int]:
+        """One pass over this rank's share of the windows: the metrics row (without validation) and the step."""
+        tcfg, cfg = self.tcfg, self.policy.cfg
+        torch.manual_seed(epoch_seed(tcfg.seed, epoch, self.rank))
+        perm = torch.randperm(
+            len(self.train_set), generator=torch.Generator().manual_seed(epoch_seed(tcfg.seed, epoch, -1))
+        )
+        mine = perm[self.rank * self.per_rank : (self.rank + 1) * self.per_rank]
+        self.model.train()
+        sums: dict[str, float] = {}
+        count = 0
+        for idx in mine.split(tcfg.batch_size):
+            if len(idx) < 2 and cfg.algo == "dpag":
+                continue  # InfoNCE needs a batch of at least two
+            loss, terms = self.model(to_device(self.train_set.batch(idx.numpy()), self.device))
+            self.opt.zero_grad(set_to_none=True)
+            loss.backward()
+            self.opt.step()
+            self.sched.step()
+            self.ema.update(self.policy)
+            step += 1
+            count += 1
+            for k, v in {"loss": loss, **terms}.items():
+                sums[k] = sums.get(k, 0.0) + float(v.detach())
+        row = {"epoch": epoch, "step": step, "lr": self.sched.get_last_lr()[0]}
+        row.update({k: v / max(count, 1) for k, v in sums.items()})
+        return row, step
+
+
+def train_epochs(
+    t: Trainer, start_epoch: int, step: int, val_steps: int, ckpt_dir: Path, metrics_path: Path, main_proc: bool
+) -> dict:
+    """The epochs from ``start_epoch``: each one's metrics row (validated every ``val_every``) appended to
+    metrics.csv and a checkpoint every ``checkpoint_every``, by the main process; returns the last row."""
+    tcfg = t.tcfg
+    bar = tqdm(
+        range(start_epoch, tcfg.epochs),
+        disable=not main_proc,
+        desc="train",
+        unit="epoch",
+        initial=start_epoch,
+        total=tcfg.epochs,
+    )
+    row: dict = {}
+    for epoch in bar:
+        t0 = time.time()
+        row, step = t.epoch(epoch, step)
+        last = epoch + 1 == tcfg.epochs
+        if main_proc and ((epoch + 1) % tcfg.val_every == 0 or last):
+            val_set = t.val_set if len(t.val_set) else t.train_set
+            row["val_action_mse"] = validation_mse(
+                t.ema.model, val_set, tcfg.batch_size, tcfg.val_batches, val_steps, t.device
+            )
+        row["seconds"] = time.time() - t0
+        if main_proc:
+            with open(metrics_path, "a", newline="") as f:
+                csv.DictWriter(f, METRIC_FIELDS).writerow(row)
+            bar.set_postfix(
+                loss=f"{row.get('loss', float('nan')):.4f}", val=f"{row.get('val_action_mse', float('nan')):.4f}"
+            )
+            if (epoch + 1) % tcfg.checkpoint_every == 0 or last:
+                save_checkpoint(ckpt_dir, t.policy, t.ema, t.opt, t.sched, epoch, step)
+    bar.close()
+    return row
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     world = int(os.environ.get("WORLD_SIZE", "1"))
@@ -274,15 +410,7 @@ def main(argv: list[str] | None = None) -> int:
     data, ends = data_lib.read_demonstrations(args.data, keys, args.rename)
     if args.resume and not latest.exists():
         raise SystemExit(f"--resume: {latest} does not exist (no checkpoint yet); run without --resume to start")
-    if args.resume:
-        saved = json.loads((out / "config.json").read_text())
-        pcfg = PolicyConfig.from_dict(saved["policy"])
-        tcfg = TrainConfig(**saved["train"])
-        if args.epochs is not None:
-            tcfg.epochs = args.epochs
-        tcfg.betas = tuple(tcfg.betas)
-    else:
-        pcfg, tcfg = build_configs(args, data_lib.infer_obs_spec(data), int(data["action"].shape[-1]))
+    pcfg, tcfg = run_configs(args, data, out)
     train_eps, val_eps = data_lib.split_episodes(len(ends), tcfg.val_ratio, tcfg.seed)
 
     def mk(eps: np.ndarray) -> data_lib.SequenceDataset:
@@ -295,26 +423,15 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit(f"{args.data}: no training windows (episodes shorter than the horizon?)")
 
     torch.manual_seed(tcfg.seed)
-    policy = DiffusionPolicy(pcfg).to(device)
-    stats = data_lib.normalizer_stats(
-        data,
-        pcfg.obs_spec,
-        pcfg.obs_min_range,
-        pcfg.relative_features,
-        pcfg.obs_relative_order,
-        pcfg.obs_relative_range,
-    )
-    if pcfg.action_relative_to:
-        stats["action_relative"] = data_lib.action_relative_stats(train_set, pcfg.action_relative_to, pcfg.action_dim)
-    policy.set_normalizer(stats)
+    policy = normalized_policy(pcfg, data, train_set).to(device)
     ema = EMA(policy, tcfg.ema_power, tcfg.ema_max_decay)
     model = torch.nn.parallel.DistributedDataParallel(policy) if world > 1 else policy
     opt = torch.optim.AdamW(
         policy.parameters(), lr=tcfg.lr, betas=tcfg.betas, weight_decay=tcfg.weight_decay, fused=True
     )
-    per_rank = len(train_set) // world
-    steps_per_epoch = max(1, math.ceil(per_rank / tcfg.batch_size))
+    steps_per_epoch = max(1, math.ceil(len(train_set) // world / tcfg.batch_size))
     sched = torch.optim.lr_scheduler.LambdaLR(opt, cosine_with_warmup(tcfg.warmup_steps, steps_per_epoch * tcfg.epochs))
+    trainer = Trainer(policy, model, ema, opt, sched, train_set, val_set, tcfg, device, rank, world)
 
     start_epoch, step = 0, 0
     if args.resume:
@@ -324,23 +441,7 @@ def main(argv: list[str] | None = None) -> int:
     metrics_path = out / "metrics.csv"
     if main_proc:
         ckpt_dir.mkdir(parents=True, exist_ok=True)
-        (out / "config.json").write_text(
-            json.dumps(
-                {
-                    "policy": dataclasses.asdict(pcfg),
-                    "train": dataclasses.asdict(tcfg),
-                    "data": {
-                        "path": str(args.data),
-                        "rename": args.rename,
-                        "episodes": len(ends),
-                        "train_episodes": len(train_eps),
-                        "val_episodes": len(val_eps),
-                    },
-                    "world_size": world,
-                },
-                indent=2,
-            )
-        )
+        write_run_config(out, args, pcfg, tcfg, len(ends), (train_eps, val_eps), world)
         if not args.resume:
             with open(metrics_path, "w", newline="") as f:
                 csv.writer(f).writerow(METRIC_FIELDS)
@@ -352,60 +453,7 @@ def main(argv: list[str] | None = None) -> int:
             flush=True,
         )
 
-    bar = tqdm(
-        range(start_epoch, tcfg.epochs),
-        disable=not main_proc,
-        desc="train",
-        unit="epoch",
-        initial=start_epoch,
-        total=tcfg.epochs,
-    )
-    row = {}
-    for epoch in bar:
-        t0 = time.time()
-        torch.manual_seed(epoch_seed(tcfg.seed, epoch, rank))
-        perm = torch.randperm(len(train_set), generator=torch.Generator().manual_seed(epoch_seed(tcfg.seed, epoch, -1)))
-        mine = perm[rank * per_rank : (rank + 1) * per_rank]
-        model.train()
-        sums, count = {}, 0
-        for idx in mine.split(tcfg.batch_size):
-            if len(idx) < 2 and pcfg.algo == "dpag":
-                continue  # InfoNCE needs a batch of at least two
-            loss, terms = model(to_device(train_set.batch(idx.numpy()), device))
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            sched.step()
-            ema.update(policy)
-            step += 1
-            count += 1
-            for k, v in {"loss": loss, **terms}.items():
-                sums[k] = sums.get(k, 0.0) + float(v.detach())
-        row = {
-            "epoch": epoch,
-            "step": step,
-            "lr": sched.get_last_lr()[0],
-            **{k: v / max(count, 1) for k, v in sums.items()},
-        }
-        if main_proc and ((epoch + 1) % tcfg.val_every == 0 or epoch + 1 == tcfg.epochs):
-            row["val_action_mse"] = validation_mse(
-                ema.model,
-                val_set if len(val_set) else train_set,
-                tcfg.batch_size,
-                tcfg.val_batches,
-                args.val_steps,
-                device,
-            )
-        row["seconds"] = time.time() - t0
-        if main_proc:
-            with open(metrics_path, "a", newline="") as f:
-                csv.DictWriter(f, METRIC_FIELDS).writerow(row)
-            bar.set_postfix(
-                loss=f"{row.get('loss', float('nan')):.4f}", val=f"{row.get('val_action_mse', float('nan')):.4f}"
-            )
-            if (epoch + 1) % tcfg.checkpoint_every == 0 or epoch + 1 == tcfg.epochs:
-                save_checkpoint(ckpt_dir, policy, ema, opt, sched, epoch, step)
-    bar.close()
+    row = train_epochs(trainer, start_epoch, step, args.val_steps, ckpt_dir, metrics_path, main_proc)
 
     if world > 1:
         print(f"rank {rank} weights sha256 {weights_digest(policy)}", flush=True)
