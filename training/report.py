@@ -238,14 +238,21 @@ def pusht_expert(root: Path) -> str:
 
 PUSHT_FINAL = "results/pusht/pusht_kp_episodes.csv"
 PUSHT_VALIDATION = "results/pusht/pusht_kp_validation_episodes.csv"
-PUSHT_SEEDS = (0, 1, 2)
 PUSHT_METHODS = {"dp": "DP", "dpag_paper": "DP-AG `paper`", "dpag_reference": "DP-AG `reference`"}
 PAPER_KP = {"dp": "0.95", "dpag_paper": "0.99", "dpag_reference": "0.99"}  # the paper's Table 1, Push-T kp
 
 
+def training_seeds(table: dict, method: str) -> list[int]:
+    """The training seeds K of the labels ``<method>_sK`` a per-episode CSV holds."""
+    found = [int(label.rpartition("_s")[2]) for label in table if label.rpartition("_s")[0] == method]
+    if not found:
+        raise KeyError(f"no episodes labelled {method}_s<K>")
+    return sorted(found)
+
+
 def seed_means(table: dict, method: str, key: str) -> list[float]:
     out = []
-    for k in PUSHT_SEEDS:
+    for k in training_seeds(table, method):
         rows = table[f"{method}_s{k}"]
         v = column(rows, sorted(rows), key)
         out.append(float(np.nanmean(v)) if key != "time_to_complete" or np.isfinite(v).any() else float("nan"))
@@ -262,7 +269,7 @@ def pusht_kp_table(root: Path) -> str:
             [
                 name,
                 PAPER_KP[m],
-                f"**{np.mean(cov):.3f}** +- {np.std(cov, ddof=1):.3f}",
+                f"**{np.mean(cov):.3f}** +- {np.std(cov, ddof=1):.3f} ({len(cov)} seeds)",
                 " / ".join(f"{c:.3f}" for c in cov),
                 f"{100 * np.mean(ok):.1f}",
                 f"{np.mean(seed_means(final, m, 'avg_jerk')):.0f}",
@@ -273,7 +280,7 @@ def pusht_kp_table(root: Path) -> str:
     header = [
         "method",
         "paper (kp)",
-        "coverage score, final seeds (mean +- sd over 3 training seeds)",
+        "coverage score, final seeds (mean +- sd over training seeds)",
         "per training seed",
         "success %",
         "avg jerk",
@@ -283,9 +290,11 @@ def pusht_kp_table(root: Path) -> str:
     return markdown(header, rows)
 
 
-def pusht_pairs(root: Path, method: str, key: str) -> list[tuple[np.ndarray, np.ndarray]]:
+def pusht_pairs(root: Path, method: str, key: str) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    """training seed -> DP's and ``method``'s ``key`` on the final episodes, for each seed both ran."""
     final = episodes(root, PUSHT_FINAL)
-    return [pair(final, f"dp_s{k}", f"{method}_s{k}", key) for k in PUSHT_SEEDS]
+    seeds = sorted(set(training_seeds(final, "dp")) & set(training_seeds(final, method)))
+    return {k: pair(final, f"dp_s{k}", f"{method}_s{k}", key) for k in seeds}
 
 
 @figure("pusht_kp_paired")
@@ -294,13 +303,13 @@ def pusht_kp_paired(root: Path) -> str:
     for m in ("dpag_paper", "dpag_reference"):
         for key, what in (("coverage", "coverage score"), ("success", "success")):
             pairs = pusht_pairs(root, m, key)
-            per_seed = "; ".join(paired(a, b, 1) for a, b in pairs)
-            mean, t_ci, b_ci = over_seeds(pairs)
+            per_seed = "; ".join(f"s{k}: {paired(a, b, 1)}" for k, (a, b) in pairs.items())
+            mean, t_ci, b_ci = over_seeds(list(pairs.values()))
             rows.append([f"{PUSHT_METHODS[m]} - DP", what, per_seed, f"**{mean}** {t_ci}", b_ci])
     header = [
         "difference",
         "of",
-        "per training seed 0; 1; 2 [paired bootstrap over episodes]",
+        "per training seed [paired bootstrap over episodes]",
         "over seeds [paired t]",
         "[bootstrap over seeds and episodes]",
     ]
@@ -312,8 +321,10 @@ def pusht_kp_headline(root: Path) -> str:
     final = episodes(root, PUSHT_FINAL)
     dp = np.mean(seed_means(final, "dp", "coverage"))
     paper = np.mean(seed_means(final, "dpag_paper", "coverage"))
-    mean, t_ci, _ = over_seeds(pusht_pairs(root, "dpag_paper", "coverage"))
-    return f"coverage score DP {dp:.3f}, DP-AG `paper` {paper:.3f}: **{mean} points** {t_ci} (paired t over 3 seeds)"
+    pairs = pusht_pairs(root, "dpag_paper", "coverage")
+    mean, t_ci, _ = over_seeds(list(pairs.values()))
+    n = len(pairs)
+    return f"coverage score DP {dp:.3f}, DP-AG `paper` {paper:.3f}: **{mean} points** {t_ci} (paired t over {n} seeds)"
 
 
 @figure("pusht_preset_choice")
@@ -360,15 +371,15 @@ def plot_pusht(root: Path) -> None:
     final = episodes(root, PUSHT_FINAL)
     fig, (ax, bx) = plt.subplots(1, 2, figsize=(11, 4))
     for i, (m, name) in enumerate(PUSHT_METHODS.items()):
-        cov = seed_means(final, m, "coverage")
-        ax.bar(np.arange(len(PUSHT_SEEDS)) + 0.27 * (i - 1), cov, 0.27, label=name.replace("`", ""))
-        for k in PUSHT_SEEDS:
+        seeds = training_seeds(final, m)
+        ax.bar(np.array(seeds) + 0.27 * (i - 1), seed_means(final, m, "coverage"), 0.27, label=name.replace("`", ""))
+        for k in seeds:
             with open(root / f"results/pusht/runs/{m}_s{k}.metrics.csv", newline="") as f:
                 curve = [
                     (int(r["epoch"]) + 1, float(r["val_action_mse"])) for r in csv.DictReader(f) if r["val_action_mse"]
                 ]
             bx.plot(*zip(*curve), color=f"C{i}", alpha=0.8, label=name.replace("`", "") if k == 0 else None)
-    ax.set_xticks(range(len(PUSHT_SEEDS)), [f"seed {k}" for k in PUSHT_SEEDS])
+    ax.set_xticks(training_seeds(final, "dp"), [f"seed {k}" for k in training_seeds(final, "dp")])
     ax.set_ylabel("coverage score, seeds 2050-2099")
     ax.set_ylim(0, 1)
     ax.legend()
