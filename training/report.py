@@ -393,6 +393,16 @@ def plot_pusht(root: Path) -> None:
     plt.close(fig)
 
 
+@figure("pusht_expert_headline")
+def pusht_expert_headline(root: Path) -> str:
+    parts = []
+    for task, rel in PUSHT_EXPERT.items():
+        eps = episodes(root, rel)["expert"]
+        cov = column(eps, sorted(eps), "coverage")
+        parts.append(f"{task} {cov.mean():.3f} (success {rate(column(eps, sorted(eps), 'success'))}%)")
+    return "coverage score " + ", ".join(parts)
+
+
 # ---------------------------------------------------------------------------------------------- the CLI
 def render(text: str, root: Path) -> tuple[str, dict[str, str]]:
     """The markdown with every figure regenerated, and name -> the new text of each figure it holds."""
