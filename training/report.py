@@ -399,7 +399,7 @@ def pusht_expert_headline(root: Path) -> str:
     for task, rel in PUSHT_EXPERT.items():
         eps = episodes(root, rel)["expert"]
         cov = column(eps, sorted(eps), "coverage")
-        parts.append(f"{task} {cov.mean():.3f} (success {rate(column(eps, sorted(eps), 'success'))}%)")
+        parts.append(f"{task} {cov.mean():.3f} (success % {rate(column(eps, sorted(eps), 'success'))})")
     return "coverage score " + ", ".join(parts)
 
 
