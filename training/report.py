@@ -403,6 +403,21 @@ def pusht_expert_headline(root: Path) -> str:
     return "coverage score " + ", ".join(parts)
 
 
+EMBEDDED_FINAL = "results/embedded/final_episodes.csv"
+
+
+@figure("embedded_final")
+def embedded_final(root: Path) -> str:
+    """The embedded bundles scored once on the final seeds 2050-2099 (experiments/rescore_embedded.sh)."""
+    table = episodes(root, EMBEDDED_FINAL)
+    rows = []
+    for model in ("peg_in_hole", "candy_push", "peg_in_hole_rgb"):
+        eps = table[f"embedded_{model}"]
+        seeds = sorted(eps)
+        rows.append([f"`{model}`", f"{seeds[0]}-{seeds[-1]}", rate(column(eps, seeds, "success"))])
+    return markdown(["embedded bundle", "seeds", "success % [95% CI]"], rows)
+
+
 # ---------------------------------------------------------------------------------------------- the CLI
 def render(text: str, root: Path) -> tuple[str, dict[str, str]]:
     """The markdown with every figure regenerated, and name -> the new text of each figure it holds."""
