@@ -418,6 +418,18 @@ def embedded_final(root: Path) -> str:
     return markdown(["embedded bundle", "seeds", "success % [95% CI]"], rows)
 
 
+def embedded_final_one(model: str) -> Figure:
+    def text(root: Path) -> str:
+        eps = episodes(root, EMBEDDED_FINAL)[f"embedded_{model}"]
+        return f"{rate(column(eps, sorted(eps), 'success'))} on 2050-2099"
+
+    return text
+
+
+for _model in ("peg_in_hole", "candy_push", "peg_in_hole_rgb"):
+    figure(f"embedded_final_{_model}")(embedded_final_one(_model))
+
+
 # ---------------------------------------------------------------------------------------------- the CLI
 def render(text: str, root: Path) -> tuple[str, dict[str, str]]:
     """The markdown with every figure regenerated, and name -> the new text of each figure it holds."""
