@@ -91,11 +91,8 @@ def over_seeds(pairs: list[tuple[np.ndarray, np.ndarray]], digits: int = 1) -> t
     """The mean difference over training seeds, its paired-t interval, and the bootstrap over seeds and episodes."""
     mean, t_lo, t_hi = paired_t_interval([100 * (b - a).mean() for a, b in pairs])
     b_lo, b_hi = bootstrap_over_seeds_and_episodes(pairs)
-    return (
-        signed(mean, digits),
-        f"[{signed(t_lo, digits)}, {signed(t_hi, digits)}]",
-        f"[{signed(b_lo, digits)}, {signed(b_hi, digits)}]",
-    )
+    t_ci = f"[{signed(t_lo, digits)}, {signed(t_hi, digits)}]" if len(pairs) > 1 else "(one training seed: none)"
+    return signed(mean, digits), t_ci, f"[{signed(b_lo, digits)}, {signed(b_hi, digits)}]"
 
 
 def markdown(header: list[str], rows: list[list[str]], align: str | None = None) -> str:
@@ -269,7 +266,9 @@ def pusht_kp_table(root: Path) -> str:
             [
                 name,
                 PAPER_KP[m],
-                f"**{np.mean(cov):.3f}** +- {np.std(cov, ddof=1):.3f} ({len(cov)} seeds)",
+                f"**{np.mean(cov):.3f}** +- {np.std(cov, ddof=1):.3f} ({len(cov)} seeds)"
+                if len(cov) > 1
+                else f"**{cov[0]:.3f}** (1 seed)",
                 " / ".join(f"{c:.3f}" for c in cov),
                 f"{100 * np.mean(ok):.1f}",
                 f"{np.mean(seed_means(final, m, 'avg_jerk')):.0f}",
