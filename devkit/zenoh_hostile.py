@@ -1,12 +1,12 @@
 """A hostile Zenoh peer: a fixed corpus of bad queries and streamed observations, sent against one server, with the
 server's resident memory read after each repeat.
 
-The corpus (about 300 payloads, each sent as a query and as an observation; the same kinds and sizes every
+The corpus (about 400 payloads, each sent as a query and as an observation; the same kinds and sizes every
 repeat, with fresh names): undecodable bytes, msgpack that is not a request, unknown fields and keys, wrong dtypes
 and shapes, arrays up to ~7 MB (under the body limit), bodies over the limit (9-15 MB, under Zenoh's message cap),
 NaN and inf, bad prefixes, request ids that are too long (up to 100,000 characters), hold control characters or are
 not strings, model names that are not served (up to 10,000 characters, new ones every repeat), and some valid
-requests. Observations come from 8 robots, new ids every repeat. Every send waits (bounded) for its answer, so a
+requests. Observations come from a new robot id every message. Every send waits (bounded) for its answer, so a
 repeat ends with the server idle.
 """
 
@@ -23,9 +23,10 @@ import numpy as np
 from client import protocol, wire
 
 
-def robots(seed: int) -> list[str]:
-    """The robots a repeat's observations come from: new ids every seed."""
-    return [f"hostile-{seed}-{i}" for i in range(8)]
+def robots(seed: int, n: int = 8) -> list[str]:
+    """The robots a repeat's observations come from: ``n`` ids, new ones every seed (``n`` as many as the payloads:
+    a new robot for every message)."""
+    return [f"hostile-{seed}-{i}" for i in range(n)]
 
 
 @dataclass
@@ -93,6 +94,27 @@ def corpus(info: protocol.ModelInfo, seed: int = 0) -> list[bytes]:
     names = [f"model-{seed}-{i}-" + "m" * int(rng.integers(1, 10_000)) for i in range(24)]
     out += [request(model=m) for m in [*names, 7, ["x"]]]  # the stream's model: fresh names every seed
     out += [request(seed=int(s)) for s in rng.integers(0, 2**31, 40)]
+    out += framing(info, rng)
+    return out
+
+
+def framing(info: protocol.ModelInfo, rng: np.random.Generator) -> list[bytes]:
+    """Malformed msgpack and framing cases (the HTTP hostile bodies' kinds): truncated and padded messages, length
+    prefixes that claim more than follows, ext types and timestamps, ndarray maps with object dtypes or shapes their
+    data does not fill, invalid UTF-8, deep nesting, long strings."""
+    good = wire.packb(_valid(info, rng))
+    out: list[bytes] = []
+    for cut in rng.integers(1, len(good), 20):
+        out += [good[: int(cut)], good + b"\x00" * int(cut % 50 + 1)]
+    out += [bytes([0xDC, 0xFF, 0xFF]) + b"\xc0" * 10, bytes([0xDF, 0x7F, 0xFF, 0xFF, 0xFF])] * 5
+    out += [b"\xa5\xff\xfe\xfd\xfc\xfb", msgpack.packb([[[[[[[[[[1]]]]]]]]]] * 50)] * 5
+    out += [
+        msgpack.packb({"obs": [msgpack.ExtType(3, b"x" * 100)]}),
+        msgpack.packb({"obs": {"k": msgpack.Timestamp(1, 2)}}),
+    ]
+    for dtype, shape, data in (("<f4", [10**6], b"1234"), ("O", [1], b"12345678"), ("<f4", [-1], b"")):
+        out += [msgpack.packb({"obs": {"k": {"__ndarray__": True, "dtype": dtype, "shape": shape, "data": data}}})] * 3
+    out += [msgpack.packb({"obs": "x" * int(n), "request_id": "r" * 60}) for n in rng.integers(1000, 200_000, 10)]
     return out
 
 
@@ -165,6 +187,7 @@ def repeats(peer: HostilePeer, info: protocol.ModelInfo, pid: int, n: int, settl
     time.sleep(settle_s)
     yield 0, rss_mb(pid), None
     for k in range(1, n + 1):
-        result = peer.send(corpus(info, seed=k), robots(seed=k))
+        payloads = corpus(info, seed=k)
+        result = peer.send(payloads, robots(seed=k, n=len(payloads)))
         time.sleep(settle_s)
         yield k, rss_mb(pid), result

@@ -349,8 +349,9 @@ def test_a_long_request_id_or_model_name_is_never_echoed_whole(models_dir, bundl
 
 @pytest.mark.slow
 def test_server_memory_levels_off_under_a_repeated_hostile_zenoh_corpus():
-    """The same hostile corpus (devkit.zenoh_hostile) five times against one server: RSS once went
-    127 -> 221 -> 245 -> 248 MB; the last repeat must add under 2% of what the first added."""
+    """The same hostile corpus (devkit.zenoh_hostile, with its framing cases and a new robot id every message) six
+    times against one server: RSS once went 127 -> 221 -> 245 -> 248 MB; the last repeat must add under 2% of what
+    the first added."""
     from client.protocol import ModelInfo
     from devkit.servers import default_bundle_dir, serving
     from devkit.zenoh_hostile import HostilePeer, repeats
@@ -359,7 +360,7 @@ def test_server_memory_levels_off_under_a_repeated_hostile_zenoh_corpus():
     with serving(default_bundle_dir()) as srv:
         peer = HostilePeer(srv.zenoh_endpoint, "dpag", info.name)
         try:
-            rows = list(repeats(peer, info, srv.proc.pid, 5))
+            rows = list(repeats(peer, info, srv.proc.pid, 6))
         finally:
             peer.close()
     rss = [r[1] for r in rows]
@@ -368,4 +369,4 @@ def test_server_memory_levels_off_under_a_repeated_hostile_zenoh_corpus():
     shown = f"RSS per repeat {[round(x, 1) for x in rss]} MB"
     assert last < 0.02 * first, f"{shown}: the last added {last:.1f} MB"
     # the landed code's second repeat alone added 19-27% of the first (fragmented arenas)
-    assert rss[-1] - rss[1] < 0.15 * first, f"{shown}: repeats 2-5 added {rss[-1] - rss[1]:.1f} MB"
+    assert rss[-1] - rss[1] < 0.15 * first, f"{shown}: repeats 2-6 added {rss[-1] - rss[1]:.1f} MB"
