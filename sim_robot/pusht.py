@@ -159,12 +159,17 @@ class PushTTask:
         return obs
 
     def render(self, camera: str = "scene", size: tuple[int, int] | None = None) -> np.ndarray:
-        """RGB uint8 of the whole workspace (the last action marked), (height, width) = size (default 240 x 240)."""
+        """RGB uint8 of the whole workspace (the last action marked), (height, width) = size (default 240 x 240); the
+        square workspace is centred on a white frame of that size, not stretched."""
         import cv2
 
         h, w = size if size is not None else (240, 240)
-        frame = self.env.render()
-        return cv2.resize(frame, (w, h), interpolation=cv2.INTER_AREA)
+        side = min(h, w)
+        square = cv2.resize(self.env.render(), (side, side), interpolation=cv2.INTER_AREA)
+        frame = np.full((h, w, 3), 255, np.uint8)
+        top, left = (h - side) // 2, (w - side) // 2
+        frame[top : top + side, left : left + side] = square
+        return frame
 
     def make_expert(self, seed: int | None = None) -> Any:
         from .pusht_expert import PushTExpert
