@@ -3,7 +3,7 @@
     python -m sim_robot.render --task painting --policy expert --out episode.mp4 [--seed 0] [--camera scene]
 
 Frames come from the offscreen renderer (320x240 by default) at the control rate and are written with
-OpenCV's VideoWriter (mp4v); the episode's metrics are printed.
+OpenCV's VideoWriter (mp4v), or as an animated GIF for a .gif name; the episode's metrics are printed.
 """
 
 from __future__ import annotations
@@ -20,8 +20,16 @@ from .rollout import Episode
 
 
 def write_video(frames: list[np.ndarray], out: str, fps: float) -> None:
+    """An MP4 (OpenCV's mp4v), or with a .gif name an animated GIF at half the frames' size and every second frame
+    (Pillow), small enough for a README."""
     if not frames:
         raise ValueError("no frames to write")
+    if out.endswith(".gif"):
+        from PIL import Image
+
+        images = [Image.fromarray(f).reduce(2) for f in frames[::2]]
+        images[0].save(out, save_all=True, append_images=images[1:], duration=int(2000 / fps), loop=0, optimize=True)
+        return
     h, w = frames[0].shape[:2]
     vw = cv2.VideoWriter(out, cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
     if not vw.isOpened():
