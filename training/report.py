@@ -256,6 +256,12 @@ def seed_means(table: dict, method: str, key: str) -> list[float]:
     return out
 
 
+def ttc_text(means: list[float]) -> str:
+    """The mean time to complete over the seeds that completed any episode ("-" when none did)."""
+    done = [m for m in means if np.isfinite(m)]
+    return f"{np.mean(done):.1f}" if done else "-"
+
+
 @figure("pusht_kp_table")
 def pusht_kp_table(root: Path) -> str:
     final, val = episodes(root, PUSHT_FINAL), episodes(root, PUSHT_VALIDATION)
@@ -272,7 +278,7 @@ def pusht_kp_table(root: Path) -> str:
                 " / ".join(f"{c:.3f}" for c in cov),
                 f"{100 * np.mean(ok):.1f}",
                 f"{np.mean(seed_means(final, m, 'avg_jerk')):.0f}",
-                f"{np.nanmean(seed_means(final, m, 'time_to_complete')):.1f}",
+                ttc_text(seed_means(final, m, "time_to_complete")),
                 f"{np.mean(seed_means(val, m, 'coverage')):.3f}",
             ]
         )
@@ -340,7 +346,7 @@ def pusht_preset_choice(root: Path) -> str:
 PUSHT_ABLATION = "results/pusht/pusht_kp_ablation_episodes.csv"
 ABLATIONS = {
     "static_sample": "`--static-latent sample` (Eq. 2: z_t = mu + sigma eps)",
-    "posterior_action": "`--posterior-input feature_action` (Eq. 14: q(z~ | z_t, a^k))",
+    "posterior_action": "`--posterior-input feature_action` (Eq. 14: q(z~ \\| z_t, a^k))",
     "same_step": "`--contrastive-negatives same_step` (L_cont at one step k)",
 }
 
