@@ -19,6 +19,7 @@ from pathlib import Path
 
 from client import PolicyClient
 from server.launch import LocalServer
+from sim_robot import ledger
 from sim_robot import run as run_cli
 
 DEFAULT_MODELS = Path(__file__).resolve().parents[1] / "server" / "default_models"
@@ -42,6 +43,8 @@ def main(argv: list[str] | None = None) -> int:
     )
     a = p.parse_args(argv)
     with tempfile.TemporaryDirectory(prefix="dpag-demo-") as tmp:
+        # a demo is not a scoring of record: its runs go to a ledger of its own (sim_robot.ledger)
+        os.environ.setdefault(ledger.LEDGER_ENV, str(Path(tmp) / "ledger.csv"))
         print(f"starting uvicorn server.app:app on {a.models_dir} (HTTP + Zenoh on 127.0.0.1) ...", flush=True)
         server = LocalServer(a.models_dir, Path(tmp)).start()
         try:
