@@ -99,8 +99,10 @@ class PushTTask:
     # -- API ---------------------------------------------------------------------------------------
     def reset(self, seed: int | None = None, options: dict | None = None) -> tuple[dict[str, np.ndarray], dict]:
         self.seed = seed
-        self.env.reset(seed=seed, options=options)
+        raw, _ = self.env.reset(seed=seed, options=options)
         self._after_reset(seed)
+        if self.dynamic:  # the ball joined the space after gym-pusht drew its first observation
+            raw = self.env.get_obs()
         physics_step = self.env.space.step
 
         def recorded_step(dt: float) -> None:  # the agent's position at the physics rate, for the jerk metric
@@ -113,7 +115,7 @@ class PushTTask:
         self.best_score = 0.0
         self._success_time: float | None = None
         self._needs_reset = False
-        return self._obs(), {"success": False, "time": 0.0}
+        return self._obs(raw), {"success": False, "time": 0.0}
 
     def _after_reset(self, seed: int | None) -> None:
         """Task additions to gym-pusht's freshly built space (Dynamic Push-T's ball)."""
@@ -122,7 +124,7 @@ class PushTTask:
         if self._needs_reset:
             raise RuntimeError(f"{self.name}: call reset() before step() (and after an episode ends)")
         a = checked_action(self.name, action, self.action_dim)
-        _, reward, terminated, _, info = self.env.step(a)  # as gym-pusht takes it: no clipping of ours
+        raw, reward, terminated, _, info = self.env.step(a)  # as gym-pusht takes it: no clipping of ours
         self.steps += 1
         self.best_score = max(self.best_score, float(reward))
         t = self.steps / self.control_hz
@@ -133,7 +135,7 @@ class PushTTask:
         if terminated or truncated:
             out["metrics"] = self.episode_metrics()
             self._needs_reset = True
-        return self._obs(), float(reward), bool(terminated), truncated, out
+        return self._obs(raw), float(reward), bool(terminated), truncated, out
 
     def episode_metrics(self) -> dict:
         return M.episode_metrics(
@@ -149,8 +151,8 @@ class PushTTask:
     def ee_log(self) -> np.ndarray:
         return np.array(self._agent_log)
 
-    def _obs(self) -> dict[str, np.ndarray]:
-        raw = self.env.get_obs()
+    def _obs(self, raw: dict) -> dict[str, np.ndarray]:
+        """gym-pusht's observation (drawn once a step, by its own step) in this task's keys and dtypes."""
         obs = {"agent_pos": np.asarray(raw["agent_pos"], dtype=np.float32)}
         if self.images:
             obs["pixels"] = np.ascontiguousarray(raw["pixels"], dtype=np.uint8)
@@ -191,8 +193,8 @@ class DynamicPushTTask(PushTTask):
         velocity = (BALL_SPEED * math.cos(heading), BALL_SPEED * math.sin(heading))
         self.ball = add_ball(self.env.space, tuple(start), velocity)
 
-    def _obs(self) -> dict[str, np.ndarray]:
-        obs = super()._obs()
+    def _obs(self, raw: dict) -> dict[str, np.ndarray]:
+        obs = super()._obs(raw)
         if not self.images:
             obs["ball"] = np.asarray(self.ball.position, dtype=np.float32)
         return obs
