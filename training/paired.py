@@ -29,20 +29,43 @@ from training.evaluate.stats import (
 )
 
 
-def paired_successes(path: Path, a: str, b: str) -> tuple[np.ndarray, np.ndarray, list[int]]:
-    """Success (0/1) of labels ``a`` and ``b`` on the episode seeds both ran, in seed order."""
-    by_label: dict[str, dict[int, bool]] = {a: {}, b: {}}
+def read_episodes(path: Path) -> dict[str, dict[int, dict]]:
+    """label -> episode seed -> row of a per-episode CSV (``sim_robot.run --episodes-csv``); a later row of a
+    label and seed replaces an earlier one."""
+    out: dict[str, dict[int, dict]] = {}
     with open(path, newline="") as f:
         for r in csv.DictReader(f):
-            if r["label"] in by_label:
-                by_label[r["label"]][int(r["seed"])] = r["success"] == "True"
-    for label, rows in by_label.items():
-        if not rows:
-            raise SystemExit(f"{path}: no episodes labelled {label!r}")
-    seeds = sorted(set(by_label[a]) & set(by_label[b]))
+            out.setdefault(r["label"], {})[int(r["seed"])] = r
+    return out
+
+
+def column(rows: dict[int, dict], seeds: list[int], key: str) -> np.ndarray:
+    """One label's ``key`` on ``seeds``: success as 0/1, any other column as floats."""
+    if key == "success":
+        return np.array([rows[s]["success"] == "True" for s in seeds], float)
+    return np.array([float(rows[s][key]) for s in seeds])
+
+
+def pair(
+    table: dict[str, dict[int, dict]], a: str, b: str, key: str = "success"
+) -> tuple[np.ndarray, np.ndarray, list[int]]:
+    """Labels ``a`` and ``b``'s ``key`` on the episode seeds both ran, in seed order, and those seeds."""
+    for label in (a, b):
+        if label not in table:
+            raise KeyError(f"no episodes labelled {label!r}")
+    seeds = sorted(set(table[a]) & set(table[b]))
+    return column(table[a], seeds, key), column(table[b], seeds, key), seeds
+
+
+def paired_successes(path: Path, a: str, b: str) -> tuple[np.ndarray, np.ndarray, list[int]]:
+    """Success (0/1) of labels ``a`` and ``b`` on the episode seeds both ran, in seed order."""
+    try:
+        xa, xb, seeds = pair(read_episodes(path), a, b)
+    except KeyError as e:
+        raise SystemExit(f"{path}: {e.args[0]}") from None
     if not seeds:
         raise SystemExit(f"{path}: {a!r} and {b!r} share no episode seed")
-    return (np.array([by_label[a][s] for s in seeds], float), np.array([by_label[b][s] for s in seeds], float), seeds)
+    return xa, xb, seeds
 
 
 def compare(path: Path, a: str, b: str) -> tuple[np.ndarray, np.ndarray]:

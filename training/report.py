@@ -27,6 +27,8 @@ from training.evaluate.stats import (
     paired_t_interval,
     wilson_interval,
 )
+from training.paired import column, read_episodes
+from training.paired import pair as paired_pair
 
 REPO = Path(__file__).resolve().parents[1]
 DOCS = ("README.md", "docs/results.md", "docs/training.md")
@@ -46,30 +48,16 @@ def figure(name: str) -> Callable[[Figure], Figure]:
 
 # ---------------------------------------------------------------------------------------------- reading CSVs
 def episodes(root: Path, rel: str) -> dict[str, dict[int, dict]]:
-    """label -> episode seed -> row of a per-episode CSV (``sim_robot.run --episodes-csv``)."""
+    """The per-episode CSV ``root/rel`` as label -> episode seed -> row (training.paired.read_episodes)."""
     path = root / rel
     if not path.exists():
         raise FileNotFoundError(f"{rel}: the figure's per-episode CSV is missing")
-    out: dict[str, dict[int, dict]] = {}
-    with open(path, newline="") as f:
-        for r in csv.DictReader(f):
-            out.setdefault(r["label"], {})[int(r["seed"])] = r
-    return out
-
-
-def column(rows: dict[int, dict], seeds: list[int], key: str) -> np.ndarray:
-    if key == "success":
-        return np.array([rows[s]["success"] == "True" for s in seeds], float)
-    return np.array([float(rows[s][key]) for s in seeds])
+    return read_episodes(path)
 
 
 def pair(table: dict[str, dict[int, dict]], a: str, b: str, key: str = "success") -> tuple[np.ndarray, np.ndarray]:
     """Labels a and b's ``key`` on the episode seeds both ran, in seed order."""
-    for label in (a, b):
-        if label not in table:
-            raise KeyError(f"no episodes labelled {label!r}")
-    seeds = sorted(set(table[a]) & set(table[b]))
-    return column(table[a], seeds, key), column(table[b], seeds, key)
+    return paired_pair(table, a, b, key)[:2]
 
 
 def rate(x: np.ndarray) -> str:
